@@ -1,0 +1,78 @@
+"""Geodesy: WGS84 geodetic <-> local NED at a chosen origin, and map CRS <-> WGS84.
+
+Heights are metres above the WGS84 ellipsoid (no geoid model). This is the only module that
+calls pymap3d/pyproj, so frame conventions live in one place.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import pymap3d
+from pyproj import CRS, Transformer
+
+from nav.errors import ConfigError, MapError
+from nav.validate import finite
+
+WGS84 = "EPSG:4326"
+
+
+@dataclass(frozen=True)
+class LocalFrame:
+    """A local NED tangent frame at a geodetic origin (deg, deg, m above the ellipsoid)."""
+
+    lat0_deg: float
+    lon0_deg: float
+    h0_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        lat = finite(self.lat0_deg, "origin.lat_deg", ConfigError)
+        lon = finite(self.lon0_deg, "origin.lon_deg", ConfigError)
+        finite(self.h0_m, "origin.height_m", ConfigError)
+        if not -90.0 < lat < 90.0:
+            raise ConfigError(f"origin.lat_deg: expected a latitude in (-90, 90), got {lat}")
+        if not -180.0 <= lon <= 360.0:
+            raise ConfigError(f"origin.lon_deg: expected a longitude in [-180, 360], got {lon}")
+
+    def geodetic_to_ned(self, lat_deg, lon_deg, h_m) -> np.ndarray:
+        """(..., 3) NED metres of geodetic points."""
+        n, e, d = pymap3d.geodetic2ned(
+            np.asarray(lat_deg, dtype=np.float64),
+            np.asarray(lon_deg, dtype=np.float64),
+            np.asarray(h_m, dtype=np.float64),
+            self.lat0_deg,
+            self.lon0_deg,
+            self.h0_m,
+        )
+        return np.stack(np.broadcast_arrays(n, e, d), axis=-1)
+
+    def ned_to_geodetic(self, ned) -> np.ndarray:
+        """(..., 3) latitude deg, longitude deg, height m of NED points."""
+        ned = np.asarray(ned, dtype=np.float64)
+        lat, lon, h = pymap3d.ned2geodetic(ned[..., 0], ned[..., 1], ned[..., 2], self.lat0_deg, self.lon0_deg, self.h0_m)
+        return np.stack(np.broadcast_arrays(lat, lon, h), axis=-1)
+
+
+@lru_cache(maxsize=32)
+def _transformer(src: str, dst: str) -> Transformer:
+    return Transformer.from_crs(CRS.from_user_input(src), CRS.from_user_input(dst), always_xy=True)
+
+
+def crs_to_wgs84(crs_wkt: str, x, y) -> tuple[np.ndarray, np.ndarray]:
+    """Projected (x, y) in `crs_wkt` -> (lat_deg, lon_deg)."""
+    try:
+        lon, lat = _transformer(crs_wkt, WGS84).transform(np.asarray(x, float), np.asarray(y, float))
+    except Exception as exc:  # pyproj raises several types
+        raise MapError(f"cannot transform from CRS {crs_wkt[:60]!r} to WGS84: {exc}") from exc
+    return np.asarray(lat), np.asarray(lon)
+
+
+def wgs84_to_crs(crs_wkt: str, lat_deg, lon_deg) -> tuple[np.ndarray, np.ndarray]:
+    """(lat_deg, lon_deg) -> projected (x, y) in `crs_wkt`."""
+    try:
+        x, y = _transformer(WGS84, crs_wkt).transform(np.asarray(lon_deg, float), np.asarray(lat_deg, float))
+    except Exception as exc:
+        raise MapError(f"cannot transform from WGS84 to CRS {crs_wkt[:60]!r}: {exc}") from exc
+    return np.asarray(x), np.asarray(y)

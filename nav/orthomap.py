@@ -1,0 +1,273 @@
+"""The georeferenced map: an orthophoto (and optional DEM) in the scenario's local NED frame.
+
+Both the renderer (sim) and the localizer (matcher) read it, so it lives in `nav`.
+Opening reads the whole raster once and builds an image pyramid (level k has GSD base·2^k);
+maps are a few thousand pixels a side, so everything after opening is pure numpy/OpenCV.
+
+Geometry: over a map of a few km the projected CRS -> local NED mapping is affine to
+millimetres, so the map keeps one fitted affine `pixel_to_ne` (level-0 continuous pixels ->
+north, east) and reports the fit's worst residual (`affine_residual_m`). Ground heights are
+metres above the WGS84 ellipsoid.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rasterio
+from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+
+from nav.camera import to_cv_index
+from nav.errors import MapError
+from nav.geo import LocalFrame, crs_to_wgs84, wgs84_to_crs
+from nav.validate import as_vector, positive
+
+
+@dataclass(frozen=True)
+class Crop:
+    """A map crop: `image` (HxW uint8 gray, or HxWx3 RGB), `pixel_to_ne` (3x3, crop continuous
+    pixels -> north/east metres) and `valid` (HxW bool, False off the map)."""
+
+    image: np.ndarray
+    pixel_to_ne: np.ndarray
+    valid: np.ndarray
+    gsd: float
+    level: int
+
+
+def _affine_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares 2-D affine src->dst as a 3x3 matrix, and the max residual."""
+    a = np.c_[src, np.ones(len(src))]
+    coef, *_ = np.linalg.lstsq(a, dst, rcond=None)
+    m = np.eye(3)
+    m[:2, :] = coef.T
+    resid = np.max(np.linalg.norm(a @ coef - dst, axis=1))
+    return m, float(resid)
+
+
+def _read_raster(path: Path, what: str):
+    if not path.exists():
+        raise MapError(f"{what} file not found: {path}")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", NotGeoreferencedWarning)
+            ds = rasterio.open(path)
+    except NotGeoreferencedWarning:
+        raise MapError(f"{path}: {what} is not georeferenced (no CRS/transform in the file, no world file or .aux.xml)") from None
+    except RasterioIOError as exc:
+        raise MapError(f"{path}: cannot read {what}: {exc}") from None
+    with ds:
+        if ds.crs is None or ds.transform.is_identity:
+            raise MapError(f"{path}: {what} is not georeferenced (CRS={ds.crs}, transform={tuple(ds.transform)[:6]})")
+        if not ds.crs.is_projected:
+            raise MapError(f"{path}: {what} CRS {ds.crs} is geographic; orthonav needs a projected CRS in metres (reproject with gdalwarp)")
+        if abs(ds.transform.b) > 1e-9 or abs(ds.transform.d) > 1e-9:
+            raise MapError(f"{path}: rotated geotransforms are not supported (transform={tuple(ds.transform)[:6]})")
+        data = ds.read()
+        return data, ds.crs.to_wkt(), ds.transform, ds.nodata
+
+
+class OrthoMap:
+    """An orthophoto in a local NED frame, with optional DEM and an image pyramid."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        origin: LocalFrame | None = None,
+        terrain_height_m: float = 0.0,
+        dem_path: str | Path | None = None,
+        dem_offset_m: float = 0.0,
+        name: str | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self.name = name or self.path.parent.name
+        data, self.crs_wkt, self.transform, _ = _read_raster(self.path, "orthophoto")
+        if data.dtype != np.uint8 or data.shape[0] not in (1, 3, 4):
+            raise MapError(f"{self.path}: expected an 8-bit RGB or grayscale orthophoto, got {data.shape[0]} bands of {data.dtype}")
+        rgb = np.ascontiguousarray(np.moveaxis(data[:3], 0, -1)) if data.shape[0] >= 3 else np.repeat(data[0][..., None], 3, axis=2)
+        self.height_px, self.width_px = rgb.shape[:2]
+        self.terrain_height_m = float(terrain_height_m)
+
+        # Map centre as the default origin.
+        cx, cy = self.transform * (self.width_px / 2.0, self.height_px / 2.0)
+        lat_c, lon_c = crs_to_wgs84(self.crs_wkt, cx, cy)
+        self._dem = None
+        if dem_path is not None:
+            self._dem = _Dem(Path(dem_path), self.crs_wkt, dem_offset_m)
+        if origin is None:
+            h0 = self._dem.height_at_crs(np.array([cx]), np.array([cy]))[0] if self._dem else self.terrain_height_m
+            origin = LocalFrame(float(lat_c), float(lon_c), float(h0))
+        self.frame = origin
+
+        # Fit level-0 pixel -> NE on a grid (plus its inverse).
+        g = np.linspace(0.0, 1.0, 9)
+        uu, vv = np.meshgrid(g * self.width_px, g * self.height_px)
+        pix = np.c_[uu.ravel(), vv.ravel()]
+        x, y = self.transform * (pix[:, 0], pix[:, 1])
+        lat, lon = crs_to_wgs84(self.crs_wkt, x, y)
+        ned = self.frame.geodetic_to_ned(lat, lon, np.full_like(lat, self.frame.h0_m))
+        self.pixel_to_ne, self.affine_residual_m = _affine_fit(pix, ned[:, :2])
+        self.ne_to_pixel = np.linalg.inv(self.pixel_to_ne)
+        self.gsd = float(math.sqrt(abs(np.linalg.det(self.pixel_to_ne[:2, :2]))))
+
+        self.levels: list[np.ndarray] = [rgb]
+        while min(self.levels[-1].shape[:2]) >= 128:
+            self.levels.append(cv2.pyrDown(self.levels[-1]))
+        self._gray: dict[int, np.ndarray] = {}
+
+    # -- construction helpers --------------------------------------------------------------
+    @classmethod
+    def open(cls, path: str | Path, **kwargs) -> "OrthoMap":
+        return cls(path, **kwargs)
+
+    # -- queries ---------------------------------------------------------------------------
+    @property
+    def rgb(self) -> np.ndarray:
+        return self.levels[0]
+
+    def gray(self, level: int = 0) -> np.ndarray:
+        if level not in self._gray:
+            self._gray[level] = cv2.cvtColor(self.levels[level], cv2.COLOR_RGB2GRAY)
+        return self._gray[level]
+
+    def level_gsd(self, level: int) -> float:
+        return self.gsd * self.levels[0].shape[1] / self.levels[level].shape[1]
+
+    def level_for_gsd(self, gsd: float) -> int:
+        """The coarsest pyramid level whose GSD is not coarser than `gsd` (no aliasing, least work)."""
+        gsd = positive(gsd, "gsd", MapError)
+        level = 0
+        while level + 1 < len(self.levels) and self.level_gsd(level + 1) <= gsd * 1.0001:
+            level += 1
+        return level
+
+    def ne_to_px(self, ne: np.ndarray) -> np.ndarray:
+        """(N, 2) north/east -> level-0 continuous pixels (col, row)."""
+        ne = np.atleast_2d(np.asarray(ne, float))
+        return ne @ self.ne_to_pixel[:2, :2].T + self.ne_to_pixel[:2, 2]
+
+    def px_to_ne(self, px: np.ndarray) -> np.ndarray:
+        px = np.atleast_2d(np.asarray(px, float))
+        return px @ self.pixel_to_ne[:2, :2].T + self.pixel_to_ne[:2, 2]
+
+    def contains(self, north, east) -> np.ndarray | bool:
+        """Is the ground point (north, east) on the map?"""
+        n, e = np.broadcast_arrays(np.asarray(north, float), np.asarray(east, float))
+        px = self.ne_to_px(np.c_[n.ravel(), e.ravel()])
+        inside = (px[:, 0] >= 0) & (px[:, 0] <= self.width_px) & (px[:, 1] >= 0) & (px[:, 1] <= self.height_px)
+        return bool(inside[0]) if n.ndim == 0 else inside.reshape(n.shape)
+
+    @property
+    def corners_ne(self) -> np.ndarray:
+        """(4, 2) north/east of the map corners: top-left, top-right, bottom-right, bottom-left."""
+        w, h = self.width_px, self.height_px
+        return self.px_to_ne(np.array([[0, 0], [w, 0], [w, h], [0, h]], float))
+
+    @property
+    def bounds_ne(self) -> tuple[float, float, float, float]:
+        """(north_min, north_max, east_min, east_max) of the map's corners."""
+        c = self.corners_ne
+        return float(c[:, 0].min()), float(c[:, 0].max()), float(c[:, 1].min()), float(c[:, 1].max())
+
+    def ground_height(self, north, east) -> np.ndarray:
+        """Terrain height above the ellipsoid (m) under (north, east): the DEM where present
+        (bilinear), else the map's constant terrain height."""
+        n, e = np.broadcast_arrays(np.asarray(north, float), np.asarray(east, float))
+        if self._dem is None:
+            return np.full(n.shape, self.terrain_height_m)
+        lat_lon_h = self.frame.ned_to_geodetic(np.stack([n, e, np.zeros_like(n)], axis=-1))
+        x, y = wgs84_to_crs(self.crs_wkt, lat_lon_h[..., 0], lat_lon_h[..., 1])
+        return self._dem.height_at_crs(np.asarray(x), np.asarray(y)).reshape(n.shape)
+
+    def ground_down(self, north, east) -> np.ndarray:
+        """NED down coordinate of the terrain under (north, east) (tangent-plane approximation:
+        Earth curvature, ~d²/2R, is ignored: 8 cm at 1 km)."""
+        return self.frame.h0_m - self.ground_height(north, east)
+
+    @property
+    def has_dem(self) -> bool:
+        return self._dem is not None
+
+    def dem_grid(self, north: np.ndarray, east: np.ndarray) -> np.ndarray:
+        """Terrain heights on a grid, vectorised (same as ground_height; named for intent)."""
+        return self.ground_height(north, east)
+
+    # -- crops -----------------------------------------------------------------------------
+    def crop_transform(self, center_ne, heading: float, gsd: float, size: tuple[int, int]) -> np.ndarray:
+        """3x3 mapping crop continuous pixels -> north/east for a crop centred at `center_ne`,
+        image-up along `heading` (rad from north), `gsd` m/px, `size` = (width, height)."""
+        c = as_vector(center_ne, 2, "crop.center_ne", MapError)
+        gsd = positive(gsd, "crop.gsd", MapError)
+        w, h = size
+        fwd = np.array([math.cos(heading), math.sin(heading)])
+        right = np.array([-math.sin(heading), math.cos(heading)])
+        m = np.eye(3)
+        m[:2, 0] = gsd * right
+        m[:2, 1] = -gsd * fwd
+        m[:2, 2] = c - gsd * (right * (w / 2.0) - fwd * (h / 2.0))
+        return m
+
+    def crop(
+        self, center_ne, heading: float, gsd: float, size: tuple[int, int], *, gray: bool = True
+    ) -> Crop:
+        """Cut a rotated, scaled crop from the pyramid level nearest `gsd` (never finer than needed).
+
+        Off-map pixels are 0 in the image and False in `valid`."""
+        w, h = int(size[0]), int(size[1])
+        if not (8 <= w <= 8192 and 8 <= h <= 8192):
+            raise MapError(f"crop.size: expected (width, height) in [8, 8192], got {size}")
+        crop_to_ne = self.crop_transform(center_ne, heading, gsd, (w, h))
+        level = self.level_for_gsd(gsd)
+        scale = self.levels[0].shape[1] / self.levels[level].shape[1]
+        to_level = np.diag([1.0 / scale, 1.0 / scale, 1.0])
+        crop_to_level = to_level @ self.ne_to_pixel @ crop_to_ne
+        m = to_cv_index(crop_to_level)[:2]
+        src = self.gray(level) if gray else self.levels[level]
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        image = cv2.warpAffine(src, m, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        valid = self._valid_mask(crop_to_level, level, w, h)
+        return Crop(image, crop_to_ne, valid, float(gsd), level)
+
+    def _valid_mask(self, crop_to_level: np.ndarray, level: int, w: int, h: int) -> np.ndarray:
+        lh, lw = self.levels[level].shape[:2]
+        u = np.arange(w) + 0.5
+        v = np.arange(h) + 0.5
+        a = crop_to_level
+        x = a[0, 0] * u[None, :] + a[0, 1] * v[:, None] + a[0, 2]
+        y = a[1, 0] * u[None, :] + a[1, 1] * v[:, None] + a[1, 2]
+        return (x >= 0) & (x <= lw) & (y >= 0) & (y <= lh)
+
+
+class _Dem:
+    """A DEM raster sampled bilinearly in its own CRS; values + offset = ellipsoidal height."""
+
+    def __init__(self, path: Path, map_crs_wkt: str, offset_m: float) -> None:
+        data, crs_wkt, transform, nodata = _read_raster(path, "DEM")
+        z = data[0].astype(np.float32)
+        if nodata is not None and np.any(z == nodata):
+            raise MapError(f"{path}: DEM has nodata pixels ({int(np.sum(z == nodata))}); fill them before use")
+        self.path = path
+        self.z = z + np.float32(offset_m)
+        self.crs_wkt = crs_wkt
+        self.map_crs_wkt = map_crs_wkt
+        self.inv = ~transform
+
+    def height_at_crs(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Heights at projected (x, y) in the *map's* CRS."""
+        x = np.asarray(x, float).ravel()
+        y = np.asarray(y, float).ravel()
+        if self.crs_wkt != self.map_crs_wkt:
+            lat, lon = crs_to_wgs84(self.map_crs_wkt, x, y)
+            x, y = wgs84_to_crs(self.crs_wkt, lat, lon)
+        col, row = self.inv * (x, y)
+        # continuous -> index coordinates, then bilinear remap (edge values clamp)
+        mx = (np.asarray(col, np.float32) - 0.5).reshape(1, -1)
+        my = (np.asarray(row, np.float32) - 0.5).reshape(1, -1)
+        out = cv2.remap(self.z, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.ravel().astype(np.float64)
