@@ -20,6 +20,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import rasterio
+import rasterio.crs
+import rasterio.errors
 from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 
 from nav.camera import to_cv_index
@@ -50,7 +52,7 @@ def _affine_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, float]:
     return m, float(resid)
 
 
-def _read_raster(path: Path, what: str):
+def _read_raster(path: Path, what: str, crs: str | None = None):
     if not path.exists():
         raise MapError(f"{what} file not found: {path}")
     try:
@@ -62,14 +64,21 @@ def _read_raster(path: Path, what: str):
     except RasterioIOError as exc:
         raise MapError(f"{path}: cannot read {what}: {exc}") from None
     with ds:
-        if ds.crs is None or ds.transform.is_identity:
-            raise MapError(f"{path}: {what} is not georeferenced (CRS={ds.crs}, transform={tuple(ds.transform)[:6]})")
-        if not ds.crs.is_projected:
-            raise MapError(f"{path}: {what} CRS {ds.crs} is geographic; orthonav needs a projected CRS in metres (reproject with gdalwarp)")
+        if ds.transform.is_identity:
+            raise MapError(f"{path}: {what} is not georeferenced (identity transform; no world file or .aux.xml found)")
+        file_crs = ds.crs
+        if file_crs is None and crs is None:
+            raise MapError(f"{path}: {what} has a geotransform but no CRS (a world file alone carries none): pass crs='EPSG:...'")
+        try:
+            the_crs = rasterio.crs.CRS.from_user_input(crs) if crs is not None else file_crs
+        except rasterio.errors.CRSError as exc:
+            raise MapError(f"{path}: crs {crs!r} is not a valid CRS: {exc}") from None
+        if not the_crs.is_projected:
+            raise MapError(f"{path}: {what} CRS {the_crs} is geographic; orthonav needs a projected CRS in metres (reproject with gdalwarp)")
         if abs(ds.transform.b) > 1e-9 or abs(ds.transform.d) > 1e-9:
             raise MapError(f"{path}: rotated geotransforms are not supported (transform={tuple(ds.transform)[:6]})")
         data = ds.read()
-        return data, ds.crs.to_wkt(), ds.transform, ds.nodata
+        return data, the_crs.to_wkt(), ds.transform, ds.nodata
 
 
 class OrthoMap:
@@ -84,10 +93,11 @@ class OrthoMap:
         dem_path: str | Path | None = None,
         dem_offset_m: float = 0.0,
         name: str | None = None,
+        crs: str | None = None,
     ) -> None:
         self.path = Path(path)
         self.name = name or self.path.parent.name
-        data, self.crs_wkt, self.transform, _ = _read_raster(self.path, "orthophoto")
+        data, self.crs_wkt, self.transform, _ = _read_raster(self.path, "orthophoto", crs)
         if data.dtype != np.uint8 or data.shape[0] not in (1, 3, 4):
             raise MapError(f"{self.path}: expected an 8-bit RGB or grayscale orthophoto, got {data.shape[0]} bands of {data.dtype}")
         rgb = np.ascontiguousarray(np.moveaxis(data[:3], 0, -1)) if data.shape[0] >= 3 else np.repeat(data[0][..., None], 3, axis=2)
@@ -95,7 +105,7 @@ class OrthoMap:
         self.terrain_height_m = float(terrain_height_m)
 
         # Map centre as the default origin.
-        cx, cy = self.transform * (self.width_px / 2.0, self.height_px / 2.0)
+        cx, cy = self.transform @ (self.width_px / 2.0, self.height_px / 2.0)
         lat_c, lon_c = crs_to_wgs84(self.crs_wkt, cx, cy)
         self._dem = None
         if dem_path is not None:
@@ -109,7 +119,7 @@ class OrthoMap:
         g = np.linspace(0.0, 1.0, 9)
         uu, vv = np.meshgrid(g * self.width_px, g * self.height_px)
         pix = np.c_[uu.ravel(), vv.ravel()]
-        x, y = self.transform * (pix[:, 0], pix[:, 1])
+        x, y = self.transform @ (pix[:, 0], pix[:, 1])
         lat, lon = crs_to_wgs84(self.crs_wkt, x, y)
         ned = self.frame.geodetic_to_ned(lat, lon, np.full_like(lat, self.frame.h0_m))
         self.pixel_to_ne, self.affine_residual_m = _affine_fit(pix, ned[:, :2])
@@ -265,7 +275,7 @@ class _Dem:
         if self.crs_wkt != self.map_crs_wkt:
             lat, lon = crs_to_wgs84(self.map_crs_wkt, x, y)
             x, y = wgs84_to_crs(self.crs_wkt, lat, lon)
-        col, row = self.inv * (x, y)
+        col, row = self.inv @ (x, y)
         # continuous -> index coordinates, then bilinear remap (edge values clamp)
         mx = (np.asarray(col, np.float32) - 0.5).reshape(1, -1)
         my = (np.asarray(row, np.float32) - 0.5).reshape(1, -1)
