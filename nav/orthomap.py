@@ -12,6 +12,7 @@ metres above the WGS84 ellipsoid.
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 from dataclasses import dataclass
@@ -126,15 +127,24 @@ class OrthoMap:
         self.ne_to_pixel = np.linalg.inv(self.pixel_to_ne)
         self.gsd = float(math.sqrt(abs(np.linalg.det(self.pixel_to_ne[:2, :2]))))
 
-        self.levels: list[np.ndarray] = [rgb]
-        while min(self.levels[-1].shape[:2]) >= 128:
-            self.levels.append(cv2.pyrDown(self.levels[-1]))
+        self.levels: list[np.ndarray] = _pyramid(rgb)
         self._gray: dict[int, np.ndarray] = {}
 
     # -- construction helpers --------------------------------------------------------------
     @classmethod
     def open(cls, path: str | Path, **kwargs) -> "OrthoMap":
         return cls(path, **kwargs)
+
+    def with_image(self, rgb: np.ndarray) -> "OrthoMap":
+        """The same georeferenced map with other pixels (a second epoch, or a test marker drawn
+        into a copy): `rgb` must have the level-0 shape; the pyramid is rebuilt."""
+        rgb = np.asarray(rgb)
+        if rgb.dtype != np.uint8 or rgb.shape != self.levels[0].shape:
+            raise MapError(f"with_image.rgb: expected uint8 {self.levels[0].shape}, got {rgb.dtype} {rgb.shape}")
+        other = copy.copy(self)
+        other.levels = _pyramid(np.ascontiguousarray(rgb))
+        other._gray = {}
+        return other
 
     # -- queries ---------------------------------------------------------------------------
     @property
@@ -147,7 +157,18 @@ class OrthoMap:
         return self._gray[level]
 
     def level_gsd(self, level: int) -> float:
-        return self.gsd * self.levels[0].shape[1] / self.levels[level].shape[1]
+        return self.gsd * 2.0**level
+
+    def level_transform(self, level: int) -> np.ndarray:
+        """3x3 level-0 continuous pixels -> continuous pixels of pyramid `level`.
+
+        cv2.pyrDown keeps the even samples: level-k pixel i is centred on level-0 pixel 2^k·i
+        (index convention), so x_k = (x_0 + (2^k - 1)/2) / 2^k; plain x_0 / 2^k is off by up to
+        half a level-0 pixel."""
+        if not 0 <= level < len(self.levels):
+            raise MapError(f"level: expected a pyramid level in [0, {len(self.levels) - 1}], got {level}")
+        s = 2.0**level
+        return np.array([[1.0 / s, 0.0, (s - 1.0) / (2.0 * s)], [0.0, 1.0 / s, (s - 1.0) / (2.0 * s)], [0.0, 0.0, 1.0]])
 
     def level_for_gsd(self, gsd: float) -> int:
         """The coarsest pyramid level whose GSD is not coarser than `gsd` (no aliasing, least work)."""
@@ -234,9 +255,7 @@ class OrthoMap:
             raise MapError(f"crop.size: expected (width, height) in [8, 8192], got {size}")
         crop_to_ne = self.crop_transform(center_ne, heading, gsd, (w, h))
         level = self.level_for_gsd(gsd)
-        scale = self.levels[0].shape[1] / self.levels[level].shape[1]
-        to_level = np.diag([1.0 / scale, 1.0 / scale, 1.0])
-        crop_to_level = to_level @ self.ne_to_pixel @ crop_to_ne
+        crop_to_level = self.level_transform(level) @ self.ne_to_pixel @ crop_to_ne
         m = to_cv_index(crop_to_level)[:2]
         src = self.gray(level) if gray else self.levels[level]
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
@@ -252,6 +271,13 @@ class OrthoMap:
         x = a[0, 0] * u[None, :] + a[0, 1] * v[:, None] + a[0, 2]
         y = a[1, 0] * u[None, :] + a[1, 1] * v[:, None] + a[1, 2]
         return (x >= 0) & (x <= lw) & (y >= 0) & (y <= lh)
+
+
+def _pyramid(rgb: np.ndarray) -> list[np.ndarray]:
+    levels = [rgb]
+    while min(levels[-1].shape[:2]) >= 128:
+        levels.append(cv2.pyrDown(levels[-1]))
+    return levels
 
 
 class _Dem:
