@@ -303,7 +303,14 @@ class _Dem:
             x, y = wgs84_to_crs(self.crs_wkt, lat, lon)
         col, row = self.inv @ (x, y)
         # continuous -> index coordinates, then bilinear remap (edge values clamp)
-        mx = (np.asarray(col, np.float32) - 0.5).reshape(1, -1)
-        my = (np.asarray(row, np.float32) - 0.5).reshape(1, -1)
+        # (cv2.remap maps must be under 32767 a side: fold long point lists into rows)
+        n = x.size
+        if n == 0:
+            return np.empty(0)
+        width = min(n, 4096)
+        rows = -(-n // width)
+        pad = rows * width - n
+        mx = np.pad(np.asarray(col, np.float32) - 0.5, (0, pad)).reshape(rows, width)
+        my = np.pad(np.asarray(row, np.float32) - 0.5, (0, pad)).reshape(rows, width)
         out = cv2.remap(self.z, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return out.ravel().astype(np.float64)
+        return out.ravel()[:n].astype(np.float64)

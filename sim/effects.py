@@ -1,0 +1,446 @@
+"""Appearance effects for rendered (or real) camera images: what makes a flight image differ
+from the orthophoto it was rendered from.
+
+This module imports nothing else from `sim` (only numpy, OpenCV and `nav`), because the
+matcher's training code reuses it for augmentation. Every effect is a frozen dataclass whose
+defaults mean "off"; `EffectsConfig` composes them in a fixed, physically ordered pipeline:
+
+    season/colour -> brightness/contrast/gamma -> cloud shadows + clouds -> haze
+    -> motion blur -> sensor noise -> JPEG re-compression
+
+`EffectsConfig().apply(image, rng)` is the identity. Images are uint8 RGB (HxWx3) or gray
+(HxW); colour effects leave gray images alone. Randomness comes only from the Generator
+passed in: apply() draws one child seed per stochastic effect, always the same number, so
+turning one effect on or off never changes another's randomness.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import cv2
+import numpy as np
+
+from nav.errors import ConfigError
+from nav.validate import finite, non_negative
+
+
+def _check(obj: Any, prefix: str, rules: dict[str, tuple[float | None, float | None]]) -> None:
+    """Validate float fields against [lo, hi] bounds (None = unbounded), naming the field."""
+    for name, (lo, hi) in rules.items():
+        v = finite(getattr(obj, name), f"{prefix}.{name}", ConfigError)
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise ConfigError(f"{prefix}.{name}: expected a value in [{lo}, {hi}], got {v}")
+        object.__setattr__(obj, name, v)
+
+
+# -- colour --------------------------------------------------------------------------------
+
+_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+
+
+@dataclass(frozen=True)
+class ColorShift:
+    """Hue rotation (deg, about the grey axis), saturation factor, and a season shift that
+    turns vegetation (green-dominant pixels) toward dry yellow/brown (0 = as mapped, 1 = late
+    summer/autumn)."""
+
+    hue_deg: float = 0.0
+    saturation: float = 1.0
+    season: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check(self, "effects.color", {"hue_deg": (-180.0, 180.0), "saturation": (0.0, 4.0), "season": (0.0, 1.0)})
+
+    @property
+    def active(self) -> bool:
+        return self.hue_deg != 0 or self.saturation != 1 or self.season != 0
+
+    def matrix(self) -> np.ndarray:
+        """3x3 RGB matrix: hue rotation about (1,1,1)/sqrt(3), then saturation about the luma."""
+        a = math.radians(self.hue_deg)
+        k = np.ones((3, 3)) / 3.0
+        skew = np.array([[0, -1, 1], [1, 0, -1], [-1, 1, 0]]) / math.sqrt(3.0)
+        rot = math.cos(a) * np.eye(3) + math.sin(a) * skew + (1 - math.cos(a)) * k
+        sat = self.saturation * np.eye(3) + (1 - self.saturation) * np.tile(_LUMA.astype(float), (3, 1))
+        return (sat @ rot).astype(np.float32)
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        if img.ndim == 2:
+            return img
+        out = cv2.transform(img, self.matrix()) if (self.hue_deg != 0 or self.saturation != 1) else img
+        if self.season > 0:
+            r, g, b = img[..., 0], img[..., 1], img[..., 2]
+            # Greenness: how much G exceeds the other channels, soft-limited to [0, 1].
+            w = np.clip((g - np.maximum(r, b)) / 24.0, 0.0, 1.0) * self.season
+            # Dry vegetation: red up, green down a little, blue down (yellow-brown).
+            dry = cv2.transform(img, np.array([[0.55, 0.65, 0.0], [0.1, 0.8, 0.0], [0.0, 0.15, 0.5]], np.float32))
+            out = out + w[..., None] * (dry - img)
+        return out
+
+
+@dataclass(frozen=True)
+class Photometric:
+    """out = 255 * ((contrast * (x/255 - 0.5) + 0.5 + brightness) ** gamma), clipped: exposure
+    and illumination changes between map and flight."""
+
+    brightness: float = 0.0  # added, fraction of full scale
+    contrast: float = 1.0
+    gamma: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check(self, "effects.photometric", {"brightness": (-1.0, 1.0), "contrast": (0.0, 4.0), "gamma": (0.1, 10.0)})
+
+    @property
+    def active(self) -> bool:
+        return self.brightness != 0 or self.contrast != 1 or self.gamma != 1
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        x = (img * (self.contrast / 255.0)) + (0.5 - 0.5 * self.contrast + self.brightness)
+        np.clip(x, 0.0, 1.0, out=x)
+        if self.gamma != 1:
+            cv2.pow(x, self.gamma, x)
+        return x * 255.0
+
+
+# -- clouds and haze -----------------------------------------------------------------------
+
+
+def _fractal_lowres(shape: tuple[int, int], scale_px: float, rng: np.random.Generator, octaves: int, persistence: float) -> np.ndarray:
+    """Fractal value noise in [0, 1] at 1/4 of `shape` (it is smooth, so full resolution is
+    only an upsample away): random grids at doubling frequencies, bicubically upsampled,
+    summed with decaying weight."""
+    h, w = shape
+    lh, lw = max(2, math.ceil(h / 4)), max(2, math.ceil(w / 4))
+    acc = np.zeros((lh, lw), np.float32)
+    amp, total = 1.0, 0.0
+    cell = max(scale_px / 4.0, 1.0)  # feature size in low-res pixels
+    for _ in range(octaves):
+        gh, gw = max(2, math.ceil(lh / cell) + 2), max(2, math.ceil(lw / cell) + 2)
+        grid = rng.random((gh, gw), dtype=np.float32)
+        up = cv2.resize(grid, (int(gw * cell), int(gh * cell)), interpolation=cv2.INTER_CUBIC)
+        acc += amp * up[:lh, :lw]
+        total += amp
+        amp *= persistence
+        cell = max(cell / 2.0, 1.0)
+    lo, hi = float(acc.min()), float(acc.max())
+    return (acc - lo) / max(hi - lo, 1e-6)
+
+
+def fractal_noise(shape: tuple[int, int], scale_px: float, rng: np.random.Generator, octaves: int = 4, persistence: float = 0.5) -> np.ndarray:
+    """Smooth fractal noise in [0, 1], HxW float32, features about `scale_px` pixels across."""
+    low = _fractal_lowres(shape, scale_px, rng, octaves, persistence)
+    return cv2.resize(low, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
+
+
+@dataclass(frozen=True)
+class Clouds:
+    """Cloud layer: fractal noise thresholded so that `coverage` of the image is cloud, with
+    soft edges (`softness`, fraction of the noise range), feature size `scale_px`, cloud
+    brightness `value` (0..255) and `opacity`; optional ground shadow offset by
+    `shadow_offset_px` (dx, dy) and darkened by `shadow_strength`."""
+
+    coverage: float = 0.0
+    scale_px: float = 160.0
+    softness: float = 0.08
+    opacity: float = 0.9
+    value: float = 235.0
+    shadow_strength: float = 0.0
+    shadow_offset_px: tuple[float, float] = (40.0, 25.0)
+
+    def __post_init__(self) -> None:
+        _check(
+            self,
+            "effects.clouds",
+            {"coverage": (0.0, 1.0), "scale_px": (4.0, 1e5), "softness": (1e-3, 1.0), "opacity": (0.0, 1.0),
+             "value": (0.0, 255.0), "shadow_strength": (0.0, 1.0)},
+        )
+        off = tuple(self.shadow_offset_px)
+        if len(off) != 2:
+            raise ConfigError(f"effects.clouds.shadow_offset_px: expected (dx, dy), got {self.shadow_offset_px!r}")
+        object.__setattr__(self, "shadow_offset_px", tuple(finite(v, "effects.clouds.shadow_offset_px", ConfigError) for v in off))
+
+    @property
+    def active(self) -> bool:
+        return self.coverage > 0 and (self.opacity > 0 or self.shadow_strength > 0)
+
+    def mask(self, shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+        """Cloud mask HxW float32 in [0, 1] with soft (smoothstep) edges; about `coverage` of
+        it is above 0.5."""
+        n = _fractal_lowres(shape, self.scale_px, rng, 4, 0.5)
+        thr = float(np.quantile(n, 1.0 - self.coverage))
+        a = np.clip((n - thr) / self.softness + 0.5, 0.0, 1.0)
+        a = a * a * (3.0 - 2.0 * a)  # smoothstep edges
+        return cv2.resize(a, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
+
+    def __call__(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        h, w = img.shape[:2]
+        m = self.mask((h, w), rng)
+        if self.shadow_strength > 0:
+            dx, dy = self.shadow_offset_px
+            shadow = cv2.warpAffine(m, np.float32([[1, 0, dx], [0, 1, dy]]), (w, h), borderMode=cv2.BORDER_REFLECT)
+            shade = 1.0 - self.shadow_strength * shadow
+            img = img * (shade[..., None] if img.ndim == 3 else shade)
+        a = m * self.opacity
+        a = a[..., None] if img.ndim == 3 else a
+        return img * (1.0 - a) + self.value * a
+
+
+@dataclass(frozen=True)
+class Haze:
+    """Atmospheric scattering I = J t + A (1 - t): `transmission` t in (0, 1] (1 = clear),
+    airlight `airlight` A (0..255, grey). `gradient` varies t linearly from the image top
+    (t·(1 - gradient)) to the bottom (t), e.g. for a forward-tilted view."""
+
+    transmission: float = 1.0
+    airlight: float = 210.0
+    gradient: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check(self, "effects.haze", {"transmission": (0.01, 1.0), "airlight": (0.0, 255.0), "gradient": (0.0, 1.0)})
+
+    @property
+    def active(self) -> bool:
+        return self.transmission < 1 or self.gradient > 0
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        h = img.shape[0]
+        t = self.transmission * (1.0 - self.gradient * np.linspace(1.0, 0.0, h, dtype=np.float32))
+        t = t[:, None, None] if img.ndim == 3 else t[:, None]
+        return img * t + self.airlight * (1.0 - t)
+
+
+# -- optics and sensor ---------------------------------------------------------------------
+
+
+def motion_blur_kernel(length_px: float, angle_deg: float) -> np.ndarray:
+    """Normalised line kernel of `length_px` along `angle_deg` (0 = image +x, 90 = +y), with
+    sub-pixel ends from bilinear splatting of dense samples along the segment."""
+    half = length_px / 2.0
+    r = int(math.ceil(half)) + 1
+    k = np.zeros((2 * r + 1, 2 * r + 1), np.float32)
+    n = max(int(math.ceil(length_px * 4)), 2)
+    s = np.linspace(-half, half, n)
+    x = r + s * math.cos(math.radians(angle_deg))
+    y = r + s * math.sin(math.radians(angle_deg))
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
+    for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        np.add.at(k, (y0 + dy, x0 + dx), wgt)
+    return k / k.sum()
+
+
+@dataclass(frozen=True)
+class MotionBlur:
+    """Linear motion blur over `length_px` pixels along `angle_deg` (< 1 px = off)."""
+
+    length_px: float = 0.0
+    angle_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check(self, "effects.blur", {"length_px": (0.0, 200.0), "angle_deg": (-360.0, 360.0)})
+
+    @property
+    def active(self) -> bool:
+        return self.length_px >= 1.0
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        return cv2.filter2D(img, -1, motion_blur_kernel(self.length_px, self.angle_deg), borderType=cv2.BORDER_REFLECT)
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Read noise (Gaussian, `read_sigma` DN) plus shot noise with variance `shot_gain` * I
+    (Gaussian approximation of Poisson, I in DN)."""
+
+    read_sigma: float = 0.0
+    shot_gain: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check(self, "effects.noise", {"read_sigma": (0.0, 128.0), "shot_gain": (0.0, 64.0)})
+
+    @property
+    def active(self) -> bool:
+        return self.read_sigma > 0 or self.shot_gain > 0
+
+    def __call__(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        z = rng.standard_normal(img.shape, dtype=np.float32)
+        if self.shot_gain > 0:
+            sigma = np.sqrt(np.maximum(img, 0.0) * self.shot_gain + self.read_sigma**2)
+            return img + z * sigma
+        return img + z * self.read_sigma
+
+
+@dataclass(frozen=True)
+class Jpeg:
+    """JPEG re-compression at `quality` (1..100); 0 = off."""
+
+    quality: int = 0
+
+    def __post_init__(self) -> None:
+        q = self.quality
+        if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or not 0 <= q <= 100:
+            raise ConfigError(f"effects.jpeg.quality: expected an integer in [0, 100] (0 = off), got {q!r}")
+
+    @property
+    def active(self) -> bool:
+        return self.quality > 0
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        color = img.ndim == 3
+        src = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if color else img
+        ok, buf = cv2.imencode(".jpg", src, [cv2.IMWRITE_JPEG_QUALITY, int(self.quality)])
+        if not ok:  # pragma: no cover - OpenCV always encodes uint8 images
+            raise ConfigError("effects.jpeg: OpenCV failed to encode the image")
+        out = cv2.imdecode(buf, cv2.IMREAD_COLOR if color else cv2.IMREAD_GRAYSCALE)
+        return cv2.cvtColor(out, cv2.COLOR_BGR2RGB) if color else out
+
+
+# -- pipeline ------------------------------------------------------------------------------
+
+# Child seeds drawn per apply(), one per stochastic effect, in this fixed order.
+_STOCHASTIC = ("clouds", "noise")
+
+
+def _to_u8(x: np.ndarray) -> np.ndarray:
+    return np.clip(x + 0.5, 0, 255).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class EffectsConfig:
+    """All effects, applied in a fixed order; the default is the identity."""
+
+    color: ColorShift = field(default_factory=ColorShift)
+    photometric: Photometric = field(default_factory=Photometric)
+    clouds: Clouds = field(default_factory=Clouds)
+    haze: Haze = field(default_factory=Haze)
+    blur: MotionBlur = field(default_factory=MotionBlur)
+    noise: SensorNoise = field(default_factory=SensorNoise)
+    jpeg: Jpeg = field(default_factory=Jpeg)
+
+    def __post_init__(self) -> None:
+        for name, kind in _TYPES.items():
+            if not isinstance(getattr(self, name), kind):
+                raise ConfigError(f"effects.{name}: expected a {kind.__name__}, got {type(getattr(self, name)).__name__}")
+
+    @property
+    def active(self) -> bool:
+        return any(getattr(self, f.name).active for f in fields(self))
+
+    def apply(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The image with every active effect applied (uint8 in, uint8 out, same shape)."""
+        img = np.asarray(image)
+        if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
+            raise ConfigError(f"effects.apply: expected an HxW or HxWx3 uint8 image, got {img.dtype} {img.shape}")
+        if not isinstance(rng, np.random.Generator):
+            raise ConfigError(f"effects.apply: expected a numpy Generator, got {type(rng).__name__}")
+        seeds = dict(zip(_STOCHASTIC, rng.integers(0, 2**63, size=len(_STOCHASTIC))))
+        float_stages = [
+            (self.color, None), (self.photometric, None), (self.clouds, "clouds"),
+            (self.haze, None), (self.blur, None), (self.noise, "noise"),
+        ]  # fmt: skip
+        if any(stage.active for stage, _ in float_stages):
+            x = img.astype(np.float32)
+            for stage, key in float_stages:
+                if stage.active:
+                    x = stage(x, np.random.default_rng(int(seeds[key]))) if key else stage(x)
+            img = _to_u8(x)
+        if self.jpeg.active:
+            img = self.jpeg(img)
+        return img
+
+
+_TYPES = {"color": ColorShift, "photometric": Photometric, "clouds": Clouds, "haze": Haze,
+          "blur": MotionBlur, "noise": SensorNoise, "jpeg": Jpeg}  # fmt: skip
+
+
+# -- random configs for training -----------------------------------------------------------
+
+
+def _range(value: Any, name: str) -> tuple[float, float]:
+    try:
+        lo, hi = (finite(v, name, ConfigError) for v in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name}: expected a (low, high) pair, got {value!r}") from None
+    if lo > hi:
+        raise ConfigError(f"{name}: low ({lo}) must not exceed high ({hi})")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class EffectRanges:
+    """Ranges random_effects draws from: for each effect a probability `p_*` that it is on,
+    then each parameter uniform in its (low, high)."""
+
+    p_color: float = 0.5
+    hue_deg: tuple[float, float] = (-10.0, 10.0)
+    saturation: tuple[float, float] = (0.7, 1.3)
+    season: tuple[float, float] = (0.0, 1.0)
+    p_photometric: float = 0.8
+    brightness: tuple[float, float] = (-0.15, 0.15)
+    contrast: tuple[float, float] = (0.7, 1.3)
+    gamma: tuple[float, float] = (0.7, 1.4)
+    p_clouds: float = 0.2
+    coverage: tuple[float, float] = (0.05, 0.4)
+    cloud_scale_px: tuple[float, float] = (80.0, 320.0)
+    shadow_strength: tuple[float, float] = (0.0, 0.5)
+    p_haze: float = 0.3
+    transmission: tuple[float, float] = (0.6, 0.95)
+    p_blur: float = 0.2
+    blur_length_px: tuple[float, float] = (1.0, 6.0)
+    p_noise: float = 0.5
+    read_sigma: tuple[float, float] = (0.5, 4.0)
+    shot_gain: tuple[float, float] = (0.0, 0.5)
+    p_jpeg: float = 0.3
+    jpeg_quality: tuple[float, float] = (40.0, 95.0)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            name = f"effect_ranges.{f.name}"
+            if f.name.startswith("p_"):
+                p = non_negative(getattr(self, f.name), name, ConfigError)
+                if p > 1:
+                    raise ConfigError(f"{name}: expected a probability in [0, 1], got {p}")
+            else:
+                object.__setattr__(self, f.name, _range(getattr(self, f.name), name))
+
+
+def random_effects(rng: np.random.Generator, ranges: EffectRanges = EffectRanges()) -> EffectsConfig:
+    """A random EffectsConfig for augmentation. Always draws the same count of numbers, so
+    changing one range or probability does not reshuffle the others."""
+    if not isinstance(rng, np.random.Generator):
+        raise ConfigError(f"random_effects: expected a numpy Generator, got {type(rng).__name__}")
+    r = ranges
+    on = rng.random(7) < np.array([r.p_color, r.p_photometric, r.p_clouds, r.p_haze, r.p_blur, r.p_noise, r.p_jpeg])
+    u = rng.random(16)
+
+    def pick(i: int, lo_hi: tuple[float, float]) -> float:
+        return float(lo_hi[0] + u[i] * (lo_hi[1] - lo_hi[0]))
+
+    cfg: dict[str, Any] = {}
+    if on[0]:
+        cfg["color"] = ColorShift(pick(0, r.hue_deg), pick(1, r.saturation), pick(2, r.season))
+    if on[1]:
+        cfg["photometric"] = Photometric(pick(3, r.brightness), pick(4, r.contrast), pick(5, r.gamma))
+    if on[2]:
+        ang = 2 * math.pi * u[9]
+        cfg["clouds"] = Clouds(coverage=pick(6, r.coverage), scale_px=pick(7, r.cloud_scale_px),
+                               shadow_strength=pick(8, r.shadow_strength),
+                               shadow_offset_px=(40.0 * math.cos(ang), 40.0 * math.sin(ang)))  # fmt: skip
+    if on[3]:
+        cfg["haze"] = Haze(transmission=pick(10, r.transmission))
+    if on[4]:
+        cfg["blur"] = MotionBlur(pick(11, r.blur_length_px), 360.0 * u[12] - 180.0)
+    if on[5]:
+        cfg["noise"] = SensorNoise(pick(13, r.read_sigma), pick(14, r.shot_gain))
+    if on[6]:
+        cfg["jpeg"] = Jpeg(int(round(pick(15, r.jpeg_quality))))
+    return EffectsConfig(**cfg)
+
+
+__all__ = [
+    "ColorShift", "Photometric", "Clouds", "Haze", "MotionBlur", "SensorNoise", "Jpeg",
+    "EffectsConfig", "EffectRanges", "random_effects", "fractal_noise", "motion_blur_kernel",
+]  # fmt: skip
