@@ -1,0 +1,523 @@
+"""Frame -> absolute position fix: cut the map around the prior, match, fit, solve PnP.
+
+The localizer only ever sees what a real system sees: the camera frame, its intrinsics, the
+navigation prior (the estimator's belief, never the truth) and the georeferenced map. Steps:
+
+1. Footprint: the frame's corners are cast onto the ground (map height under the prior) from
+   the prior pose, rotated by ±3σ of the heading prior and grown by 3σ of the position prior;
+   the map crop is that box, rotated so that image-up matches the frame's and sampled at the
+   frame's nadir GSD so both images have the same scale (the frame is downsampled instead
+   when the crop would be finer than the map or larger than `max_crop_px`).
+2. The matcher registers frame and crop; matches on invalid (off-map) pixels are dropped.
+3. A MAGSAC homography frame -> crop rejects outliers (the ground is nearly planar at this
+   scale); inlier crop points become ground points (north, east, map down).
+4. PnP (SQPnP, then Levenberg-Marquardt) with the frame intrinsics gives the camera centre in
+   NED and its attitude; inliers are re-selected by reprojection error over all matches, so
+   points off the plane (relief from a DEM) can rejoin.
+5. Covariance from the PnP Jacobian: σ² (JᵀJ)⁻¹ with σ² the inlier residual variance,
+   propagated to the camera centre, multiplied by `cov_inflation` (matches are correlated and
+   the map has its own error, which the residual spread does not see) plus a floor
+   `sigma_floor_m` for the map's georeferencing error.
+
+Anything that goes wrong at run time is a `Rejection` with a reason and the stage timings;
+malformed arguments raise.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from nav.camera import PinholeCamera, camera_pose, image_to_ground
+from nav.errors import ConfigError, MatcherError
+from nav.messages import AbsoluteFix, CameraFrame, NavEstimate
+from nav.orthomap import Crop, OrthoMap
+from nav.rotation import dcm_to_quat, euler_from_quat, quat_conjugate, quat_multiply, quat_to_rotvec
+from nav.validate import as_covariance, as_vector, non_negative, positive
+
+
+@dataclass(frozen=True)
+class NavPrior:
+    """The navigation estimate the localizer searches around.
+
+    `position_ned` the vehicle (m), `attitude` body->NED quaternion, `cov_position` 3x3 NED m²,
+    `heading_sigma_rad` the 1σ yaw uncertainty. `ground_down`: NED down of the terrain below, if
+    the caller knows better than the map (else the map's terrain/DEM under the prior is used)."""
+
+    position_ned: np.ndarray
+    attitude: np.ndarray
+    cov_position: np.ndarray
+    heading_sigma_rad: float = math.radians(3.0)
+    ground_down: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position_ned", as_vector(self.position_ned, 3, "prior.position_ned", MatcherError))
+        q = as_vector(self.attitude, 4, "prior.attitude", MatcherError)
+        if not 0.99 < np.linalg.norm(q) < 1.01:
+            raise MatcherError(f"prior.attitude: expected a unit quaternion (w, x, y, z), got norm {np.linalg.norm(q):.4f}")
+        object.__setattr__(self, "attitude", q / np.linalg.norm(q))
+        object.__setattr__(self, "cov_position", as_covariance(self.cov_position, 3, "prior.cov_position", MatcherError))
+        object.__setattr__(self, "heading_sigma_rad", non_negative(self.heading_sigma_rad, "prior.heading_sigma_rad", MatcherError))
+        if self.ground_down is not None:
+            object.__setattr__(self, "ground_down", float(as_vector([self.ground_down], 1, "prior.ground_down", MatcherError)[0]))
+
+    @classmethod
+    def from_estimate(cls, est: NavEstimate, ground_down: float | None = None) -> "NavPrior":
+        """Position, attitude and their uncertainty from an estimator's output (yaw σ from the
+        attitude-error block, att_z)."""
+        if not isinstance(est, NavEstimate):
+            raise MatcherError(f"prior: expected a NavEstimate, got {type(est).__name__}")
+        yaw_var = float(est.covariance[8, 8])
+        return cls(est.position_ned, est.attitude, est.cov_position, math.sqrt(max(yaw_var, 0.0)), ground_down)
+
+    @property
+    def yaw(self) -> float:
+        return float(euler_from_quat(self.attitude)[2])
+
+
+class RejectReason(str, enum.Enum):
+    TOO_FEW_MATCHES = "too_few_matches"
+    TOO_FEW_INLIERS = "too_few_inliers"
+    DEGENERATE_GEOMETRY = "degenerate_geometry"
+    OFF_MAP = "off_map"
+    MATCHER_ERROR = "matcher_error"
+    IMPLAUSIBLE = "implausible"
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A frame that produced no fix: `reason` (a RejectReason, compares equal to its string),
+    human-readable `detail`, what was counted before giving up, and the stage timings (s)."""
+
+    t: float
+    reason: RejectReason
+    detail: str
+    n_matches: int = 0
+    n_inliers: int = 0
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class FixQuality:
+    """How a fix was made. `reprojection_rms_px` in frame pixels over the final inliers;
+    `inlier_spread` the inliers' convex-hull area as a fraction of the frame."""
+
+    n_matches: int
+    n_inliers: int
+    inlier_ratio: float
+    reprojection_rms_px: float
+    inlier_spread: float
+
+
+@dataclass(frozen=True)
+class Localization:
+    """Everything one `localize` call learned: the fix or rejection, and diagnostics.
+
+    `attitude` (body->NED) and `vehicle_position_ned` come from PnP when it ran; `crop` is the
+    map crop that was matched (for plots and debugging)."""
+
+    result: AbsoluteFix | Rejection
+    timings: dict[str, float]
+    quality: FixQuality | None = None
+    attitude: np.ndarray | None = None
+    vehicle_position_ned: np.ndarray | None = None
+    crop: Crop | None = None
+    frame_scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Localizer settings (units in the names). See the module docstring for the pipeline."""
+
+    latency_s: float = 0.2  # t_arrival = t_capture + latency
+    search_sigma: float = 3.0  # crop covers the prior's ±n σ (position and heading)
+    crop_margin_m: float = 5.0  # extra ground around the footprint
+    max_crop_px: int = 1600  # longest crop side; beyond it crop and frame are downsampled
+    min_valid_fraction: float = 0.3  # crop share on the map below which -> off_map
+    min_matches: int = 12
+    min_inliers: int = 12
+    min_inlier_ratio: float = 0.1
+    min_inlier_spread: float = 0.02  # inlier hull / frame area below which -> degenerate
+    homography_threshold_px: float = 4.0  # MAGSAC threshold, crop pixels
+    pnp_threshold_px: float = 3.0  # inlier reprojection error, frame pixels
+    cov_inflation: float = 4.0  # variance factor on the PnP covariance (documented above)
+    sigma_floor_m: float = 0.5  # added in quadrature on each axis: map georeferencing error
+    max_sigma_m: float = 50.0  # a fix less certain than this is degenerate
+    gate_sigma: float = 5.0  # Mahalanobis gate of fix vs prior (combined covariance)
+    max_attitude_error_deg: float = 25.0  # PnP attitude vs prior attitude
+    min_height_agl_m: float = 5.0
+
+    def __post_init__(self) -> None:
+        for name in ("latency_s", "crop_margin_m"):
+            non_negative(getattr(self, name), f"localizer.{name}", ConfigError)
+        for name in ("search_sigma", "homography_threshold_px", "pnp_threshold_px", "cov_inflation",
+                     "max_sigma_m", "gate_sigma", "max_attitude_error_deg", "min_height_agl_m"):
+            positive(getattr(self, name), f"localizer.{name}", ConfigError)
+        non_negative(self.sigma_floor_m, "localizer.sigma_floor_m", ConfigError)
+        for name in ("min_valid_fraction", "min_inlier_ratio", "min_inlier_spread"):
+            v = non_negative(getattr(self, name), f"localizer.{name}", ConfigError)
+            if v > 1.0:
+                raise ConfigError(f"localizer.{name}: expected a fraction in [0, 1], got {v}")
+        for name, lo in (("min_matches", 4), ("min_inliers", 6), ("max_crop_px", 64)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ConfigError(f"localizer.{name}: expected an integer >= {lo}, got {v!r}")
+        if self.max_crop_px > 8192:
+            raise ConfigError(f"localizer.max_crop_px: expected at most 8192 (OrthoMap.crop's limit), got {self.max_crop_px}")
+
+
+class _Reject(Exception):
+    """Internal: carries a rejection out of the pipeline stages."""
+
+    def __init__(self, reason: RejectReason, detail: str) -> None:
+        super().__init__(detail)
+        self.reason, self.detail = reason, detail
+
+
+@dataclass
+class _Trace:
+    """What the pipeline learned so far (kept for the diagnostics when it rejects)."""
+
+    timings: dict[str, float] = field(default_factory=dict)
+    crop: Crop | None = None
+    frame_scale: float = 1.0
+    n_matches: int = 0
+    n_inliers: int = 0
+    quality: FixQuality | None = None
+
+
+@contextlib.contextmanager
+def _timed(timings: dict[str, float], stage: str):
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[stage] = time.perf_counter() - t0
+
+
+@dataclass(frozen=True)
+class _SearchWindow:
+    center_ne: np.ndarray
+    heading: float
+    gsd: float
+    size: tuple[int, int]
+    frame_scale: float  # frame pixels are multiplied by this before matching (<= 1)
+
+
+@dataclass(frozen=True)
+class _Pnp:
+    position_ned: np.ndarray  # camera centre
+    r_cam_ned: np.ndarray
+    cov: np.ndarray  # camera-centre covariance before inflation and floor, m²
+    inliers: np.ndarray
+    rms_px: float
+
+
+class Localizer:
+    """Turns camera frames into `AbsoluteFix`es with a `Matcher` (see the module docstring)."""
+
+    def __init__(self, matcher, config: LocalizerConfig | None = None) -> None:
+        if not callable(getattr(matcher, "match", None)):
+            raise ConfigError(
+                f"localizer.matcher: expected an object with a match(img0, img1) method, got {type(matcher).__name__}"
+            )
+        if config is not None and not isinstance(config, LocalizerConfig):
+            raise ConfigError(f"localizer.config: expected a LocalizerConfig, got {type(config).__name__}")
+        self.matcher = matcher
+        self.config = config or LocalizerConfig()
+        self.matcher_name = str(getattr(matcher, "name", type(matcher).__name__))
+
+    def localize(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> AbsoluteFix | Rejection:
+        """A fix for `frame`, or the reason there is none."""
+        return self.localize_detailed(frame, camera, prior, ortho).result
+
+    def localize_detailed(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> Localization:
+        """`localize` with its diagnostics (quality, timings, recovered attitude, the crop)."""
+        _check_inputs(frame, camera, prior, ortho)
+        trace = _Trace()
+        t0 = time.perf_counter()
+        attitude = vehicle = rejection = None
+        try:
+            fix, attitude, vehicle = self._run(frame, camera, prior, ortho, trace)
+        except _Reject as rej:
+            rejection = rej
+        trace.timings["total"] = time.perf_counter() - t0
+        timings = dict(trace.timings)
+        if rejection is not None:
+            fix = Rejection(frame.t, rejection.reason, rejection.detail, trace.n_matches, trace.n_inliers, timings)
+        return Localization(fix, timings, trace.quality, attitude, vehicle, trace.crop, trace.frame_scale)
+
+    # -- pipeline ---------------------------------------------------------------------------
+    def _run(
+        self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap, trace: _Trace
+    ) -> tuple[AbsoluteFix, np.ndarray, np.ndarray]:
+        """The fix, the camera-derived vehicle attitude and position; raises _Reject."""
+        cfg = self.config
+        with _timed(trace.timings, "crop"):
+            ground_down = _ground_below_prior(prior, ortho)
+            window = self._search_window(camera, prior, ortho, ground_down)
+            crop = ortho.crop(window.center_ne, window.heading, window.gsd, window.size)
+            trace.crop, trace.frame_scale = crop, window.frame_scale
+            valid_fraction = float(crop.valid.mean())
+            if valid_fraction < cfg.min_valid_fraction:
+                raise _Reject(
+                    RejectReason.OFF_MAP,
+                    f"only {valid_fraction:.0%} of the search window is on the map (need {cfg.min_valid_fraction:.0%})",
+                )
+            small = _resample(frame.gray, window.frame_scale)
+
+        with _timed(trace.timings, "match"):
+            try:
+                matches = self.matcher.match(small, crop.image)
+            except Exception as exc:  # a matcher failure must never take the loop down
+                raise _Reject(RejectReason.MATCHER_ERROR, f"{self.matcher_name}: {type(exc).__name__}: {exc}") from None
+
+        with _timed(trace.timings, "geometry"):
+            pts_frame, pts_crop = _usable_matches(matches, small.shape, window.frame_scale, frame.valid, crop.valid)
+            trace.n_matches = len(pts_frame)
+            if trace.n_matches < cfg.min_matches:
+                raise _Reject(RejectReason.TOO_FEW_MATCHES, f"{trace.n_matches} usable matches (need {cfg.min_matches})")
+            h_inliers = self._homography_inliers(pts_frame * window.frame_scale, pts_crop, trace)
+            ne = pts_crop @ crop.pixel_to_ne[:2, :2].T + crop.pixel_to_ne[:2, 2]
+            down = np.full(len(ne), ground_down) if prior.ground_down is not None else ortho.ground_down(ne[:, 0], ne[:, 1])
+            world = np.c_[ne, down]
+            pnp = self._solve_pnp(camera, world, pts_frame, h_inliers, trace)
+            trace.quality = _quality(pnp, pts_frame, trace.n_matches, camera)
+            self._check_fix(pnp, trace.quality, prior, camera, world)
+
+        fix = AbsoluteFix(
+            t=frame.t,
+            position_ned=pnp.position_ned,
+            cov_position=self._fix_covariance(pnp),
+            t_arrival=frame.t + cfg.latency_s,
+            source=f"matcher:{self.matcher_name}",
+            n_matches=trace.n_matches,
+            n_inliers=trace.quality.n_inliers,
+            score=trace.quality.inlier_ratio,
+        )
+        c_nb = pnp.r_cam_ned.T @ camera.r_cam_body
+        return fix, dcm_to_quat(c_nb), pnp.position_ned - c_nb @ camera.lever_arm_body
+
+    def _fix_covariance(self, pnp: _Pnp) -> np.ndarray:
+        return self.config.cov_inflation * pnp.cov + np.eye(3) * self.config.sigma_floor_m**2
+
+    def _search_window(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap, ground_down: float) -> _SearchWindow:
+        """Where to cut the map: the prior footprint (±n σ of heading and position), image-up
+        along the frame's, at the frame's nadir GSD unless the map or `max_crop_px` forbid."""
+        cfg = self.config
+        pose = camera_pose(camera, prior.position_ned, prior.attitude)
+        agl = ground_down - pose.position_ned[2]
+        if agl < cfg.min_height_agl_m:
+            raise _Reject(RejectReason.DEGENERATE_GEOMETRY, f"prior is {agl:.1f} m above the ground (need {cfg.min_height_agl_m} m)")
+        w, h = camera.width, camera.height
+        px = np.array([[0, 0], [w, 0], [w, h], [0, h], [w / 2, h], [w / 2, 0]], float)
+        ground = image_to_ground(camera, pose, px, ground_down)
+        if not np.all(np.isfinite(ground)):
+            raise _Reject(RejectReason.DEGENERATE_GEOMETRY, "the prior attitude puts part of the frame at or above the horizon")
+        up = ground[5] - ground[4]  # image-up direction on the ground
+        heading = math.atan2(up[1], up[0])
+        # Footprint corners rotated by the heading uncertainty about the camera's nadir point.
+        nadir = pose.position_ned[:2]
+        dpsi = cfg.search_sigma * prior.heading_sigma_rad
+        corners = np.vstack([(ground[:4] - nadir) @ _rot2(a).T + nadir for a in (-dpsi, 0.0, dpsi)])
+        fwd = np.array([math.cos(heading), math.sin(heading)])
+        right = np.array([-math.sin(heading), math.cos(heading)])
+        local = np.c_[corners @ right, corners @ fwd]  # (right, forward) coordinates
+        lo, hi = local.min(axis=0), local.max(axis=0)
+        sigma_h = math.sqrt(max(float(np.linalg.eigvalsh(prior.cov_position[:2, :2]).max()), 0.0))
+        extent = hi - lo + 2 * (cfg.search_sigma * sigma_h + cfg.crop_margin_m)  # (width, height), m
+        mid = (lo + hi) / 2
+        frame_gsd = camera.gsd_at(agl)
+        gsd = max(frame_gsd, ortho.gsd, float(extent.max()) / cfg.max_crop_px)
+        size = (int(math.ceil(extent[0] / gsd)), int(math.ceil(extent[1] / gsd)))
+        return _SearchWindow(mid[0] * right + mid[1] * fwd, heading, gsd, size, min(1.0, frame_gsd / gsd))
+
+    def _homography_inliers(self, pts_small: np.ndarray, pts_crop: np.ndarray, trace: _Trace) -> np.ndarray:
+        cfg = self.config
+        h, mask = cv2.findHomography(
+            pts_small, pts_crop, cv2.USAC_MAGSAC, cfg.homography_threshold_px, maxIters=10000, confidence=0.9999
+        )
+        if h is None or mask is None:
+            raise _Reject(RejectReason.TOO_FEW_INLIERS, "no homography consensus among the matches")
+        inliers = mask.ravel().astype(bool)
+        trace.n_inliers = int(inliers.sum())
+        if trace.n_inliers < cfg.min_inliers:
+            raise _Reject(
+                RejectReason.TOO_FEW_INLIERS,
+                f"{trace.n_inliers} homography inliers of {trace.n_matches} matches (need {cfg.min_inliers})",
+            )
+        # Frame and crop share scale and orientation up to the prior's errors: a homography
+        # that mirrors or rescales a lot is a false consensus.
+        a = h[:2, :2] / h[2, 2]
+        sv = np.linalg.svd(a, compute_uv=False)
+        if np.linalg.det(a) <= 0 or sv[1] <= 0 or sv[0] / sv[1] > 3.0 or not 1 / 3 < math.sqrt(sv[0] * sv[1]) < 3:
+            raise _Reject(
+                RejectReason.DEGENERATE_GEOMETRY,
+                f"homography frame->crop is implausible (singular values {sv.round(3).tolist()})",
+            )
+        return inliers
+
+    def _solve_pnp(self, camera: PinholeCamera, world: np.ndarray, pts: np.ndarray, inliers: np.ndarray, trace: _Trace) -> _Pnp:
+        cfg = self.config
+        origin = world[inliers].mean(axis=0)  # centred object points keep PnP well conditioned
+        obj = world - origin
+        k = camera.K
+        ok, rvec, tvec = cv2.solvePnP(obj[inliers], pts[inliers], k, None, flags=cv2.SOLVEPNP_SQPNP)
+        if not ok:
+            raise _Reject(RejectReason.DEGENERATE_GEOMETRY, "PnP found no solution")
+        for final in (False, False, True):  # refine, re-select inliers over all matches, refine
+            rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], pts[inliers], k, None, rvec, tvec)
+            if final:
+                break
+            inliers = _reprojection(obj, pts, rvec, tvec, k) < cfg.pnp_threshold_px
+            trace.n_inliers = int(inliers.sum())
+            if trace.n_inliers < cfg.min_inliers:
+                raise _Reject(
+                    RejectReason.TOO_FEW_INLIERS,
+                    f"{trace.n_inliers} PnP inliers of {trace.n_matches} matches (need {cfg.min_inliers})",
+                )
+        r_cn = cv2.Rodrigues(rvec)[0]
+        cov, rms = _pnp_covariance(obj[inliers], pts[inliers], rvec, tvec, k)
+        if cov is None:
+            raise _Reject(RejectReason.DEGENERATE_GEOMETRY, "PnP is ill-conditioned (singular normal matrix)")
+        return _Pnp(origin - r_cn.T @ tvec.ravel(), r_cn, cov, inliers, rms)
+
+    def _check_fix(self, pnp: _Pnp, quality: FixQuality, prior: NavPrior, camera: PinholeCamera, world: np.ndarray) -> None:
+        cfg = self.config
+        if quality.inlier_ratio < cfg.min_inlier_ratio:
+            raise _Reject(RejectReason.TOO_FEW_INLIERS, f"inlier ratio {quality.inlier_ratio:.2f} below {cfg.min_inlier_ratio}")
+        if quality.inlier_spread < cfg.min_inlier_spread:
+            raise _Reject(
+                RejectReason.DEGENERATE_GEOMETRY,
+                f"inliers cover {quality.inlier_spread:.1%} of the frame (need {cfg.min_inlier_spread:.1%})",
+            )
+        sig = np.sqrt(np.diag(cfg.cov_inflation * pnp.cov))
+        if sig.max() > cfg.max_sigma_m:
+            raise _Reject(
+                RejectReason.DEGENERATE_GEOMETRY, f"fix σ (N, E, D) = {sig.round(1).tolist()} m exceeds {cfg.max_sigma_m} m"
+            )
+        if pnp.position_ned[2] > world[pnp.inliers, 2].max() - cfg.min_height_agl_m:
+            raise _Reject(
+                RejectReason.IMPLAUSIBLE, f"PnP puts the camera at down = {pnp.position_ned[2]:.1f} m, on or below the ground"
+            )
+        d = pnp.position_ned - camera_pose(camera, prior.position_ned, prior.attitude).position_ned
+        s = prior.cov_position + self._fix_covariance(pnp)
+        m = math.sqrt(float(d @ np.linalg.solve(s, d)))
+        if m > cfg.gate_sigma:
+            raise _Reject(
+                RejectReason.IMPLAUSIBLE, f"fix is {np.linalg.norm(d):.1f} m from the prior ({m:.1f} σ, gate {cfg.gate_sigma} σ)"
+            )
+        dq = quat_multiply(quat_conjugate(prior.attitude), dcm_to_quat(pnp.r_cam_ned.T @ camera.r_cam_body))
+        ang = math.degrees(float(np.linalg.norm(quat_to_rotvec(dq))))
+        if ang > cfg.max_attitude_error_deg:
+            raise _Reject(RejectReason.IMPLAUSIBLE, f"PnP attitude is {ang:.1f} deg from the prior (max {cfg.max_attitude_error_deg})")
+
+
+# -- helpers ------------------------------------------------------------------------------------
+def _check_inputs(frame, camera, prior, ortho) -> None:
+    if not isinstance(frame, CameraFrame):
+        raise MatcherError(f"localize.frame: expected a nav.messages.CameraFrame, got {type(frame).__name__}")
+    if not isinstance(camera, PinholeCamera):
+        raise MatcherError(f"localize.camera: expected a nav.camera.PinholeCamera, got {type(camera).__name__}")
+    if not isinstance(prior, NavPrior):
+        raise MatcherError(
+            f"localize.prior: expected a NavPrior (NavPrior.from_estimate converts a NavEstimate), got {type(prior).__name__}"
+        )
+    if not isinstance(ortho, OrthoMap):
+        raise MatcherError(f"localize.map: expected a nav.orthomap.OrthoMap, got {type(ortho).__name__}")
+    h, w = frame.image.shape[:2]
+    if (w, h) != (camera.width, camera.height):
+        raise MatcherError(f"localize.frame: image is {w}x{h} but the camera model is {camera.width}x{camera.height}")
+
+
+def _ground_below_prior(prior: NavPrior, ortho: OrthoMap) -> float:
+    if prior.ground_down is not None:
+        return prior.ground_down
+    n, e = prior.position_ned[:2]
+    if not ortho.contains(n, e):
+        raise _Reject(
+            RejectReason.OFF_MAP, f"prior position (N {n:.1f}, E {e:.1f}) m is outside the map {ortho.name!r} {_fmt_bounds(ortho)}"
+        )
+    return float(ortho.ground_down(n, e))
+
+
+def _rot2(a: float) -> np.ndarray:
+    return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+
+def _usable_matches(matches, small_shape, scale: float, frame_valid, crop_valid) -> tuple[np.ndarray, np.ndarray]:
+    """Frame points (full-resolution pixels) and crop points of the matches on valid pixels."""
+    k0 = np.asarray(matches.kpts0, float).reshape(-1, 2)
+    k1 = np.asarray(matches.kpts1, float).reshape(-1, 2)
+    keep = _on_mask(k1, crop_valid)
+    if frame_valid is not None:
+        keep &= _on_mask(k0 / scale, frame_valid)
+    else:
+        keep &= (k0[:, 0] >= 0) & (k0[:, 1] >= 0) & (k0[:, 0] <= small_shape[1]) & (k0[:, 1] <= small_shape[0])
+    return k0[keep] / scale, k1[keep]
+
+
+def _fmt_bounds(ortho: OrthoMap) -> str:
+    n0, n1, e0, e1 = ortho.bounds_ne
+    return f"(N {n0:.0f}..{n1:.0f}, E {e0:.0f}..{e1:.0f} m)"
+
+
+def _resample(gray: np.ndarray, scale: float) -> np.ndarray:
+    """Downsample by `scale` (continuous pixel coordinates scale exactly by it)."""
+    if scale >= 0.999:
+        return gray
+    h, w = gray.shape
+    return cv2.resize(gray, (max(16, round(w * scale)), max(16, round(h * scale))), interpolation=cv2.INTER_AREA)
+
+
+def _on_mask(pts: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    h, w = mask.shape
+    col = np.floor(pts[:, 0]).astype(np.int64)
+    row = np.floor(pts[:, 1]).astype(np.int64)
+    inside = (col >= 0) & (row >= 0) & (col < w) & (row < h)
+    out = np.zeros(len(pts), bool)
+    out[inside] = mask[row[inside], col[inside]]
+    return out
+
+
+def _reprojection(obj, pts, rvec, tvec, k) -> np.ndarray:
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, k, None)
+    return np.linalg.norm(proj.reshape(-1, 2) - pts, axis=1)
+
+
+def _pnp_covariance(obj, pts, rvec, tvec, k) -> tuple[np.ndarray | None, float]:
+    """Camera-centre covariance (3x3) σ² J_C (JᵀJ)⁻¹ J_Cᵀ and the residual RMS (px)."""
+    proj, jac = cv2.projectPoints(obj, rvec, tvec, k, None)
+    r = (proj.reshape(-1, 2) - pts).ravel()
+    j = jac[:, :6]
+    dof = max(len(r) - 6, 1)
+    sigma2 = float(r @ r) / dof
+    jtj = j.T @ j
+    if np.linalg.cond(jtj) > 1e14:
+        return None, math.sqrt(float(r @ r) / len(r))
+    cov_p = sigma2 * np.linalg.inv(jtj)
+    # C = -R(r)ᵀ t: derivative in r by central differences, in t exactly.
+    t = tvec.ravel()
+    jc = np.zeros((3, 6))
+    for i in range(3):
+        dr = np.zeros(3)
+        dr[i] = 1e-6
+        rp = cv2.Rodrigues(rvec.ravel() + dr)[0]
+        rm = cv2.Rodrigues(rvec.ravel() - dr)[0]
+        jc[:, i] = (-rp.T @ t + rm.T @ t) / 2e-6
+    jc[:, 3:] = -cv2.Rodrigues(rvec)[0].T
+    cov = jc @ cov_p @ jc.T
+    return 0.5 * (cov + cov.T), math.sqrt(float(r @ r) / len(r))
+
+
+def _quality(pnp: _Pnp, pts_frame: np.ndarray, n_matches: int, camera: PinholeCamera) -> FixQuality:
+    n_in = int(pnp.inliers.sum())
+    hull = cv2.convexHull(pts_frame[pnp.inliers].astype(np.float32))
+    spread = float(cv2.contourArea(hull)) / (camera.width * camera.height)
+    return FixQuality(n_matches, n_in, n_in / max(n_matches, 1), pnp.rms_px, spread)
