@@ -144,7 +144,7 @@ class Clouds:
 
     coverage: float = 0.0
     scale_px: float = 160.0
-    softness: float = 0.08
+    softness: float = 0.12
     opacity: float = 0.9
     value: float = 235.0
     shadow_strength: float = 0.0

@@ -96,6 +96,22 @@ class _NormalBuffer:
         return out[0] if len(out) == 1 else np.concatenate(out)
 
 
+class _ClockedSensor:
+    """Shared set-up: config type check, the clock, and the sensor's own named stream (any
+    fixed per-run draws a subclass makes in __init__ come first, then blocks of normals)."""
+
+    config_type: type = object
+    normals_width: int = 1
+
+    def __init__(self, config: Any, seed: int, name: str) -> None:
+        if not isinstance(config, self.config_type):
+            raise ConfigError(f"{name}: expected config type {self.config_type.__name__}, got {type(config).__name__}")
+        self.name, self.config = name, config
+        self.clock = SampleClock(config.rate_hz, name)
+        self._rng = rng_for(seed, name)
+        self._normals = _NormalBuffer(self._rng, self.normals_width)
+
+
 # -- IMU -----------------------------------------------------------------------------------
 
 
@@ -136,22 +152,20 @@ def _apply_matrix(m: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v[:, 0:1] * m[:, 0] + v[:, 1:2] * m[:, 1] + v[:, 2:3] * m[:, 2]
 
 
-class ImuSensor:
+class ImuSensor(_ClockedSensor):
     """Accelerometer + gyroscope: f_meas = M_a f + b_a + n_a, w_meas = M_g w + b_g + n_g.
 
     The biases start from a turn-on draw (`*_bias_sigma`) and random-walk per sample with step
     sigma random_walk / sqrt(rate); white noise has sigma density * sqrt(rate) (Kalibr, from
     `nav.imu_model.ImuNoise`). M_a, M_g hold scale-factor and misalignment errors, fixed per run."""
 
+    config_type, normals_width = ImuConfig, 12
+
     def __init__(self, config: ImuConfig, seed: int, name: str = "imu", record_bias: bool = True) -> None:
-        if not isinstance(config, ImuConfig):
-            raise ConfigError(f"{name}: expected an ImuConfig, got {type(config).__name__}")
-        self.name, self.config = name, config
-        self.clock = SampleClock(config.rate_hz, name)
-        rng = rng_for(seed, name)
+        super().__init__(config, seed, name)
         nz, rate = config.noise, config.rate_hz
         # Fixed per-run errors first, always the same number of draws whatever the config.
-        z = rng.standard_normal(24)
+        z = self._rng.standard_normal(24)
         self.accel_bias = z[0:3] * nz.accelerometer_bias_sigma
         self.gyro_bias = z[3:6] * nz.gyroscope_bias_sigma
         self.accel_matrix = _error_matrix(z[6:15], nz.scale_factor_sigma, nz.misalignment_sigma)
@@ -159,7 +173,6 @@ class ImuSensor:
         self._ideal_axes = nz.scale_factor_sigma == 0 and nz.misalignment_sigma == 0
         self._sigma = np.repeat([nz.accel_sigma(rate), nz.gyro_sigma(rate)], 3)
         self._step = np.repeat([nz.accel_bias_step_sigma(rate), nz.gyro_bias_step_sigma(rate)], 3)
-        self._normals = _NormalBuffer(rng, 12)
         self._record = record_bias
         self._hist_t: list[np.ndarray] = []
         self._hist_b: list[np.ndarray] = []
@@ -249,16 +262,14 @@ class GpsConfig:
         return any(t0 <= t < t1 for t0, t1 in self.denial)
 
 
-class GpsSensor:
+class GpsSensor(_ClockedSensor):
     """Position/velocity fixes with the configured covariance. Noise is drawn for every stamp,
     denied or not, so a denial window does not change the errors after it."""
 
+    config_type, normals_width = GpsConfig, 6
+
     def __init__(self, config: GpsConfig, seed: int, name: str = "gps") -> None:
-        if not isinstance(config, GpsConfig):
-            raise ConfigError(f"{name}: expected a GpsConfig, got {type(config).__name__}")
-        self.name, self.config = name, config
-        self.clock = SampleClock(config.rate_hz, name)
-        self._normals = _NormalBuffer(rng_for(seed, name), 6)
+        super().__init__(config, seed, name)
         c = config
         self._sigma_pos = np.array([c.sigma_horizontal_m, c.sigma_horizontal_m, c.sigma_vertical_m])
         self._decay = math.exp(-self.clock.period / c.correlation_time_s) if c.correlation_time_s > 0 else 0.0
@@ -308,15 +319,12 @@ class BaroConfig:
             raise ConfigError(f"baro.bias_model: expected one of {BARO_BIAS_MODELS}, got {self.bias_model!r}")
 
 
-class BaroSensor:
+class BaroSensor(_ClockedSensor):
+    config_type, normals_width = BaroConfig, 2
+
     def __init__(self, config: BaroConfig, seed: int, name: str = "baro") -> None:
-        if not isinstance(config, BaroConfig):
-            raise ConfigError(f"{name}: expected a BaroConfig, got {type(config).__name__}")
-        self.name, self.config = name, config
-        self.clock = SampleClock(config.rate_hz, name)
-        rng = rng_for(seed, name)
-        self.bias_m = float(rng.standard_normal()) * config.bias_initial_sigma_m  # true current bias
-        self._normals = _NormalBuffer(rng, 2)
+        super().__init__(config, seed, name)
+        self.bias_m = float(self._rng.standard_normal()) * config.bias_initial_sigma_m  # true current bias
         dt = self.clock.period
         if config.bias_model == "random_walk":
             self._decay, self._drive = 1.0, config.bias_random_walk * math.sqrt(dt)
@@ -355,13 +363,11 @@ class HeadingConfig:
         object.__setattr__(self, "bias_rad", bias)
 
 
-class HeadingSensor:
+class HeadingSensor(_ClockedSensor):
+    config_type, normals_width = HeadingConfig, 1
+
     def __init__(self, config: HeadingConfig, seed: int, name: str = "heading") -> None:
-        if not isinstance(config, HeadingConfig):
-            raise ConfigError(f"{name}: expected a HeadingConfig, got {type(config).__name__}")
-        self.name, self.config = name, config
-        self.clock = SampleClock(config.rate_hz, name)
-        self._normals = _NormalBuffer(rng_for(seed, name), 1)
+        super().__init__(config, seed, name)
         self._sigma_report = max(config.sigma_rad, SIGMA_FLOOR)
 
     def sample(self, truth: TruthState) -> HeadingSample:
@@ -449,6 +455,11 @@ class SensorSuite:
         raise KeyError(f"no sensor named {name!r}; have {[s.name for s in self.sensors]}")
 
     def step(self, truth: TruthState) -> list:
+        """The measurements due up to `truth.t`, in time order (then in sensor order)."""
+        return [msg for _, msg in self.step_named(truth)]
+
+    def step_named(self, truth: TruthState) -> list[tuple[str, Any]]:
+        """Like `step`, with the name of the sensor that produced each message."""
         prev = self._prev
         if prev is None:
             for s in self.sensors:
@@ -462,7 +473,7 @@ class SensorSuite:
                 state = replace(truth, t=stamp) if prev is None or abs(stamp - truth.t) <= TIME_TOL_S else interpolate_truth(prev, truth, stamp)
                 msg = s.sample(state)
                 if msg is not None:
-                    out.append((stamp, order, msg))
+                    out.append((stamp, order, s.name, msg))
         self._prev = truth
         out.sort(key=lambda item: (item[0], item[1]))
-        return [m for _, _, m in out]
+        return [(name, msg) for _, _, name, msg in out]
