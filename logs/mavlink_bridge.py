@@ -1,0 +1,298 @@
+"""Stream the navigation estimate to an autopilot over MAVLink 2 (pymavlink).
+
+Two paths, both sent by default:
+
+* ``GPS_INPUT`` - ArduPilot's external-GPS input (GPS_TYPE = 14, MAV). The estimate is
+  presented as a 3D GNSS fix: lat/lon from the scenario's local frame; ``alt`` is the height
+  above the WGS84 ellipsoid minus `geoid_undulation_m` (0 by default: orthonav has no geoid
+  model, so set it where the autopilot expects MSL). Accuracies are 1-sigma from the
+  covariance: ``horiz_accuracy`` = sqrt of the largest eigenvalue of the north/east block
+  (the worst horizontal direction), ``vert_accuracy`` = sqrt(P_dd), ``speed_accuracy`` = sqrt
+  of the largest eigenvalue of the velocity block. HDOP/VDOP have no meaning for a map fix;
+  they are sent as accuracy / `dop_reference_m` (1 m) so DOP-based arming checks scale with our
+  uncertainty. ``yaw`` in cdeg (1..36000, 36000 = north; 0 would mean "no yaw").
+  A FAILED estimate goes out as fix_type 1 (no fix), so the autopilot stops trusting it.
+* ``ODOMETRY`` - PX4's external-vision input: pose in MAV_FRAME_LOCAL_NED relative to the
+  local frame origin (send `send_origin()` once so the autopilot's EKF origin matches),
+  velocity in MAV_FRAME_BODY_FRD, quaternion body->NED (w, x, y, z). ``pose_covariance`` and
+  ``velocity_covariance`` are the row-major upper triangles (21) of 6x6 matrices propagated
+  from the 15x15 error-state covariance to first order: position block as is; roll/pitch/yaw
+  through the inverse of the ZYX Euler-rate matrix (the estimate's attitude error is a NED
+  rotation vector); body velocity through C_bn [I | [v_n]x]. Angular rates are not estimated:
+  they and their covariance rows are NaN unless the caller passes `angular_rate`.
+  ``quality`` 100/50/-1 for healthy/degraded/failed; ``reset_counter`` counts estimate-time
+  jumps backwards (a new replay).
+
+Rate: at most `rate_hz` per message in *estimate time* (sim time), plus a HEARTBEAT at
+`heartbeat_hz`; pacing against the wall clock is the caller's business (a replay may run
+faster than real time). Addresses: only loopback unless `allow_remote=True`.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")  # must precede the mavutil import: ODOMETRY needs MAVLink 2
+from pymavlink import mavutil  # noqa: E402
+
+from nav import messages as m  # noqa: E402
+from nav.errors import ConfigError, MeasurementError  # noqa: E402
+from nav.geo import LocalFrame  # noqa: E402
+from nav.rotation import euler_from_quat, quat_to_dcm  # noqa: E402
+from nav.validate import finite, non_negative, positive  # noqa: E402
+
+mavutil.set_dialect("ardupilotmega")  # re-reads MAVLINK20 in case mavutil was imported before us
+MAV = mavutil.mavlink
+
+SCHEMES = ("udpout", "udpin", "tcp")
+MESSAGES = ("GPS_INPUT", "ODOMETRY")
+GPS_WEEK_S = 604800.0
+_QUALITY = {m.EstimatorStatus.HEALTHY: 100, m.EstimatorStatus.DEGRADED: 50, m.EstimatorStatus.FAILED: -1}
+
+
+# --------------------------------------------------------------------------- URL
+@dataclass(frozen=True)
+class MavlinkUrl:
+    scheme: str
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.scheme}:{self.host}:{self.port}"
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: not resolved here, so not known to be loopback
+
+
+def parse_url(url: str, allow_remote: bool = False) -> MavlinkUrl:
+    """Check a pymavlink connection string ``udpout:HOST:PORT`` / ``udpin:`` / ``tcp:``."""
+    if not isinstance(url, str):
+        raise ConfigError(f"mavlink url: expected a string like 'udpout:127.0.0.1:14550', got {url!r}")
+    parts = url.split(":")
+    if len(parts) != 3:
+        raise ConfigError(f"mavlink url {url!r}: expected SCHEME:HOST:PORT with SCHEME in {SCHEMES}")
+    scheme, host, port_text = parts
+    if scheme == "udp":
+        raise ConfigError(f"mavlink url {url!r}: 'udp:' is ambiguous (pymavlink listens on it); use 'udpout:' "
+                          "to send to an autopilot/GCS listening there, or 'udpin:' to listen")
+    if scheme not in SCHEMES:
+        raise ConfigError(f"mavlink url {url!r}: scheme {scheme!r} not supported; expected one of {SCHEMES}")
+    try:
+        port = int(port_text)
+    except ValueError:
+        port = -1
+    if not 1 <= port <= 65535:
+        raise ConfigError(f"mavlink url {url!r}: port must be an integer in 1..65535, got {port_text!r}")
+    if not host:
+        raise ConfigError(f"mavlink url {url!r}: missing host")
+    if not allow_remote and not _is_loopback(host):
+        raise ConfigError(f"mavlink url {url!r}: {host} is not a loopback address; streaming navigation data "
+                          "off this machine needs allow_remote=True")
+    return MavlinkUrl(scheme, host, port)
+
+
+# --------------------------------------------------------------------------- fields
+def horizontal_accuracy(cov_position: np.ndarray) -> float:
+    """1-sigma along the worst horizontal direction: sqrt(max eigenvalue of the N/E block)."""
+    return float(math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov_position[:2, :2])[-1]))))
+
+
+def _sqrt_max_eig(cov: np.ndarray) -> float:
+    return float(math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov)[-1]))))
+
+
+def gps_input_fields(est: m.NavEstimate, frame: LocalFrame, *, gps_id: int = 0, satellites_visible: int = 12,
+                     dop_reference_m: float = 1.0, geoid_undulation_m: float = 0.0,
+                     gps_time_at_t0_s: float | None = None) -> dict:
+    """The GPS_INPUT fields for one estimate (see the module doc for each choice)."""
+    lat, lon, h = frame.ned_to_geodetic(est.position_ned)
+    cov = est.covariance
+    h_acc, v_acc = horizontal_accuracy(cov[:3, :3]), float(math.sqrt(max(0.0, cov[2, 2])))
+    yaw_cdeg = int(round(math.degrees(float(euler_from_quat(est.attitude)[2])) * 100.0)) % 36000
+    week, week_ms = 0, 0
+    if gps_time_at_t0_s is not None:
+        gps_s = gps_time_at_t0_s + est.t
+        week, week_ms = int(gps_s // GPS_WEEK_S), int(round((gps_s % GPS_WEEK_S) * 1000.0))
+    return {
+        "time_usec": _usec(est.t), "gps_id": gps_id, "ignore_flags": 0,
+        "time_week_ms": week_ms, "time_week": week,
+        "fix_type": 1 if est.status == m.EstimatorStatus.FAILED else 3,
+        "lat": int(round(float(lat) * 1e7)), "lon": int(round(float(lon) * 1e7)),
+        "alt": float(h) - geoid_undulation_m,
+        "hdop": min(h_acc / dop_reference_m, 99.0), "vdop": min(v_acc / dop_reference_m, 99.0),
+        "vn": float(est.velocity_ned[0]), "ve": float(est.velocity_ned[1]), "vd": float(est.velocity_ned[2]),
+        "speed_accuracy": _sqrt_max_eig(cov[3:6, 3:6]), "horiz_accuracy": h_acc, "vert_accuracy": v_acc,
+        "satellites_visible": satellites_visible, "yaw": yaw_cdeg or 36000,
+    }
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def euler_jacobian(attitude: np.ndarray) -> np.ndarray | None:
+    """d(roll, pitch, yaw) / d(NED rotation-vector error) at `attitude`; None at gimbal lock.
+
+    A NED-frame rotation rate w relates to ZYX Euler rates by w = M (roll', pitch', yaw')
+    with M's columns Rz Ry e_x, Rz e_y, e_z; the Jacobian is M^-1."""
+    roll, pitch, yaw = euler_from_quat(attitude)
+    cp, sp, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+    if abs(cp) < 1e-6:
+        return None
+    M = np.array([[cy * cp, -sy, 0.0], [sy * cp, cy, 0.0], [-sp, 0.0, 1.0]])
+    return np.linalg.inv(M)
+
+
+def pose_covariance(est: m.NavEstimate) -> np.ndarray:
+    """6x6 covariance of (x, y, z, roll, pitch, yaw) from the 15x15 error-state covariance."""
+    J = np.zeros((6, 15))
+    J[:3, :3] = np.eye(3)
+    E = euler_jacobian(est.attitude)
+    if E is None:
+        out = np.full((6, 6), np.nan)
+        out[:3, :3] = est.covariance[:3, :3]
+        return out
+    J[3:, 6:9] = E
+    return J @ est.covariance @ J.T
+
+
+def velocity_covariance(est: m.NavEstimate, angular_rate_cov: np.ndarray | None = None) -> np.ndarray:
+    """6x6 covariance of (body vx, vy, vz, p, q, r); angular-rate rows NaN when unknown.
+
+    v_b = C_bn v_n; with the NED attitude error phi, d v_b = C_bn d v_n + C_bn [v_n]x phi."""
+    C_bn = quat_to_dcm(est.attitude).T
+    J = np.zeros((3, 15))
+    J[:, 3:6] = C_bn
+    J[:, 6:9] = C_bn @ _skew(est.velocity_ned)
+    out = np.full((6, 6), np.nan)
+    out[:3, :3] = J @ est.covariance @ J.T
+    if angular_rate_cov is not None:
+        out[3:, 3:] = angular_rate_cov
+        out[:3, 3:] = out[3:, :3] = 0.0
+    return out
+
+
+def upper_triangle(matrix: np.ndarray) -> list[float]:
+    """Row-major upper triangle (21 values of a 6x6), the MAVLink covariance layout."""
+    rows, cols = np.triu_indices(6)
+    return [float(x) for x in matrix[rows, cols]]
+
+
+def odometry_fields(est: m.NavEstimate, angular_rate: np.ndarray | None = None,
+                    angular_rate_cov: np.ndarray | None = None, reset_counter: int = 0) -> dict:
+    """The ODOMETRY fields for one estimate (see the module doc)."""
+    v_body = quat_to_dcm(est.attitude).T @ est.velocity_ned
+    rate = np.full(3, np.nan) if angular_rate is None else np.asarray(angular_rate, np.float64)
+    return {
+        "time_usec": _usec(est.t), "frame_id": MAV.MAV_FRAME_LOCAL_NED, "child_frame_id": MAV.MAV_FRAME_BODY_FRD,
+        "x": float(est.position_ned[0]), "y": float(est.position_ned[1]), "z": float(est.position_ned[2]),
+        "q": [float(x) for x in est.attitude],
+        "vx": float(v_body[0]), "vy": float(v_body[1]), "vz": float(v_body[2]),
+        "rollspeed": float(rate[0]), "pitchspeed": float(rate[1]), "yawspeed": float(rate[2]),
+        "pose_covariance": upper_triangle(pose_covariance(est)),
+        "velocity_covariance": upper_triangle(velocity_covariance(est, angular_rate_cov)),
+        "reset_counter": reset_counter % 256, "estimator_type": MAV.MAV_ESTIMATOR_TYPE_VIO,
+        "quality": _QUALITY[est.status],
+    }
+
+
+def _usec(t: float) -> int:
+    if t < 0:
+        raise MeasurementError(f"NavEstimate.t: MAVLink time_usec needs t >= 0, got {t}")
+    return int(round(t * 1e6))
+
+
+# --------------------------------------------------------------------------- bridge
+class MavlinkBridge:
+    """Sends NavEstimates as GPS_INPUT and/or ODOMETRY at `rate_hz` (estimate time).
+
+    Use as a context manager, call `send(estimate)` for every estimate (it drops the ones that
+    come sooner than 1/rate_hz after the last one sent and returns whether it sent)."""
+
+    def __init__(self, frame: LocalFrame, url: str = "udpout:127.0.0.1:14550", rate_hz: float = 10.0, *,
+                 messages: tuple[str, ...] = MESSAGES, allow_remote: bool = False, source_system: int = 1,
+                 source_component: int = MAV.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, heartbeat_hz: float = 1.0,
+                 satellites_visible: int = 12, dop_reference_m: float = 1.0, geoid_undulation_m: float = 0.0,
+                 gps_time_at_t0_s: float | None = None):
+        if not isinstance(frame, LocalFrame):
+            raise ConfigError(f"MavlinkBridge.frame: expected a nav.geo.LocalFrame, got {type(frame).__name__}")
+        self.url = parse_url(url, allow_remote)
+        self.period = 1.0 / positive(rate_hz, "MavlinkBridge.rate_hz", ConfigError)
+        self.heartbeat_period = 1.0 / positive(heartbeat_hz, "MavlinkBridge.heartbeat_hz", ConfigError)
+        unknown = set(messages) - set(MESSAGES)
+        if unknown or not messages:
+            raise ConfigError(f"MavlinkBridge.messages: expected a non-empty subset of {MESSAGES}, got {messages!r}")
+        for name, value in (("source_system", source_system), ("source_component", source_component),
+                            ("satellites_visible", satellites_visible)):
+            if not isinstance(value, int) or not 0 <= value <= 255:
+                raise ConfigError(f"MavlinkBridge.{name}: expected an integer in 0..255, got {value!r}")
+        self.frame = frame
+        self.messages = tuple(messages)
+        self._gps_options = {
+            "satellites_visible": satellites_visible,
+            "dop_reference_m": positive(dop_reference_m, "MavlinkBridge.dop_reference_m", ConfigError),
+            "geoid_undulation_m": finite(geoid_undulation_m, "MavlinkBridge.geoid_undulation_m", ConfigError),
+            "gps_time_at_t0_s": None if gps_time_at_t0_s is None else non_negative(
+                gps_time_at_t0_s, "MavlinkBridge.gps_time_at_t0_s", ConfigError),
+        }
+        try:
+            self._conn = mavutil.mavlink_connection(str(self.url), source_system=source_system,
+                                                    source_component=source_component, retries=0)
+        except OSError as exc:
+            raise ConfigError(f"mavlink url {self.url}: cannot open: {exc}") from exc
+        self._last_sent: float | None = None
+        self._last_heartbeat: float | None = None
+        self.reset_counter = 0
+        self.sent = {name: 0 for name in (*MESSAGES, "HEARTBEAT")}
+
+    def send(self, est: m.NavEstimate, angular_rate: np.ndarray | None = None,
+             angular_rate_cov: np.ndarray | None = None) -> bool:
+        """Send `est` if it is due; returns True when it went out."""
+        if not isinstance(est, m.NavEstimate):
+            raise MeasurementError(f"MavlinkBridge.send: expected a NavEstimate, got {type(est).__name__}")
+        t = est.t
+        if self._last_sent is not None and t < self._last_sent:
+            self.reset_counter += 1  # time went backwards: a new run/replay started
+            self._last_sent = self._last_heartbeat = None
+        if self._last_heartbeat is None or t - self._last_heartbeat >= self.heartbeat_period * (1 - 1e-9):
+            self._conn.mav.heartbeat_send(MAV.MAV_TYPE_ONBOARD_CONTROLLER, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
+                                          MAV.MAV_STATE_ACTIVE)
+            self._last_heartbeat = t
+            self.sent["HEARTBEAT"] += 1
+        if self._last_sent is not None and t - self._last_sent < self.period * (1 - 1e-9):
+            return False
+        if "GPS_INPUT" in self.messages:
+            self._conn.mav.gps_input_send(**gps_input_fields(est, self.frame, **self._gps_options))
+            self.sent["GPS_INPUT"] += 1
+        if "ODOMETRY" in self.messages:
+            self._conn.mav.odometry_send(**odometry_fields(est, angular_rate, angular_rate_cov, self.reset_counter))
+            self.sent["ODOMETRY"] += 1
+        self._last_sent = t
+        return True
+
+    def send_origin(self, t: float = 0.0) -> None:
+        """SET_GPS_GLOBAL_ORIGIN at the local frame origin (ellipsoid height, mm)."""
+        f = self.frame
+        self._conn.mav.set_gps_global_origin_send(0, int(round(f.lat0_deg * 1e7)), int(round(f.lon0_deg * 1e7)),
+                                                  int(round((f.h0_m - self._gps_options["geoid_undulation_m"]) * 1000)),
+                                                  _usec(t))
+
+    def close(self) -> None:
+        self._conn.close()
+
+    def __enter__(self) -> MavlinkBridge:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
