@@ -1,0 +1,176 @@
+"""Fine stage: the feature pyramid back to stride 1, pixel-level matching inside each coarse
+match's windows, and the MinGRU sub-pixel head.
+
+The stride-1 map is the bilinear x2 upsampling of the FPN's 1/2 map. It is never built for
+the whole image: each match needs only an 8x8 (image 0) or 10x10 (image 1) window, and both
+windows of a cell come from the same 6x6 patch of the 1/2 map through a fixed 10x6 matrix,
+so gathering patches and applying that matrix gives exactly what upsample-then-unfold gives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from matcher.litesam.coarse import at_least_fp32
+from matcher.litesam.geometry import WIN
+
+WIN1 = WIN + 2  # image-1 window with its 1-px ring
+
+
+def _conv(cin: int, cout: int, k: int) -> nn.Conv2d:
+    return nn.Conv2d(cin, cout, k, padding=k // 2, bias=False)
+
+
+def _up2(x: torch.Tensor) -> torch.Tensor:
+    return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+
+
+class FineFPN(nn.Module):
+    """Fuse 1/8 (d) -> 1/4 (+skip 128) -> 1/2 (+skip 64); returns the 1/2 map (fine_dim ch)."""
+
+    def __init__(self, d: int = 256, c4: int = 128, c2: int = 64, fine_dim: int = 64) -> None:
+        super().__init__()
+        self.lat8 = _conv(d, d, 1)
+        self.lat4 = _conv(c4, d, 1)
+        self.out4 = nn.Sequential(_conv(d, d, 3), nn.BatchNorm2d(d), nn.LeakyReLU(0.01), _conv(d, c4, 3))
+        self.lat2 = _conv(c2, c4, 1)
+        self.out2 = nn.Sequential(_conv(c4, c4, 3), nn.BatchNorm2d(c4), nn.LeakyReLU(0.01), _conv(c4, fine_dim, 3))
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, c: torch.Tensor, x4: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+        a = self.out4(self.lat4(x4) + _up2(self.lat8(c)))
+        return self.out2(self.lat2(x2) + _up2(a))
+
+
+def upsample_matrix(device: torch.device | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(10, 6) weights: stride-1 pixels 8r-1 .. 8r+8 of a cell from rows 4r-1 .. 4r+4 of the 1/2 map.
+
+    Bilinear x2 with align_corners=False: pixel 2k = 0.25 h[k-1] + 0.75 h[k], pixel 2k+1 =
+    0.75 h[k] + 0.25 h[k+1], with h clamped at the edges (replicate padding by one).
+    """
+    u = torch.zeros(WIN1, 6, dtype=dtype, device=device)
+    for t in range(WIN1):
+        q = t - 1  # pixel offset from 8r
+        m = q // 2
+        if q % 2 == 0:  # patch index p = m + 1 holds half-res row 4r + m
+            u[t, m], u[t, m + 1] = 0.25, 0.75
+        else:
+            u[t, m + 1], u[t, m + 2] = 0.75, 0.25
+    return u
+
+
+def gather_windows(half: torch.Tensor, b: torch.Tensor, cell: torch.Tensor, w_c: int,
+                   full_hw: tuple[int, int]) -> torch.Tensor:
+    """(M, 10, 10, C) stride-1 windows (1-px ring, zeros outside the image) around cells `cell`
+    of items `b`, from the 1/2 map `half` (N, C, H/2, W/2). The inner 8x8 is the cell's window."""
+    hp = F.pad(half, (1, 1, 1, 1), mode="replicate").permute(0, 2, 3, 1)  # (N, H/2+2, W/2+2, C)
+    r, c = cell // w_c, cell % w_c
+    ar = torch.arange(6, device=half.device)
+    rows = (4 * r)[:, None] + ar  # padded-map rows 4r .. 4r+5 = half-res rows 4r-1 .. 4r+4
+    cols = (4 * c)[:, None] + ar
+    patch = hp[b[:, None, None], rows[:, :, None], cols[:, None, :]]  # (M, 6, 6, C)
+    u = upsample_matrix(half.device, patch.dtype)
+    win = torch.einsum("ty,myxc,sx->mtsc", u, patch, u)
+    # The ring falls outside the image only at the map's edges: zero it there (unfold's padding).
+    h, w = full_hw
+    ring = torch.arange(WIN1, device=half.device) - 1
+    ok_y = ((8 * r)[:, None] + ring >= 0) & ((8 * r)[:, None] + ring < h)
+    ok_x = ((8 * c)[:, None] + ring >= 0) & ((8 * c)[:, None] + ring < w)
+    return win * (ok_y[:, :, None] & ok_x[:, None, :])[..., None].to(win.dtype)
+
+
+def pixel_matrix(w0: torch.Tensor, w1: torch.Tensor, pixel_dim: int) -> torch.Tensor:
+    """(M, 64, 64) pixel-level dual-softmax between the 8x8 window of image 0 and the 10x10 window
+    of image 1 (ring dropped after the softmax), on the first `pixel_dim` channels."""
+    f0 = at_least_fp32(w0[..., :pixel_dim])
+    f1 = at_least_fp32(w1[..., :pixel_dim])
+    # Each side is divided by sqrt of the full fine width (64), not of pixel_dim.
+    s = torch.einsum("mlc,mrc->mlr", f0, f1) / w0.shape[-1]
+    p = torch.softmax(s, 1) * torch.softmax(s, 2)  # (M, 64, 100)
+    return p.unflatten(2, (WIN1, WIN1))[:, :, 1:-1, 1:-1].flatten(2)
+
+
+def subpixel_patch(w0: torch.Tensor, w1: torch.Tensor, m: torch.Tensor, l: torch.Tensor, r: torch.Tensor,
+                   pixel_dim: int) -> torch.Tensor:
+    """(K, 9) raw correlations of pixel `l` of window 0 with the 3x3 block of window 1 centred on
+    inner pixel `r` (row-major, dy outer), on the channels after `pixel_dim`."""
+    f0 = at_least_fp32(w0[m, l, pixel_dim:])  # (K, c)
+    d = torch.arange(-1, 2, device=w0.device)
+    ry, rx = r // WIN + 1, r % WIN + 1  # position in the 10x10 grid
+    idx = ((ry[:, None] + d)[:, :, None] * WIN1 + (rx[:, None] + d)[:, None, :]).flatten(1)  # (K, 9)
+    f1 = at_least_fp32(w1[m[:, None], idx, pixel_dim:])  # (K, 9, c)
+    return torch.einsum("kc,knc->kn", f0, f1) / f1.shape[-1] ** 0.5
+
+
+class MinGRUStep(nn.Module):
+    """One MinGRU time step: gates from the input only, h = (1 - z) h_prev + z g(h~)."""
+
+    def __init__(self, dim_in: int, hidden: int) -> None:
+        super().__init__()
+        self.gates = nn.Linear(dim_in, 2 * hidden, bias=False)
+
+    @staticmethod
+    def g(a: torch.Tensor) -> torch.Tensor:
+        """Positive candidate state: a + 0.5 for a >= 0, sigmoid(a) below (continuous at 0)."""
+        return torch.where(a >= 0, a + 0.5, torch.sigmoid(a))
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor | None) -> torch.Tensor:
+        a, k = self.gates(x).chunk(2, dim=-1)
+        z = torch.sigmoid(k)
+        return z * self.g(a) if h is None else (1 - z) * h + z * self.g(a)
+
+
+class MinGRUHead(nn.Module):
+    """Sub-pixel head: `steps` MinGRU iterations with their own weights on the 9 correlations,
+    then tanh -> (dx, dy) in [-1, 1] px for the image-1 point."""
+
+    def __init__(self, steps: int = 4, dim_in: int = 9, hidden: int = 16) -> None:
+        super().__init__()
+        self.inp = nn.ModuleList(nn.Linear(dim_in, dim_in) for _ in range(steps))
+        self.cells = nn.ModuleList(MinGRUStep(dim_in, hidden) for _ in range(steps))
+        self.post = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(steps))
+        self.out = nn.Linear(hidden, 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = None
+        for inp, cell, post in zip(self.inp, self.cells, self.post):
+            x = inp(x)
+            h = post(cell(x, h))
+        return torch.tanh(self.out(F.leaky_relu(h, 0.1)))
+
+
+@dataclass(frozen=True)
+class FineResult:
+    conf_f: torch.Tensor  # (M, 64, 64) pixel-level dual softmax
+    idx_l: torch.Tensor  # (M,) argmax pixel in the 8x8 window of image 0 (row-major)
+    idx_r: torch.Tensor  # (M,) argmax pixel in the 8x8 window of image 1
+    offset: torch.Tensor  # (M, 2) MinGRU (dx, dy) in [-1, 1] at the argmax
+    offset_tf: torch.Tensor | None  # (K, 2) MinGRU output on teacher-forced (m, l, r) triples
+
+
+def fine_match(head: MinGRUHead, w0: torch.Tensor, w1: torch.Tensor, pixel_dim: int,
+               teacher: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> FineResult:
+    """Pixel-level argmax and sub-pixel offsets for windows w0 (M, 8, 8, C) and w1 (M, 10, 10, C)."""
+    w0, w1 = w0.flatten(1, 2), w1.flatten(1, 2)
+    m = len(w0)
+    conf_f = pixel_matrix(w0, w1, pixel_dim)
+    if m:
+        best = conf_f.flatten(1).argmax(dim=1)
+    else:
+        best = torch.zeros(0, dtype=torch.long, device=w0.device)
+    idx_l, idx_r = best // (WIN * WIN), best % (WIN * WIN)
+    ids = torch.arange(m, device=w0.device)
+    offset = head(subpixel_patch(w0, w1, ids, idx_l, idx_r, pixel_dim))
+    offset_tf = None
+    if teacher is not None:
+        offset_tf = head(subpixel_patch(w0, w1, *teacher, pixel_dim))
+    return FineResult(conf_f, idx_l, idx_r, offset, offset_tf)

@@ -1,0 +1,138 @@
+"""LiteSAM behind the `Matcher` interface: numpy uint8 images in, `Matches` in their pixels out.
+
+Images of any size are optionally shrunk (long side <= max_size), zero-padded at the bottom/
+right to multiples of 32 and matched with the padding masked out (attention, border removal and
+matching use only the valid region), then points are scaled back (see geometry.py).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from matcher.base import Matcher, Matches
+from matcher.litesam.geometry import padded_size, resized_size
+from matcher.litesam.model import DEFAULT_CONFIG, MODES, LiteSAM, LiteSAMConfig
+from matcher.litesam.weights import load_weights, read_config
+from nav.errors import ConfigError, MatcherError, WeightsError
+from nav.validate import finite
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "litesam_ortho.safetensors"
+PRECISIONS = ("fp32", "bf16")
+MIN_SIDE = 64  # 8 coarse cells: the 2-cell border removal leaves nothing matchable below this
+
+
+def build_litesam(weights: str | Path | None = None, *, seed: int = 0, config: LiteSAMConfig | None = None,
+                  reparameterize: bool = True) -> LiteSAM:
+    """A LiteSAM in eval mode: from a safetensors file (default: the shipped ortho weights), or
+    `weights="random"` for a seeded random init (tests, benchmarks; it matches nothing useful).
+    `reparameterize` folds the backbone for inference (the default)."""
+    if weights is None:
+        weights = DEFAULT_WEIGHTS
+        if not weights.is_file():
+            raise WeightsError(f"LiteSAM weights not found at {weights}: they are produced by "
+                               "`orthonav train-matcher` (or pass weights=PATH, or weights='random' for a random init)")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"litesam.seed: expected a non-negative integer, got {seed!r}")
+    if not isinstance(weights, (str, Path)):
+        raise WeightsError(f"litesam.weights: expected a path, 'random' or None, got {weights!r}")
+    if weights == "random":
+        gen_state = torch.random.get_rng_state()
+        torch.manual_seed(seed)
+        try:
+            model = LiteSAM(config or DEFAULT_CONFIG)
+        finally:
+            torch.random.set_rng_state(gen_state)
+        model.eval()
+        return model.reparameterize() if reparameterize else model
+    path = Path(weights)
+    model = LiteSAM(config or read_config(path)).eval()
+    if reparameterize:
+        model.reparameterize()
+    return load_weights(model, path).eval()
+
+
+def _bf16_supported(device: torch.device) -> bool:
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and torch.cpu._is_avx512_bf16_supported()
+
+
+class LiteSAMMatcher(Matcher):
+    """LiteSAM semi-dense matcher.
+
+    mode "full" (dual softmax; conf = dual-softmax probability of the coarse match) or "opt"
+    (raw logits, cheaper; conf = sigmoid(S - threshold), S the raw logit, so 0.5 at the
+    threshold). precision "fp32" or "bf16" (autocast; CPUs with AVX512-BF16/AMX, or CUDA).
+    num_threads sets torch's process-wide intra-op thread count.
+    """
+
+    name = "litesam"
+
+    def __init__(self, weights: str | Path | None = None, mode: str = "full", precision: str = "fp32",
+                 device: str | None = None, threshold: float | None = None, max_size: int | None = None,
+                 num_threads: int | None = None, seed: int = 0) -> None:
+        if mode not in MODES:
+            raise ConfigError(f"litesam.mode: expected one of {MODES}, got {mode!r}")
+        if precision not in PRECISIONS:
+            raise ConfigError(f"litesam.precision: expected one of {PRECISIONS}, got {precision!r}")
+        if max_size is not None and (isinstance(max_size, bool) or not isinstance(max_size, int) or max_size < MIN_SIDE):
+            raise ConfigError(f"litesam.max_size: expected an integer >= {MIN_SIDE} or None, got {max_size!r}")
+        if num_threads is not None:
+            if isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1:
+                raise ConfigError(f"litesam.num_threads: expected a positive integer or None, got {num_threads!r}")
+            torch.set_num_threads(num_threads)
+        try:
+            self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        except (RuntimeError, TypeError) as exc:
+            raise ConfigError(f"litesam.device: {device!r} is not a torch device ({exc})") from None
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise MatcherError(f"litesam.device: {device!r} requested but CUDA is not available")
+        if precision == "bf16" and not _bf16_supported(self.device):
+            raise MatcherError(f"litesam.precision: bf16 is not supported on {self.device} here (use 'fp32')")
+        self.mode, self.precision, self.max_size = mode, precision, max_size
+        model = build_litesam(weights, seed=seed)
+        cfg = model.config
+        if threshold is None:
+            threshold = cfg.thr if mode == "full" else cfg.thr_opt
+        threshold = finite(threshold, "litesam.threshold", ConfigError)
+        if mode == "full" and not 0 <= threshold < 1:
+            raise ConfigError(f"litesam.threshold: full mode thresholds a probability, expected [0, 1), got {threshold}")
+        self.threshold = threshold
+        self.model = model.to(self.device, memory_format=torch.channels_last).eval()
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if self.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def prepare(self, img: np.ndarray, name: str) -> tuple[torch.Tensor, tuple[int, int], np.ndarray]:
+        """(padded (1, 1, H, W) tensor in [0, 1], valid (h, w), point scale (sx, sy) back to `img`)."""
+        h, w = img.shape
+        if min(h, w) < MIN_SIDE:
+            raise MatcherError(f"{name}: LiteSAM needs at least {MIN_SIDE}x{MIN_SIDE} pixels, got {w}x{h}")
+        hr, wr = resized_size(h, w, self.max_size)
+        if (hr, wr) != (h, w):
+            img = cv2.resize(img, (wr, hr), interpolation=cv2.INTER_AREA)
+        hp, wp = padded_size(hr, wr)
+        x = torch.zeros(1, 1, hp, wp)
+        x[0, 0, :hr, :wr] = torch.from_numpy(img).float().div_(255.0)
+        x = x.to(self.device).contiguous(memory_format=torch.channels_last)
+        return x, (hr, wr), np.array([w / wr, h / hr])
+
+    def _match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
+        x0, v0, s0 = self.prepare(img0, f"{self.name}.match img0")
+        x1, v1, s1 = self.prepare(img1, f"{self.name}.match img1")
+        batch = {"image0": x0, "image1": x1, "valid0": v0, "valid1": v1}
+        with torch.inference_mode(), self._autocast():
+            out = self.model(batch, mode=self.mode, thr=self.threshold)
+        k0 = out["mkpts0"].double().cpu().numpy() * s0
+        k1 = out["mkpts1"].double().cpu().numpy() * s1
+        conf = out["mconf"].double().cpu().numpy()
+        if self.mode == "opt":
+            conf = 1.0 / (1.0 + np.exp(-(conf - self.threshold)))
+        return Matches(k0, k1, conf)
