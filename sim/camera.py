@@ -255,14 +255,22 @@ class CameraRenderer:
         a = self.map.level_transform(level) @ self.map.ne_to_pixel
         gx = a[0, 0] * n + a[0, 1] * e + a[0, 2]
         gy = a[1, 0] * n + a[1, 1] * e + a[1, 2]
-        grid = np.stack([gx, gy], axis=-1).astype(np.float32)
-        grid[~hits] = np.nan
-        full = cv2.resize(grid, (self._gw * s, self._gh * s), interpolation=cv2.INTER_LINEAR)[s : s + h, s : s + w]
         src = self._source(level)
         lh, lw = src.shape[:2]
+        # Index convention for cv2 (pixel centres at integers); the shift commutes with resizing.
+        grid = np.stack([gx - 0.5, gy - 0.5], axis=-1).astype(np.float32)
+        inside = hits & (grid[..., 0] >= -0.5) & (grid[..., 0] <= lw - 0.5) & (grid[..., 1] >= -0.5) & (grid[..., 1] <= lh - 0.5)
+        grid[~hits] = np.nan
+        full = cv2.resize(grid, (self._gw * s, self._gh * s), interpolation=cv2.INTER_LINEAR)[s : s + h, s : s + w]
         mx, my = full[..., 0], full[..., 1]
-        valid = (mx >= 0) & (mx <= lw) & (my >= 0) & (my <= lh)  # NaN compares False
-        image = cv2.remap(src, np.nan_to_num(mx - 0.5, nan=-1e4), np.nan_to_num(my - 0.5, nan=-1e4), cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)  # fmt: skip
+        if inside.all():
+            # Bilinear interpolation stays inside the hull of its grid points: all pixels on the map.
+            valid = np.ones((h, w), bool)
+        else:
+            valid = (mx >= -0.5) & (mx <= lw - 0.5) & (my >= -0.5) & (my <= lh - 0.5)  # NaN compares False
+            if not hits.all():
+                full = np.nan_to_num(full, nan=-1e4)
+        # One two-channel map: faster than separate x/y maps (no strided copies).
+        image = cv2.remap(src, full, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         frame = self._finish(image, valid, t)
-        return Rendered(frame, pose, level, gsd, "dem", level_xy=full)
+        return Rendered(frame, pose, level, gsd, "dem", level_xy=full + np.float32(0.5))

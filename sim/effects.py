@@ -250,6 +250,17 @@ class MotionBlur:
         return cv2.filter2D(img, -1, motion_blur_kernel(self.length_px, self.angle_deg), borderType=cv2.BORDER_REFLECT)
 
 
+def _normals_f32(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Standard normals by Box–Muller on float32 uniforms, several times faster than
+    Generator.standard_normal for a full frame (SIMD log/sin/cos); float32 uniforms cap the
+    tails at ~5.8 sigma, irrelevant for image noise."""
+    n = int(np.prod(shape))
+    u = rng.random((2, (n + 1) // 2), dtype=np.float32)
+    r = np.sqrt(-2.0 * np.log1p(-u[0]))  # 1 - u in (0, 1]: log is finite
+    theta = np.float32(2.0 * np.pi) * u[1]
+    return np.concatenate([r * np.cos(theta), r * np.sin(theta)])[:n].reshape(shape)
+
+
 @dataclass(frozen=True)
 class SensorNoise:
     """Read noise (Gaussian, `read_sigma` DN) plus shot noise with variance `shot_gain` * I
@@ -266,7 +277,7 @@ class SensorNoise:
         return self.read_sigma > 0 or self.shot_gain > 0
 
     def __call__(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        z = rng.standard_normal(img.shape, dtype=np.float32)
+        z = _normals_f32(rng, img.shape)
         if self.shot_gain > 0:
             sigma = np.sqrt(np.maximum(img, 0.0) * self.shot_gain + self.read_sigma**2)
             return img + z * sigma
