@@ -467,10 +467,16 @@ class SensorSuite:
         elif truth.t <= prev.t:
             raise SimError(f"sensors: truth time must increase; got t={truth.t} after t={prev.t}")
         out = []
+        between: dict[float, TruthState] = {}  # interpolated states, shared by sensors with the same stamp
         for order, s in enumerate(self.sensors):
             while s.clock.due(truth.t):
                 stamp = s.clock.next_time
-                state = replace(truth, t=stamp) if prev is None or abs(stamp - truth.t) <= TIME_TOL_S else interpolate_truth(prev, truth, stamp)
+                # Within TIME_TOL_S of a stamp the truth itself serves (the sensor stamps its
+                # message with the exact stamp from its clock).
+                if prev is None or abs(stamp - truth.t) <= TIME_TOL_S:
+                    state = truth
+                else:
+                    state = between.get(stamp) or between.setdefault(stamp, interpolate_truth(prev, truth, stamp))
                 msg = s.sample(state)
                 if msg is not None:
                     out.append((stamp, order, s.name, msg))
