@@ -27,18 +27,10 @@ from nav.camera import PinholeCamera  # noqa: E402
 from nav.maps import load_map  # noqa: E402
 from nav.rotation import quat_from_euler  # noqa: E402
 from sim.camera import CameraConfig, CameraRenderer  # noqa: E402
-from sim.effects import Clouds, ColorShift, EffectsConfig, Haze, Jpeg, MotionBlur, Photometric, SensorNoise  # noqa: E402
+from sim.effects import EffectsConfig, effects_preset  # noqa: E402
 
-# A representative "everything on" appearance (what a hard scenario would use).
-FULL_EFFECTS = EffectsConfig(
-    color=ColorShift(6.0, 1.1, 0.5),
-    photometric=Photometric(0.05, 0.9, 1.1),
-    clouds=Clouds(coverage=0.25, shadow_strength=0.4),
-    haze=Haze(transmission=0.75),
-    blur=MotionBlur(3.0, 20.0),
-    noise=SensorNoise(2.0, 0.3),
-    jpeg=Jpeg(75),
-)
+# "All effects on": the harsh preset.
+FULL_EFFECTS = effects_preset("harsh")
 
 
 @dataclass(frozen=True)

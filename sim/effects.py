@@ -367,6 +367,30 @@ _TYPES = {"color": ColorShift, "photometric": Photometric, "clouds": Clouds, "ha
           "blur": MotionBlur, "noise": SensorNoise, "jpeg": Jpeg}  # fmt: skip
 
 
+# Named configurations (scenarios refer to them by name; `harsh` is what the render benchmark
+# times as "all effects on").
+EFFECT_PRESETS: dict[str, EffectsConfig] = {
+    "off": EffectsConfig(),
+    "mild": EffectsConfig(photometric=Photometric(0.03, 0.95, 1.05), haze=Haze(transmission=0.9), noise=SensorNoise(1.0, 0.1), jpeg=Jpeg(90)),
+    "harsh": EffectsConfig(
+        color=ColorShift(6.0, 1.1, 0.5),
+        photometric=Photometric(0.05, 0.9, 1.1),
+        clouds=Clouds(coverage=0.25, shadow_strength=0.4),
+        haze=Haze(transmission=0.75),
+        blur=MotionBlur(3.0, 20.0),
+        noise=SensorNoise(2.0, 0.3),
+        jpeg=Jpeg(75),
+    ),
+}
+
+
+def effects_preset(name: str) -> EffectsConfig:
+    try:
+        return EFFECT_PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"effects.preset: unknown preset {name!r}; expected one of {sorted(EFFECT_PRESETS)}") from None
+
+
 # -- random configs for training -----------------------------------------------------------
 
 
@@ -454,4 +478,5 @@ def random_effects(rng: np.random.Generator, ranges: EffectRanges = EffectRanges
 __all__ = [
     "ColorShift", "Photometric", "Clouds", "Haze", "MotionBlur", "SensorNoise", "Jpeg",
     "EffectsConfig", "EffectRanges", "random_effects", "fractal_noise", "motion_blur_kernel",
+    "EFFECT_PRESETS", "effects_preset",
 ]  # fmt: skip

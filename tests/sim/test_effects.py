@@ -21,19 +21,12 @@ from sim.effects import (
     MotionBlur,
     Photometric,
     SensorNoise,
+    effects_preset,
     motion_blur_kernel,
     random_effects,
 )
 
-FULL = EffectsConfig(
-    color=ColorShift(8.0, 1.2, 0.6),
-    photometric=Photometric(0.05, 0.9, 1.1),
-    clouds=Clouds(coverage=0.3, shadow_strength=0.4),
-    haze=Haze(transmission=0.7),
-    blur=MotionBlur(4.0, 30.0),
-    noise=SensorNoise(2.0, 0.3),
-    jpeg=Jpeg(70),
-)
+FULL = effects_preset("harsh")
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +63,7 @@ def test_off_is_identity(photo):
 
 
 def test_deterministic_per_seed_and_shape_preserved(photo):
+    assert all(FULL.__dict__[f.name].active for f in fields(EffectsConfig))  # every effect is exercised
     a, b, c = FULL.apply(photo, rng(1)), FULL.apply(photo, rng(1)), FULL.apply(photo, rng(2))
     assert a.shape == photo.shape and a.dtype == np.uint8
     assert np.array_equal(a, b) and not np.array_equal(a, c)
@@ -219,6 +213,7 @@ def test_random_effects_seeded_within_ranges():
         (lambda: EffectsConfig().apply(np.zeros((4, 4), np.float32), rng()), "effects.apply"),
         (lambda: EffectsConfig().apply(np.zeros((4, 4), np.uint8), 0), "effects.apply"),
         (lambda: random_effects(1), "random_effects"),
+        (lambda: effects_preset("stormy"), "effects.preset"),
     ],
 )
 def test_bad_config_names_the_field(make, field):
