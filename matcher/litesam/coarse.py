@@ -110,12 +110,19 @@ def coarse_match(f0: torch.Tensor, f1: torch.Tensor, shape0: tuple[int, int], sh
         else:
             dt = low_precision or at_least_fp32(f0).dtype
             s = similarity(f0.to(dt), f1.to(dt), temperature)
+        pad0, pad1 = not bool(inside0.all()), not bool(inside1.all())
         low = torch.finfo(s.dtype).min  # padded cells can never win a row or a column
-        if not bool(inside0.all()):
+        if pad0:
             s[:, ~inside0] = low
-        if not bool(inside1.all()):
+        if pad1:
             s[:, :, ~inside1] = low
-        conf = torch.softmax(s, 1) * torch.softmax(s, 2) if mode == "full" else s
+        conf = s
+        if mode == "full":
+            conf = torch.softmax(s, 1) * torch.softmax(s, 2)
+            if pad0:  # a padded row against padded columns would otherwise hold 1/(L0 L1)
+                conf[:, ~inside0] = 0.0
+            if pad1:
+                conf[:, :, ~inside1] = 0.0
     b, i, j, mconf = mutual_nearest(conf, thr, cell_mask(shape0, valid0, border, dev), cell_mask(shape1, valid1, border, dev))
     mconf = at_least_fp32(mconf)
     is_gt = torch.zeros(len(b), dtype=torch.bool, device=dev)

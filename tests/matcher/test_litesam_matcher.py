@@ -1,0 +1,100 @@
+"""LiteSAMMatcher: any image size in, points in the given images' pixels out."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from matcher.base import Matches
+from matcher.litesam import LiteSAMMatcher
+from nav.errors import ConfigError, MatcherError, WeightsError
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def matcher() -> LiteSAMMatcher:
+    return LiteSAMMatcher(weights="random", device="cpu")
+
+
+def _img(h: int, w: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (h, w), dtype=np.uint8)
+
+
+def test_prepare_pads_bottom_right_and_keeps_pixels(matcher):
+    img = _img(250, 333, 0)
+    x, valid, scale = matcher.prepare(img, "img")
+    assert x.shape == (1, 1, 256, 352) and valid == (250, 333) and scale.tolist() == [1.0, 1.0]
+    assert torch.equal(x[0, 0, :250, :333], torch.from_numpy(img).float() / 255)
+    assert float(x[0, 0, 250:].abs().max()) == 0.0 and float(x[0, 0, :, 333:].abs().max()) == 0.0
+    assert x.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_prepare_resizes_to_max_size():
+    m = LiteSAMMatcher(weights="random", device="cpu", max_size=320)
+    x, valid, scale = m.prepare(_img(480, 640, 1), "img")
+    assert valid == (240, 320) and x.shape == (1, 1, 256, 320)
+    assert scale.tolist() == [2.0, 2.0]
+
+
+@pytest.mark.parametrize("max_size", [None, 320])
+def test_keypoints_of_any_size_land_inside_the_given_images(matcher, max_size):
+    """Every matchable cell of an odd-size pair, refined, mapped back: inside both images."""
+    m = matcher if max_size is None else LiteSAMMatcher(weights="random", device="cpu", max_size=max_size)
+    img0, img1 = _img(250, 333, 2), _img(480, 640, 3)
+    x0, v0, s0 = m.prepare(img0, "img0")
+    x1, v1, s1 = m.prepare(img1, "img1")
+    w0c, w1c = x0.shape[3] // 8, x1.shape[3] // 8
+    rows0, cols0 = (v0[0] // 32) * 4, (v0[1] // 32) * 4
+    cells = torch.tensor([r * w0c + c for r in range(2, rows0 - 2) for c in range(2, cols0 - 2)])
+    j = torch.randint(0, (v1[0] // 32 * 4 - 4) * (v1[1] // 32 * 4 - 4), (len(cells),), generator=torch.Generator().manual_seed(0))
+    cols1 = v1[1] // 32 * 4 - 4
+    j = (j // cols1 + 2) * w1c + (j % cols1 + 2)
+    ids = (torch.zeros_like(cells), cells, j)
+    with torch.inference_mode():
+        out = m.model({"image0": x0, "image1": x1, "valid0": v0, "valid1": v1}, coarse_ids=ids)
+    k0 = out["mkpts0"].double().numpy() * s0
+    k1 = out["mkpts1"].double().numpy() * s1
+    for k, (h, w) in ((k0, img0.shape), (k1, img1.shape)):
+        assert np.all(k >= 0) and np.all(k[:, 0] < w) and np.all(k[:, 1] < h)
+    # image-0 points are pixel centres of the resized image, mapped back by the scale
+    centred = k0 / s0 - 0.5
+    assert np.allclose(centred, np.round(centred), atol=1e-6)
+
+
+def test_match_runs_on_odd_sizes_and_returns_matches(matcher):
+    img0, img1 = _img(250, 333, 4), _img(480, 640, 5)
+    res = matcher.match(img0, img1)
+    assert isinstance(res, Matches)
+    assert res.kpts0.shape == res.kpts1.shape == (len(res), 2) and res.conf.shape == (len(res),)
+    assert np.all((res.conf >= 0) & (res.conf <= 1))
+    again = matcher.match(img0, img1)
+    assert np.array_equal(res.kpts0, again.kpts0) and np.array_equal(res.conf, again.conf)
+
+
+@pytest.mark.skipif(not torch.cpu._is_avx512_bf16_supported(), reason="CPU without AVX512-BF16")
+def test_bf16_opt_mode_runs():
+    m = LiteSAMMatcher(weights="random", device="cpu", mode="opt", precision="bf16")
+    assert m.threshold == 25.0
+    res = m.match(_img(160, 224, 6), _img(160, 224, 7))
+    assert isinstance(res, Matches)
+
+
+def test_bad_options_and_images_raise(matcher, tmp_path):
+    with pytest.raises(ConfigError, match="mode"):
+        LiteSAMMatcher(weights="random", mode="fast")
+    with pytest.raises(ConfigError, match="precision"):
+        LiteSAMMatcher(weights="random", precision="fp16")
+    with pytest.raises(ConfigError, match="threshold"):
+        LiteSAMMatcher(weights="random", threshold=2.0)
+    with pytest.raises(ConfigError, match="max_size"):
+        LiteSAMMatcher(weights="random", max_size=16)
+    with pytest.raises(ConfigError, match="num_threads"):
+        LiteSAMMatcher(weights="random", num_threads=0)
+    with pytest.raises(WeightsError, match="missing.safetensors"):
+        LiteSAMMatcher(weights=tmp_path / "missing.safetensors")
+    with pytest.raises(MatcherError, match="at least 64x64"):
+        matcher.match(_img(40, 200, 8), _img(128, 128, 9))
+    with pytest.raises(MatcherError, match="uint8"):
+        matcher.match(np.zeros((128, 128), np.float32), _img(128, 128, 9))
