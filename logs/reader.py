@@ -86,7 +86,8 @@ def read_flight(path: str | Path, recover: bool = False) -> Flight:
     """Read a recording made by `logs.recorder.Recorder`.
 
     Raises LogError for a missing file, a file that is not an orthonav MCAP, and (unless
-    `recover`) one that is truncated or corrupt."""
+    `recover`) one that is truncated or corrupt; that error's `partial` attribute holds the
+    readable prefix as a Flight."""
     p = Path(path)
     if not p.is_file():
         raise LogError(f"{p}: no such recording")
@@ -111,9 +112,11 @@ def read_flight(path: str | Path, recover: bool = False) -> Flight:
     flight = state.finish()
     if problem is not None:
         n = len(flight.timeline)
-        if not recover:
-            raise LogError(f"{p}: {problem}; {n} messages before that are readable with read_flight(..., recover=True)")
         flight.truncated, flight.problem = True, problem
+        if not recover:
+            err = LogError(f"{p}: {problem}; {n} messages before that are readable with read_flight(..., recover=True)")
+            err.partial = flight  # the readable prefix, for callers that want it anyway
+            raise err
         warnings.warn(f"{p}: {problem}; returning the {n} messages before it", TruncatedLogWarning, stacklevel=2)
     return flight
 

@@ -104,6 +104,8 @@ def test_truncated_file_gives_error_or_prefix(tmp_path, frame, make_run, same_me
     with pytest.raises(LogError, match=r"truncated or corrupt at byte \d+ of \d+.*recover=True") as strict:
         read_flight(cut)
     assert str(cut) in str(strict.value)
+    assert strict.value.partial.truncated
+    _assert_prefix(strict.value.partial.timeline, msgs, same_message)
     with pytest.warns(TruncatedLogWarning, match="returning the"):
         flight = read_flight(cut, recover=True)
     assert flight.truncated and flight.problem.startswith("truncated or corrupt")
