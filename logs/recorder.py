@@ -91,6 +91,13 @@ class Recorder:
             self._file = open(self.path, "wb")
         except OSError as exc:
             raise LogError(f"{self.path}: cannot create the recording: {exc.strerror}") from exc
+        try:
+            self._start(frame, metadata or {}, chunk_size, compression)
+        except BaseException:
+            self._file.close()
+            raise
+
+    def _start(self, frame: LocalFrame, metadata: dict, chunk_size: int, compression: str) -> None:
         self._writer = McapWriter(_FlushingStream(self._file), chunk_size=chunk_size,
                                   compression=_COMPRESSION[compression])
         self._writer.start(profile="", library=f"orthonav {_version('orthonav')}; {LIBRARY_IDENTIFIER}")
@@ -113,9 +120,9 @@ class Recorder:
             "time": "log_time_ns = round(t * 1e9), t = seconds since the scenario start",
             "heights": "metres above the WGS84 ellipsoid (no geoid model)",
             "pose_frame": f"{s.POSE_FRAME_ID}: local NED at the frame origin; body FRD; quaternion body->NED",
-            "image_format": image_format,
+            "image_format": self.image_format,
         })
-        self.add_metadata("run", metadata or {})
+        self.add_metadata("run", metadata)
 
     # ------------------------------------------------------------------ public API
     def write(self, msg: Any) -> None:

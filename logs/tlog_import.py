@@ -158,14 +158,13 @@ def import_log(path: str | Path, *, frame: LocalFrame | None = None, gps_denied=
     positive(heading_sigma_rad, "import_log.heading_sigma_rad", ConfigError)
     if not p.is_file():
         raise LogError(f"{p}: no such log file")
-    data = p.read_bytes()
-    if not data:
+    if p.stat().st_size == 0:
         raise LogError(f"{p}: empty file")
     suffix = p.suffix.lower()
     if suffix == ".tlog":
-        kind, (raw, problem) = "tlog", _read_tlog(p, data, imu_instance, sigmas)
+        kind, (raw, problem) = "tlog", _read_tlog(p, p.read_bytes(), imu_instance, sigmas)
     elif suffix == ".bin":
-        kind, (raw, problem) = "dataflash", _read_dataflash(p, data, imu_instance, sigmas)
+        kind, (raw, problem) = "dataflash", _read_dataflash(p, imu_instance, sigmas)
     else:
         raise LogError(f"{p}: unknown log type {suffix!r}; expected .tlog (MAVLink telemetry) or .bin (DataFlash)")
     n_read = sum(raw.counts.values())
@@ -281,10 +280,12 @@ def _gps_raw_int(raw: _Raw, t: float, msg, sigmas: tuple) -> None:
 
 
 # --------------------------------------------------------------------------- .bin
-def _read_dataflash(path: Path, data: bytes, instance: int, sigmas: tuple) -> tuple[_Raw, str | None]:
-    if len(data) < 3 or data[:3] != b"\xa3\x95\x80":
+def _read_dataflash(path: Path, instance: int, sigmas: tuple) -> tuple[_Raw, str | None]:
+    with open(path, "rb") as f:
+        head = f.read(3)
+    if head != b"\xa3\x95\x80":
         raise LogError(f"{path}: not an ArduPilot DataFlash log: it must start with a FMT record (A3 95 80), "
-                       f"starts with {data[:3].hex(' ') or 'nothing'}")
+                       f"starts with {head.hex(' ')}")
     chatter = io.StringIO()
     with contextlib.redirect_stderr(chatter), contextlib.redirect_stdout(chatter):
         try:
@@ -293,7 +294,7 @@ def _read_dataflash(path: Path, data: bytes, instance: int, sigmas: tuple) -> tu
             raise LogError(f"{path}: DataFlash log does not parse: {type(exc).__name__}: {exc}") from exc
         try:
             records = list(iter(lambda: reader.recv_match(type=_BIN_WANTED), None))
-            problem = _dataflash_tail_problem(reader, len(data))
+            problem = _dataflash_tail_problem(reader, reader.data_len)
         finally:
             reader.close()
     raw = _Raw()
