@@ -6,8 +6,9 @@ calls pymap3d/pyproj, so frame conventions live in one place.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 import pymap3d
@@ -48,11 +49,34 @@ class LocalFrame:
         )
         return np.stack(np.broadcast_arrays(n, e, d), axis=-1)
 
+    @cached_property
+    def origin_ecef_m(self) -> np.ndarray:
+        """ECEF (WGS84) position of the origin, metres."""
+        return np.array(pymap3d.geodetic2ecef(self.lat0_deg, self.lon0_deg, self.h0_m), dtype=np.float64)
+
+    @cached_property
+    def ecef_to_ned_rotation(self) -> np.ndarray:
+        """3x3 C with v_ned = C @ v_ecef (axes of this frame; constant, so simulators can map
+        ECEF states into the frame with one matrix product instead of a geodetic round trip)."""
+        return ecef_to_ned_rotation(self.lat0_deg, self.lon0_deg)
+
+    def ecef_to_ned(self, p_ecef_m) -> np.ndarray:
+        """(..., 3) NED metres of ECEF points (the same map as `geodetic_to_ned`)."""
+        return (np.asarray(p_ecef_m, dtype=np.float64) - self.origin_ecef_m) @ self.ecef_to_ned_rotation.T
+
     def ned_to_geodetic(self, ned) -> np.ndarray:
         """(..., 3) latitude deg, longitude deg, height m of NED points."""
         ned = np.asarray(ned, dtype=np.float64)
         lat, lon, h = pymap3d.ned2geodetic(ned[..., 0], ned[..., 1], ned[..., 2], self.lat0_deg, self.lon0_deg, self.h0_m)
         return np.stack(np.broadcast_arrays(lat, lon, h), axis=-1)
+
+
+def ecef_to_ned_rotation(lat_deg: float, lon_deg: float) -> np.ndarray:
+    """3x3 C with v_ned = C @ v_ecef for the NED axes at a geodetic (not geocentric) latitude
+    and longitude in degrees (scalar math: it runs once per simulator step)."""
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+    return np.array([[-sl * co, -sl * so, cl], [-so, co, 0.0], [-cl * co, -cl * so, -sl]])
 
 
 @lru_cache(maxsize=32)

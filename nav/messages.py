@@ -11,6 +11,7 @@ the field; they are cheap enough for 200 Hz streams.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,7 +21,7 @@ from nav.errors import MeasurementError
 
 def _vec(obj, name: str, size: int = 3) -> None:
     value = np.asarray(getattr(obj, name), dtype=np.float64)
-    if value.shape != (size,) or not np.all(np.isfinite(value)):
+    if value.shape != (size,) or not np.isfinite(value).all():
         raise MeasurementError(f"{type(obj).__name__}.{name}: expected {size} finite numbers, got {getattr(obj, name)!r}")
     object.__setattr__(obj, name, value)
 
@@ -30,7 +31,7 @@ def _mat(obj, name: str, size: int = 3, allow_none: bool = False) -> None:
     if raw is None and allow_none:
         return
     value = np.asarray(raw, dtype=np.float64)
-    if value.shape != (size, size) or not np.all(np.isfinite(value)):
+    if value.shape != (size, size) or not np.isfinite(value).all():
         raise MeasurementError(f"{type(obj).__name__}.{name}: expected a finite {size}x{size} matrix, got shape {value.shape}")
     object.__setattr__(obj, name, value)
 
@@ -41,7 +42,7 @@ def _time(obj, name: str = "t") -> None:
         t = float(t)
     except (TypeError, ValueError):
         raise MeasurementError(f"{type(obj).__name__}.{name}: expected a time in seconds, got {t!r}") from None
-    if not np.isfinite(t):
+    if not math.isfinite(t):
         raise MeasurementError(f"{type(obj).__name__}.{name}: expected a finite time, got {t}")
     object.__setattr__(obj, name, t)
 
@@ -52,7 +53,7 @@ def _scalar(obj, name: str, positive: bool = False) -> None:
         v = float(v)
     except (TypeError, ValueError):
         raise MeasurementError(f"{type(obj).__name__}.{name}: expected a number, got {v!r}") from None
-    if not np.isfinite(v) or (positive and v <= 0):
+    if not math.isfinite(v) or (positive and v <= 0):
         raise MeasurementError(f"{type(obj).__name__}.{name}: expected a {'positive' if positive else 'finite'} number, got {v}")
     object.__setattr__(obj, name, v)
 

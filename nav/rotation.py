@@ -7,6 +7,8 @@ Functions accept a single quaternion (4,) or a stack (N, 4).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -57,9 +59,34 @@ def quat_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
     return quat_normalize(q)
 
 
+def dcm_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """DCM C_nb (body->NED) from scalar ZYX Euler angles (rad), in scalar math for per-step use;
+    equal to quat_to_dcm(quat_from_euler(roll, pitch, yaw))."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array(
+        [
+            [cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
+            [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
+            [-sp, sr * cp, cr * cp],
+        ]
+    )
+
+
 def euler_from_quat(q: np.ndarray) -> np.ndarray:
     """(roll, pitch, yaw) in rad from a body->NED quaternion; yaw in (-pi, pi]."""
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape == (4,):  # scalar math for the per-step single-attitude case
+        w, x, y, z = q.tolist()
+        return np.array(
+            (
+                math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+                math.asin(min(max(2 * (w * y - z * x), -1.0), 1.0)),
+                math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)),
+            )
+        )
+    w, x, y, z = np.moveaxis(q, -1, 0)
     roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
     yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
@@ -80,22 +107,28 @@ def quat_to_dcm(q: np.ndarray) -> np.ndarray:
 
 
 def dcm_to_quat(c: np.ndarray) -> np.ndarray:
-    """Quaternion (w, x, y, z) from a single body->NED DCM (Shepperd's method, stable)."""
-    c = np.asarray(c, dtype=np.float64)
-    tr = np.trace(c)
+    """Quaternion (w, x, y, z) from a single body->NED DCM (Shepperd's method, stable).
+
+    Scalar float arithmetic: this runs once per simulator step, where numpy's per-call
+    overhead on 3x3 inputs dominated."""
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = np.asarray(c, dtype=np.float64).tolist()
+    tr = c00 + c11 + c22
     if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (c[2, 1] - c[1, 2]) / s, (c[0, 2] - c[2, 0]) / s, (c[1, 0] - c[0, 1]) / s]
-    elif c[0, 0] > c[1, 1] and c[0, 0] > c[2, 2]:
-        s = np.sqrt(1.0 + c[0, 0] - c[1, 1] - c[2, 2]) * 2
-        q = [(c[2, 1] - c[1, 2]) / s, 0.25 * s, (c[0, 1] + c[1, 0]) / s, (c[0, 2] + c[2, 0]) / s]
-    elif c[1, 1] > c[2, 2]:
-        s = np.sqrt(1.0 + c[1, 1] - c[0, 0] - c[2, 2]) * 2
-        q = [(c[0, 2] - c[2, 0]) / s, (c[0, 1] + c[1, 0]) / s, 0.25 * s, (c[1, 2] + c[2, 1]) / s]
+        s = math.sqrt(tr + 1.0) * 2
+        q = (0.25 * s, (c21 - c12) / s, (c02 - c20) / s, (c10 - c01) / s)
+    elif c00 > c11 and c00 > c22:
+        s = math.sqrt(1.0 + c00 - c11 - c22) * 2
+        q = ((c21 - c12) / s, 0.25 * s, (c01 + c10) / s, (c02 + c20) / s)
+    elif c11 > c22:
+        s = math.sqrt(1.0 + c11 - c00 - c22) * 2
+        q = ((c02 - c20) / s, (c01 + c10) / s, 0.25 * s, (c12 + c21) / s)
     else:
-        s = np.sqrt(1.0 + c[2, 2] - c[0, 0] - c[1, 1]) * 2
-        q = [(c[1, 0] - c[0, 1]) / s, (c[0, 2] + c[2, 0]) / s, (c[1, 2] + c[2, 1]) / s, 0.25 * s]
-    return quat_normalize(np.array(q))
+        s = math.sqrt(1.0 + c22 - c00 - c11) * 2
+        q = ((c10 - c01) / s, (c02 + c20) / s, (c12 + c21) / s, 0.25 * s)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if q[0] < 0:  # canonical sign (w >= 0), as quat_normalize
+        n = -n
+    return np.array((q[0] / n, q[1] / n, q[2] / n, q[3] / n))
 
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:

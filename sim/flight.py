@@ -1,0 +1,161 @@
+"""The flight loop: an aircraft, its autopilot and a navigation source, stepped together.
+
+`FlightSim.step()` advances one JSBSim step and returns the new `TruthState`; the autopilot
+runs every `steps_per_update` steps on whatever `nav_source` makes of the current truth (the
+truth itself by default; the closed-loop runner swaps in the estimator's output). The sensor
+and camera layers call `step()` and sample the truth they need; `run()` collects truth at a
+chosen decimation and builds a `TruthState` only on the steps it keeps (and at autopilot
+updates), which is what keeps long runs fast.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+from nav.errors import ConfigError
+from nav.geo import LocalFrame
+from nav.maps import load_map
+from nav.messages import TruthState
+from nav.orthomap import OrthoMap
+from nav.validate import non_negative, positive
+from sim.aircraft import DEFAULT_AIRCRAFT, DEFAULT_DT, Aircraft, StartState, vehicle_spec
+from sim.autopilot import Autopilot, NavInput, make_autopilot
+from sim.routes import FlightPath, Route
+from sim.wind import Wind
+
+NavSource = Callable[[TruthState], NavInput]
+
+# Distance a multirotor's path keeps from the map's edge by default (its cross-track error
+# stays well below this; a fixed-wing keeps its turn radius).
+MULTIROTOR_MARGIN_M = 10.0
+
+
+class FlightSim:
+    """Steps `aircraft` and `autopilot` in `frame`; see the module docstring."""
+
+    def __init__(
+        self,
+        aircraft: Aircraft,
+        autopilot: Autopilot,
+        frame: LocalFrame,
+        *,
+        nav_source: NavSource | None = None,
+    ) -> None:
+        ratio = 1.0 / (autopilot.rate_hz * aircraft.dt)
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ConfigError(
+                f"autopilot.rate_hz: {autopilot.rate_hz} Hz is not the JSBSim rate {1 / aircraft.dt:g} Hz "
+                "divided by a whole number"
+            )
+        self.aircraft = aircraft
+        self.autopilot = autopilot
+        self.frame = frame
+        self.nav_source: NavSource = nav_source or NavInput.from_truth
+        self.steps_per_update = int(round(ratio))
+        self.n_steps = 0
+        self.truth: TruthState = aircraft.state(frame)
+
+    @property
+    def t(self) -> float:
+        return self.truth.t
+
+    def _control(self, truth: TruthState) -> None:
+        self.aircraft.apply(self.autopilot.update(self.nav_source(truth)))
+
+    def step(self) -> TruthState:
+        """One JSBSim step (autopilot first when it is due); the truth after it."""
+        if self.n_steps % self.steps_per_update == 0:
+            self._control(self.truth)
+        self.aircraft.step()
+        self.n_steps += 1
+        self.truth = self.aircraft.state(self.frame)
+        return self.truth
+
+    def run(self, duration_s: float, sample_every: int = 1) -> list[TruthState]:
+        """Fly `duration_s` more seconds; the truth after every `sample_every`-th step."""
+        duration = non_negative(duration_s, "duration_s", ConfigError)
+        if isinstance(sample_every, bool) or not isinstance(sample_every, int) or sample_every < 1:
+            raise ConfigError(f"sample_every: expected a whole number of steps >= 1, got {sample_every!r}")
+        n = int(round(duration / self.aircraft.dt))
+        out: list[TruthState] = []
+        aircraft, frame, per = self.aircraft, self.frame, self.steps_per_update
+        for _ in range(n):
+            if self.n_steps % per == 0:
+                if self.truth.t != aircraft.t:  # skipped step: bring the truth up to date
+                    self.truth = aircraft.state(frame)
+                self._control(self.truth)
+            aircraft.step()
+            self.n_steps += 1
+            if self.n_steps % sample_every == 0:
+                self.truth = aircraft.state(frame)
+                out.append(self.truth)
+        if self.truth.t != aircraft.t:
+            self.truth = aircraft.state(frame)
+        return out
+
+    # -- construction -----------------------------------------------------------------------
+    @classmethod
+    def from_route(
+        cls,
+        route: Route,
+        ortho_map: OrthoMap | str = "autzen",
+        *,
+        aircraft: str = DEFAULT_AIRCRAFT,
+        speed_mps: float | None = None,
+        dt: float = DEFAULT_DT,
+        autopilot_hz: float = 50.0,
+        wind: Wind | None = None,
+        seed: int = 0,
+        margin_m: float | None = None,
+        nav_source: NavSource | None = None,
+    ) -> "FlightSim":
+        """Check `route` against the map and the vehicle, start the aircraft at the route's
+        first point heading along it (trimmed, or hovering), and follow it."""
+        spec = vehicle_spec(aircraft)
+        if not isinstance(route, Route):
+            raise ConfigError(f"route: expected a sim.routes.Route, got {type(route).__name__}")
+        the_map = load_map(ortho_map) if isinstance(ortho_map, str) else ortho_map
+        speed = spec.cruise_airspeed_mps if speed_mps is None else positive(speed_mps, "speed_mps", ConfigError)
+        turn_radius = spec.min_turn_radius_m(speed)
+        if route.min_radius_m < turn_radius:
+            raise ConfigError(
+                f"route {route.name!r}: turns of radius {route.min_radius_m:.0f} m are tighter than {aircraft}'s "
+                f"{turn_radius:.0f} m at {speed:.0f} m/s and {math.degrees(spec.max_bank_rad):.0f}° bank"
+            )
+        if margin_m is None:
+            margin_m = turn_radius if spec.kind == "fixed_wing" else MULTIROTOR_MARGIN_M
+        path = route.path(the_map, margin_m)
+        start = start_on_path(path, the_map, speed if spec.kind == "fixed_wing" else None)
+        terrain = the_map.ground_height if the_map.has_dem else None
+        plane = Aircraft(aircraft, start, dt=dt, wind=wind, seed=seed, terrain_height=terrain)
+        pilot = make_autopilot(spec, path, plane.trim, speed_mps=speed, rate_hz=autopilot_hz)
+        return cls(plane, pilot, the_map.frame, nav_source=nav_source)
+
+
+def start_on_path(path: FlightPath, ortho_map: OrthoMap, airspeed_mps: float | None) -> StartState:
+    """A start state at the path's first point, heading along its first segment."""
+    n, e, d, tn, te, _ = path.point_at(0.0)
+    lat, lon, h = ortho_map.frame.ned_to_geodetic([n, e, d]).tolist()
+    return StartState(
+        lat_deg=lat,
+        lon_deg=lon,
+        height_m=h,
+        heading_rad=math.atan2(te, tn),
+        airspeed_mps=airspeed_mps,
+        terrain_height_m=float(ortho_map.ground_height(n, e)),
+    )
+
+
+@dataclass(frozen=True)
+class FlightResult:
+    truth: list[TruthState]
+    sim: FlightSim
+
+
+def fly(route: Route, duration_s: float, ortho_map: OrthoMap | str = "autzen", *, sample_every: int = 1, **options) -> FlightResult:
+    """Fly `route` for `duration_s` seconds (options as `FlightSim.from_route`) and return the
+    truth after every `sample_every`-th JSBSim step, with the sim for inspection."""
+    sim = FlightSim.from_route(route, ortho_map, **options)
+    return FlightResult(sim.run(duration_s, sample_every), sim)
