@@ -41,3 +41,7 @@ class EstimatorError(OrthonavError):
 
 class LogError(OrthonavError):
     """A recording or log file is missing, truncated or malformed."""
+
+
+class MetricsError(OrthonavError):
+    """Inputs to a metric are inconsistent (lengths, NaN, non-monotonic time, empty)."""

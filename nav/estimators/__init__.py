@@ -1,0 +1,2 @@
+"""Estimators behind one interface (`Estimator`): the GTSAM factor graph (default) and an
+error-state EKF baseline."""

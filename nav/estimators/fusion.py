@@ -1,0 +1,351 @@
+"""The processing engine both estimators share: validation, time ordering behind a latency
+horizon, gating, counters, status, and the IMU-rate head prediction.
+
+Measurements are fused in capture-time order `max_latency_s` behind the newest IMU sample, so
+a fix that arrives late (AbsoluteFix.t_arrival > t) still lands at its capture time: the
+backend (factor graph or filter) is propagated exactly to that time, splitting the IMU
+sample that spans it. `estimate(t)` forks the backend at the horizon and IMU-predicts the
+buffered samples up to t (cached, so a call per IMU sample costs one step).
+
+A backend implements the `Backend` protocol; any exception it raises (a GTSAM
+RuntimeError, a LinAlgError) turns the estimator `failed` with the message, it never
+escapes `push` or `estimate`.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+from abc import ABC, abstractmethod
+from collections import deque
+
+import numpy as np
+
+from nav.errors import EstimatorError
+from nav.estimators import base
+from nav.estimators.base import Estimator, EstimatorConfig, MeasurementLog, NisRecord, PriorInit, Relocalization
+from nav.estimators.initialization import GpsAligner, InitialState, from_prior
+from nav.estimators.measurements import Checked, Innovation, Rejected, check, gate_threshold, innovation, kind_of
+from nav.estimators.strapdown import Mechanization, NominalState
+from nav.messages import EstimatorStatus, NavEstimate
+from nav.rotation import dcm_to_quat
+
+_EPS_T = 1e-9
+UNINITIALIZED_SIGMA = 1e4  # reported sigma (m, m/s, rad-ish) before there is a state
+
+
+class Predictor(ABC):
+    """Something that can be IMU-propagated and asked for its state; `fork` copies it."""
+
+    t: float
+
+    @abstractmethod
+    def propagate(self, t_end: float, f: np.ndarray, w: np.ndarray) -> None:
+        """Integrate one constant IMU sample from `self.t` to `t_end`."""
+
+    @abstractmethod
+    def prediction(self) -> tuple[NominalState, np.ndarray]:
+        """Nominal state and 15x15 covariance (STATE_ORDER) at `self.t`."""
+
+    @abstractmethod
+    def fork(self) -> Predictor:
+        """An independent copy for look-ahead (never fed measurements)."""
+
+
+class Backend(Predictor):
+    """A fusion backend; `version` changes whenever its estimate changes (not on pure
+    IMU propagation), which invalidates the cached head prediction."""
+
+    version: int = 0
+
+    @abstractmethod
+    def fuse(self, m: Checked, inn: Innovation) -> None:
+        """Fuse a gated measurement at `self.t` (== m.t)."""
+
+    def keyframes(self) -> int:
+        return 0
+
+
+class FusionEstimator(Estimator):
+    """Shared engine; subclasses only build their backend."""
+
+    name = "fusion"
+
+    def __init__(self, config: EstimatorConfig) -> None:
+        if not isinstance(config, EstimatorConfig):
+            raise EstimatorError(f"config: expected an EstimatorConfig, got {type(config).__name__}")
+        self.cfg = config
+        self.mech = Mechanization(np.array([0.0, 0.0, config.gravity_mps2]), np.array(config.earth_rate_ned))
+        self.log = MeasurementLog()
+        self.imu_gaps = 0
+        self._imu: deque[tuple[float, float, np.ndarray, np.ndarray]] = deque()  # (t0, t1, f, w), beyond horizon
+        self._pending: list[tuple[float, int, Checked]] = []
+        self._seq = itertools.count()
+        self._last_imu_t: float | None = None
+        self._last_fw: tuple[np.ndarray, np.ndarray] | None = None
+        self._t_proc: float = -math.inf  # everything up to here is consumed
+        self._backend: Backend | None = None
+        self._failed: str | None = None
+        self._last_fix_t = -math.inf
+        self._head: Predictor | None = None
+        self._head_version = -1
+        self._last_good: tuple[NominalState, np.ndarray] | None = None
+        self._aligner = GpsAligner(config.init, config) if not isinstance(config.init, PriorInit) else None
+        if isinstance(config.init, PriorInit) and config.init.t is not None:
+            self._start(from_prior(config.init, config.init.t, config))
+
+    # ----------------------------------------------------------------- backend hooks
+    @abstractmethod
+    def _make_backend(self, init: InitialState) -> Backend:
+        """Build the backend at the initial state."""
+
+    # ----------------------------------------------------------------- public API
+    @property
+    def initialized(self) -> bool:
+        return self._backend is not None
+
+    @property
+    def failed(self) -> str | None:
+        """The failure message, or None while running."""
+        return self._failed
+
+    @property
+    def horizon(self) -> float:
+        """Time up to which measurements have been fused."""
+        return self._t_proc
+
+    def keyframes(self) -> int:
+        return self._backend.keyframes() if self._backend is not None else 0
+
+    def push(self, measurement) -> bool:
+        t = _safe_time(measurement)
+        try:
+            kind = kind_of(measurement)
+        except Rejected as r:
+            self.log.reject(t, type(measurement).__name__, r.code, r.message)
+            return False
+        if self._failed is not None:
+            self.log.reject(t, kind, base.FAILED, f"estimator failed earlier: {self._failed}")
+            return False
+        try:
+            m = check(measurement, self.cfg)
+        except Rejected as r:
+            self.log.reject(t, kind, r.code, r.message)
+            return False
+        if kind == "imu":
+            return self._push_imu(m)
+        if m.t < self._t_proc - _EPS_T:
+            self.log.reject(m.t, kind, base.TOO_LATE,
+                            f"{type(measurement).__name__} at t={m.t:.3f} is older than the fused horizon "
+                            f"{self._t_proc:.3f} (latency above max_latency_s={self.cfg.max_latency_s})")
+            return False
+        heapq.heappush(self._pending, (m.t, next(self._seq), m))
+        self._advance()
+        return True
+
+    def estimate(self, t: float | None = None) -> NavEstimate:
+        if t is None:
+            t = self._last_imu_t if self._last_imu_t is not None else self._t_proc
+        t = float(t)
+        if self._backend is None:
+            why = self._aligner.waiting_for() if self._aligner is not None else "waiting for the first IMU sample"
+            return _blank(t if math.isfinite(t) else 0.0, f"not initialized: {why}")
+        if self._failed is None:
+            try:
+                s, p = self._predict_at(t)
+                _check_finite(s, p)
+                self._last_good = (s, p)
+            except EstimatorError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - any backend failure becomes a status
+                self._fail(exc)
+        if self._failed is not None:
+            s, p = self._last_good if self._last_good is not None else (None, None)
+            if s is None:
+                return _blank(t, f"failed: {self._failed}")
+            return _nav_estimate(t, s, p, EstimatorStatus.FAILED, f"failed: {self._failed}")
+        status, reason = self._status(t, p)
+        return _nav_estimate(t, s, p, status, reason)
+
+    def relocalization(self, t: float | None = None) -> Relocalization:
+        est = self.estimate(t)
+        sigma = _horizontal_sigma(est.covariance)
+        since = est.t - self._last_fix_t
+        reasons = self._degraded_reasons(sigma, since)
+        if est.status == EstimatorStatus.FAILED:
+            reasons.insert(0, est.reason)
+        return Relocalization(bool(reasons), sigma, since, "; ".join(reasons))
+
+    # ----------------------------------------------------------------- internals
+    def _push_imu(self, m: Checked) -> bool:
+        if self._last_imu_t is not None and m.t <= self._last_imu_t:
+            self.log.reject(m.t, "imu", base.TIME_NOT_INCREASING,
+                            f"ImuSample at t={m.t} is not after the previous one (t={self._last_imu_t})")
+            return False
+        t0 = self._last_imu_t if self._last_imu_t is not None else m.t - m.dt
+        if m.t - t0 > self.cfg.max_imu_gap_s:
+            self.imu_gaps += 1  # integrated over the gap with the new sample held constant
+        self._last_imu_t = m.t
+        self._last_fw = (m.z[:3], m.z[3:])
+        self.log.accept("imu")
+        if self._backend is None and self._aligner is None:
+            self._start(from_prior(self.cfg.init, t0, self.cfg))
+        self._imu.append((t0, m.t, m.z[:3], m.z[3:]))
+        self._advance()
+        return True
+
+    def _start(self, init: InitialState) -> None:
+        try:
+            self._backend = self._make_backend(init)
+        except EstimatorError:
+            raise
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc)
+            return
+        self._t_proc = max(self._t_proc, init.t)
+        self._last_fix_t = init.t
+
+    def _fail(self, exc: Exception) -> None:
+        self._failed = f"{type(exc).__name__}: {exc}".strip()
+
+    def _consume_imu(self, t_stop: float) -> None:
+        """Feed buffered IMU up to t_stop to the backend (or the aligner)."""
+        while self._imu and self._failed is None:
+            t0, t1, f, w = self._imu[0]
+            end = min(t1, t_stop)
+            if end <= t0:
+                break
+            if self._backend is not None:
+                if end > self._backend.t:
+                    try:
+                        self._backend.propagate(end, f, w)
+                    except Exception as exc:  # noqa: BLE001
+                        self._fail(exc)
+                        return
+            elif self._aligner is not None:
+                self._aligner.add_imu(t0, end, f)
+            if end >= t1:
+                self._imu.popleft()
+            else:
+                self._imu[0] = (end, t1, f, w)
+                break
+        self._t_proc = max(self._t_proc, t_stop)
+
+    def _advance(self) -> None:
+        if self._last_imu_t is None:
+            return
+        horizon = self._last_imu_t - self.cfg.max_latency_s
+        while self._failed is None:
+            if self._pending and self._pending[0][0] <= horizon:
+                t_next = self._pending[0][0]
+                self._consume_imu(t_next)
+                _, _, m = heapq.heappop(self._pending)
+                self._handle(m)
+            else:
+                if horizon > self._t_proc:
+                    self._consume_imu(horizon)
+                break
+
+    def _handle(self, m: Checked) -> None:
+        if self._failed is not None:
+            self.log.reject(m.t, m.kind, base.FAILED, f"estimator failed earlier: {self._failed}")
+            return
+        if self._backend is None:
+            if self._aligner is not None and self._aligner.add(m):
+                self.log.accept(m.kind)
+                init = self._aligner.initial_state()
+                if init is not None:
+                    self._start(init)
+            else:
+                self.log.reject(m.t, m.kind, base.NOT_INITIALIZED, f"{m.kind} at t={m.t:.3f} arrived before initialization")
+            return
+        try:
+            s, p = self._backend.prediction()
+            inn = innovation(m, s, p)
+        except Rejected as r:
+            self.log.reject(m.t, m.kind, r.code, r.message)
+            return
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc)
+            return
+        threshold = gate_threshold(self.cfg.gate.probability, inn.dof)
+        if not inn.nis <= threshold:
+            self.log.reject(m.t, m.kind, base.GATE, f"{m.kind} at t={m.t:.3f}: NIS {inn.nis:.1f} above the "
+                                                    f"{self.cfg.gate.probability} gate {threshold:.1f} (dof {inn.dof})")
+            return
+        try:
+            self._backend.fuse(m, inn)
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc)
+            return
+        self.log.accept(m.kind)
+        if m.kind in ("fix", "gps"):
+            self.log.nis.append(NisRecord(m.t, m.kind, inn.nis, inn.dof))
+            self._last_fix_t = max(self._last_fix_t, m.t)
+
+    def _predict_at(self, t: float) -> tuple[NominalState, np.ndarray]:
+        b = self._backend
+        newest = self._last_imu_t if self._last_imu_t is not None else b.t
+        if t < b.t - _EPS_T or t > newest + self.cfg.max_extrapolation_s + _EPS_T:
+            raise EstimatorError(f"estimate(t={t}): t must lie between the fused horizon {b.t:.6f} and the newest "
+                                 f"IMU time {newest:.6f} + max_extrapolation_s={self.cfg.max_extrapolation_s}")
+        head_stale = self._head is None or self._head_version != b.version or self._head.t < b.t - _EPS_T
+        if head_stale or self._head.t > t + _EPS_T:
+            self._head, self._head_version = b.fork(), b.version
+        head = self._head
+        for _, t1, f, w in self._imu:
+            end = min(t1, t)
+            if end > head.t + _EPS_T:
+                head.propagate(end, f, w)
+            if t1 >= t:
+                break
+        if t > head.t + _EPS_T and self._last_fw is not None:  # beyond the newest sample: hold it
+            ahead = head.fork()
+            ahead.propagate(t, *self._last_fw)
+            return ahead.prediction()
+        return head.prediction()
+
+    def _degraded_reasons(self, sigma: float, since: float) -> list[str]:
+        out = []
+        if sigma > self.cfg.max_horizontal_sigma_m:
+            out.append(f"horizontal sigma {sigma:.1f} m above {self.cfg.max_horizontal_sigma_m} m")
+        if since > self.cfg.fix_timeout_s:
+            out.append(f"no absolute fix accepted for {since:.1f} s (timeout {self.cfg.fix_timeout_s} s)")
+        return out
+
+    def _status(self, t: float, p: np.ndarray) -> tuple[EstimatorStatus, str]:
+        reasons = self._degraded_reasons(_horizontal_sigma(p), t - self._last_fix_t)
+        if reasons:
+            return EstimatorStatus.DEGRADED, "; ".join(reasons)
+        return EstimatorStatus.HEALTHY, ""
+
+
+def _safe_time(m) -> float:
+    try:
+        t = float(getattr(m, "t"))
+    except (TypeError, ValueError, AttributeError):
+        return math.nan
+    return t
+
+
+def _horizontal_sigma(p: np.ndarray) -> float:
+    """1-sigma of the largest axis of the horizontal error ellipse."""
+    return float(np.sqrt(max(np.linalg.eigvalsh(p[:2, :2])[-1], 0.0)))
+
+
+def _check_finite(s: NominalState, p: np.ndarray) -> None:
+    arrays = (s.p, s.v, s.c_nb, s.ba, s.bg, p)
+    if not all(np.all(np.isfinite(a)) for a in arrays):
+        raise FloatingPointError("the estimate became non-finite")
+
+
+def _nav_estimate(t: float, s: NominalState, p: np.ndarray, status: EstimatorStatus, reason: str) -> NavEstimate:
+    cov = 0.5 * (p + p.T)
+    return NavEstimate(t, s.p, s.v, dcm_to_quat(s.c_nb), s.ba, s.bg, cov, status, reason)
+
+
+def _blank(t: float, reason: str) -> NavEstimate:
+    z = np.zeros(3)
+    return NavEstimate(t, z, z, np.array([1.0, 0.0, 0.0, 0.0]), z, z, np.eye(15) * UNINITIALIZED_SIGMA**2,
+                       EstimatorStatus.FAILED, reason)

@@ -1,0 +1,305 @@
+"""The default estimator: a GTSAM factor graph with IMU preintegration.
+
+Keyframes (X pose, V velocity, B bias) are linked by CombinedImuFactor; one is inserted at
+the capture time of every accepted absolute fix (GPSFactor on the nav-frame position, its own
+covariance, under the robust kernel; a GpsFix adds a velocity prior) and at least every
+`keyframe_interval_s`. Baro and heading samples are gated one by one against the IMU
+prediction and enter at the next keyframe as one altitude / one yaw factor: the
+information-weighted mean innovation added to the keyframe's predicted value (each sample's
+innovation is taken against the prediction at its own time, so the IMU carries it to the
+keyframe; the transport error is the prediction error over < 1 s, far below baro noise).
+
+The solver is iSAM2 with QR factorization (gtsam 4.3's Cholesky path rejects well-posed IMU
+problems with small bias random walks; see shared/reference/packages.md), either on the whole
+graph or inside an IncrementalFixedLagSmoother (bounded cost; the default). Covariances are
+iSAM2 joint marginals of (X, V, B), mapped from GTSAM's body-frame Pose3 tangent to the NED
+STATE_ORDER (`gtsam_factors.cov_to_ned`). Between keyframes the state is `pim.predict` from
+the last optimized keyframe and its covariance the keyframe marginal pushed through the
+linearized CombinedImuFactor: P_j = A_j^-1 (A_i P_i A_i' + I) A_j^-T with the factor's
+whitened Jacobians A_i (keyframe) and A_j (predicted state).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from nav.errors import EstimatorError
+from nav.estimators.base import EstimatorConfig
+from nav.estimators.fusion import Backend, FusionEstimator, Predictor
+from nav.estimators.gtsam_factors import (
+    altitude_factor,
+    cov_to_gtsam,
+    cov_to_ned,
+    heading_factor,
+    nominal,
+    preintegration_params,
+    robust,
+)
+from nav.estimators.initialization import InitialState
+from nav.estimators.measurements import Checked, Innovation
+from nav.estimators.strapdown import NominalState, yaw_of
+from nav.validate import non_negative, positive
+
+SMOOTHERS = ("fixed_lag", "isam2")
+FACTORIZATIONS = ("QR", "CHOLESKY")
+MIN_KEYFRAME_DT = 1e-3  # a fix closer than this to the last keyframe is attached to it
+# Column blocks of a linearized CombinedImuFactor (keys X_i, V_i, X_j, V_j, B_i, B_j).
+_COLS_I = np.r_[0:9, 18:24]
+_COLS_J = np.r_[9:18, 24:30]
+
+
+@dataclass(frozen=True)
+class GtsamConfig:
+    """Solver options. `lag_s` only applies to the fixed-lag smoother; `extra_updates` runs
+    more iSAM2 iterations after each keyframe (helps after a large correction)."""
+
+    smoother: str = "fixed_lag"
+    lag_s: float = 10.0
+    keyframe_interval_s: float = 1.0
+    factorization: str = "QR"
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    extra_updates: int = 0
+    integration_sigma: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if self.smoother not in SMOOTHERS:
+            raise EstimatorError(f"gtsam.smoother: expected one of {SMOOTHERS}, got {self.smoother!r}")
+        if self.factorization not in FACTORIZATIONS:
+            raise EstimatorError(f"gtsam.factorization: expected one of {FACTORIZATIONS}, got {self.factorization!r}")
+        positive(self.lag_s, "gtsam.lag_s", EstimatorError)
+        if positive(self.keyframe_interval_s, "gtsam.keyframe_interval_s", EstimatorError) < 10 * MIN_KEYFRAME_DT:
+            raise EstimatorError(f"gtsam.keyframe_interval_s: expected >= {10 * MIN_KEYFRAME_DT}, "
+                                 f"got {self.keyframe_interval_s}")
+        non_negative(self.relinearize_threshold, "gtsam.relinearize_threshold", EstimatorError)
+        for name in ("relinearize_skip", "extra_updates"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (1 if name == "relinearize_skip" else 0):
+                raise EstimatorError(f"gtsam.{name}: expected a non-negative integer (skip >= 1), got {v!r}")
+        positive(self.integration_sigma, "gtsam.integration_sigma", EstimatorError)
+
+
+@dataclass
+class Keyframe:
+    index: int
+    t: float
+    pose: gtsam.Pose3
+    vel: np.ndarray
+    bias: gtsam.imuBias.ConstantBias
+    cov: np.ndarray  # joint marginal of (X, V, B) in GTSAM tangent order
+    _values: gtsam.Values | None = None
+
+    def prediction_values(self) -> gtsam.Values:
+        """Values with this keyframe as X0, V0, B0 and B1 (a fresh copy each call: inserting a
+        ConstantBias costs ~35 us in the Python wrapper, copying a Values < 1 us)."""
+        if self._values is None:
+            self._values = gtsam.Values()
+            self._values.insert(X(0), self.pose)
+            self._values.insert(V(0), self.vel)
+            self._values.insert(B(0), self.bias)
+            self._values.insert(B(1), self.bias)
+        return gtsam.Values(self._values)
+
+
+def predict(kf: Keyframe, pim: gtsam.PreintegratedCombinedMeasurements) -> tuple[NominalState, np.ndarray]:
+    """State and NED covariance at the end of `pim`, from keyframe `kf`."""
+    if pim.deltaTij() <= 0.0:
+        return nominal(kf.pose, kf.vel, kf.bias), cov_to_ned(kf.cov, kf.pose.rotation().matrix())
+    nav = pim.predict(gtsam.NavState(kf.pose, kf.vel), kf.bias)
+    factor = gtsam.CombinedImuFactor(X(0), V(0), X(1), V(1), B(0), B(1), pim)
+    values = kf.prediction_values()
+    values.insert(X(1), nav.pose())
+    values.insert(V(1), nav.velocity())
+    a, _ = factor.linearize(values).jacobian()
+    a_i, a_j_inv = a[:, _COLS_I], np.linalg.inv(a[:, _COLS_J])
+    p_j = a_j_inv @ (a_i @ kf.cov @ a_i.T + np.eye(15)) @ a_j_inv.T
+    return nominal(nav.pose(), nav.velocity(), kf.bias), cov_to_ned(p_j, nav.pose().rotation().matrix())
+
+
+class GtsamHead(Predictor):
+    """IMU look-ahead from a keyframe (a copy of the preintegration, never in the graph)."""
+
+    def __init__(self, kf: Keyframe, pim: gtsam.PreintegratedCombinedMeasurements, t: float) -> None:
+        self.kf, self.pim, self.t = kf, pim, t
+
+    def propagate(self, t_end: float, f: np.ndarray, w: np.ndarray) -> None:
+        if t_end > self.t:
+            self.pim.integrateMeasurement(f, w, t_end - self.t)
+            self.t = t_end
+
+    def prediction(self) -> tuple[NominalState, np.ndarray]:
+        return predict(self.kf, self.pim)
+
+    def fork(self) -> GtsamHead:
+        return GtsamHead(self.kf, copy.copy(self.pim), self.t)
+
+
+class GtsamBackend(Backend):
+    def __init__(self, init: InitialState, cfg: EstimatorConfig, gcfg: GtsamConfig) -> None:
+        self.cfg, self.gcfg = cfg, gcfg
+        self.params = preintegration_params(cfg, gcfg.integration_sigma)
+        prm = gtsam.ISAM2Params()
+        prm.setFactorization(gcfg.factorization)
+        prm.relinearizeSkip = gcfg.relinearize_skip
+        prm.setRelinearizeThreshold(gcfg.relinearize_threshold)
+        if gcfg.smoother == "fixed_lag":
+            self._fls = gtsam.IncrementalFixedLagSmoother(gcfg.lag_s, prm)
+            self._isam = None
+        else:
+            self._fls, self._isam = None, gtsam.ISAM2(prm)
+        self.version = 0
+        self.update_seconds: list[float] = []  # wall time of each keyframe update (benchmarks)
+        self._aux: dict[str, list[tuple[float, float, float]]] = {"baro": [], "heading": []}  # (y, r, t)
+        s = init.state
+        pose = gtsam.Pose3(gtsam.Rot3(s.c_nb), s.p)
+        bias = gtsam.imuBias.ConstantBias(s.ba, s.bg)
+        cov = cov_to_gtsam(init.cov, s.c_nb)
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Gaussian.Covariance(cov[0:6, 0:6])))
+        graph.add(gtsam.PriorFactorVector(V(0), s.v, gtsam.noiseModel.Gaussian.Covariance(cov[6:9, 6:9])))
+        graph.add(gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Gaussian.Covariance(cov[9:15, 9:15])))
+        values = gtsam.Values()
+        values.insert(X(0), pose)
+        values.insert(V(0), s.v)
+        values.insert(B(0), bias)
+        self.t = init.t
+        self._update(graph, values, 0, init.t)
+        self._kf = self._read(0, init.t)
+        self.pim = gtsam.PreintegratedCombinedMeasurements(self.params, self._kf.bias)
+
+    # -- Predictor
+    def propagate(self, t_end: float, f: np.ndarray, w: np.ndarray) -> None:
+        if t_end <= self.t:
+            return
+        self.pim.integrateMeasurement(f, w, t_end - self.t)
+        self.t = t_end
+        if self.t - self._kf.t >= self.gcfg.keyframe_interval_s - 1e-9:
+            self._commit([])
+
+    def prediction(self) -> tuple[NominalState, np.ndarray]:
+        return predict(self._kf, self.pim)
+
+    def fork(self) -> GtsamHead:
+        return GtsamHead(self._kf, copy.copy(self.pim), self.t)
+
+    def keyframes(self) -> int:
+        return self._kf.index + 1
+
+    # -- Backend
+    def fuse(self, m: Checked, inn: Innovation) -> None:
+        if m.kind in ("baro", "heading"):
+            self._aux[m.kind].append((float(inn.y[0]), float(m.r[0, 0]), m.t))
+            return
+        k = self._target_index()
+        g = self.cfg.gate
+        factors = [gtsam.GPSFactor(X(k), m.z[:3], robust(gtsam.noiseModel.Gaussian.Covariance(m.r[:3, :3]), g.kernel,
+                                                         g.kernel_k))]
+        if m.kind == "gps":
+            factors.append(gtsam.PriorFactorVector(V(k), m.z[3:], robust(gtsam.noiseModel.Gaussian.Covariance(
+                m.r[3:, 3:]), g.kernel, g.kernel_k)))
+        self._commit(factors)
+
+    # -- internals
+    def _target_index(self) -> int:
+        return self._kf.index if self.t - self._kf.t < MIN_KEYFRAME_DT else self._kf.index + 1
+
+    def _commit(self, factors: list) -> None:
+        k = self._target_index()
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        if k != self._kf.index:
+            kf = self._kf
+            graph.add(gtsam.CombinedImuFactor(X(kf.index), V(kf.index), X(k), V(k), B(kf.index), B(k), self.pim))
+            nav = self.pim.predict(gtsam.NavState(kf.pose, kf.vel), kf.bias)
+            values.insert(X(k), nav.pose())
+            values.insert(V(k), nav.velocity())
+            values.insert(B(k), kf.bias)
+            pose, vel = nav.pose(), nav.velocity()
+        else:
+            pose, vel = self._kf.pose, self._kf.vel
+        for f in factors:
+            graph.add(f)
+        self._add_aux(graph, k, pose, vel)
+        start = time.perf_counter()
+        self._update(graph, values, k if k != self._kf.index else None, self.t)
+        self._kf = self._read(k, self.t)
+        self.update_seconds.append(time.perf_counter() - start)
+        if len(self.update_seconds) > 100_000:
+            del self.update_seconds[:50_000]
+        self.pim.resetIntegrationAndSetBias(self._kf.bias)
+        self.version += 1
+
+    def _add_aux(self, graph: gtsam.NonlinearFactorGraph, k: int, pose: gtsam.Pose3, vel: np.ndarray) -> None:
+        """One factor per aux stream: the information-weighted mean innovation of its samples
+        since the last keyframe, on top of the keyframe's prediction."""
+        g = self.cfg.gate
+        for kind, samples in self._aux.items():
+            if not samples:
+                continue
+            y, r, ts = np.array(samples).T
+            info = float(np.sum(1.0 / r))
+            mean = float(np.sum(y / r) / info)
+            noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(np.sqrt(1.0 / info))), g.kernel, g.kernel_k)
+            if kind == "baro":
+                lead = max(self.t - float(np.sum(ts / r) / info), 0.0)
+                target = float(-pose.translation()[2]) + float(vel[2]) * lead + mean
+                graph.add(altitude_factor(X(k), V(k), target, lead, noise))
+            else:  # yaw drifts by the gyro-bias error over < 1 s: negligible against compass noise
+                graph.add(heading_factor(X(k), yaw_of(pose.rotation().matrix()) + mean, noise))
+            samples.clear()
+
+    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int | None, t: float) -> None:
+        if self._fls is not None:
+            stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+            if k is not None:
+                for key in (X(k), V(k), B(k)):
+                    stamps.insert((key, t))
+            self._fls.update(graph, values, stamps)
+            for _ in range(self.gcfg.extra_updates):
+                self._fls.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.FixedLagSmootherKeyTimestampMap())
+        else:
+            self._isam.update(graph, values)
+            for _ in range(self.gcfg.extra_updates):
+                self._isam.update()
+
+    def _read(self, k: int, t: float) -> Keyframe:
+        solver = self._fls if self._fls is not None else self._isam
+        pose = solver.calculateEstimatePose3(X(k))
+        vel = np.asarray(solver.calculateEstimateVector(V(k)), float)
+        bias = solver.calculateEstimateConstantBias(B(k))
+        isam = self._fls.getISAM2() if self._fls is not None else self._isam
+        keys = [X(k), V(k), B(k)]
+        joint = isam.jointMarginalCovariance(keys)
+        dims = (6, 3, 6)
+        offs = np.cumsum((0,) + dims)
+        cov = np.zeros((15, 15))
+        for a, ka in enumerate(keys):
+            for b, kb in enumerate(keys):
+                cov[offs[a]:offs[a + 1], offs[b]:offs[b + 1]] = joint.at(ka, kb)
+        return Keyframe(k, t, pose, vel, bias, 0.5 * (cov + cov.T))
+
+
+class GtsamEstimator(FusionEstimator):
+    """Factor-graph estimator (iSAM2 / fixed-lag smoother) behind the common interface."""
+
+    name = "gtsam"
+
+    def __init__(self, config: EstimatorConfig, gtsam_config: GtsamConfig | None = None) -> None:
+        self.gcfg = gtsam_config if gtsam_config is not None else GtsamConfig()
+        if not isinstance(self.gcfg, GtsamConfig):
+            raise EstimatorError(f"gtsam_config: expected a GtsamConfig, got {type(self.gcfg).__name__}")
+        super().__init__(config)
+
+    def _make_backend(self, init: InitialState) -> GtsamBackend:
+        return GtsamBackend(init, self.cfg, self.gcfg)
+
+    @property
+    def update_seconds(self) -> list[float]:
+        """Wall time of each keyframe update so far (solver update + marginals)."""
+        return self._backend.update_seconds if self._backend is not None else []
