@@ -14,6 +14,8 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
+
 from nav.errors import ConfigError
 from nav.geo import LocalFrame
 from nav.maps import load_map
@@ -118,20 +120,49 @@ class FlightSim:
             raise ConfigError(f"route: expected a sim.routes.Route, got {type(route).__name__}")
         the_map = load_map(ortho_map) if isinstance(ortho_map, str) else ortho_map
         speed = spec.cruise_airspeed_mps if speed_mps is None else positive(speed_mps, "speed_mps", ConfigError)
-        turn_radius = spec.min_turn_radius_m(speed)
+        # Downwind the ground speed is airspeed + wind: the turn radius the route must allow.
+        wind_speed = 0.0 if wind is None else math.hypot(wind.north_mps, wind.east_mps)
+        turn_radius = spec.min_turn_radius_m(speed + wind_speed)
         if route.min_radius_m < turn_radius:
+            in_wind = f" + {wind_speed:.1f} m/s wind" if wind_speed else ""
             raise ConfigError(
                 f"route {route.name!r}: turns of radius {route.min_radius_m:.0f} m are tighter than {aircraft}'s "
-                f"{turn_radius:.0f} m at {speed:.0f} m/s and {math.degrees(spec.max_bank_rad):.0f}° bank"
+                f"{turn_radius:.0f} m at {speed:.0f} m/s{in_wind} and {math.degrees(spec.max_bank_rad):.0f}° bank"
             )
         if margin_m is None:
             margin_m = turn_radius if spec.kind == "fixed_wing" else MULTIROTOR_MARGIN_M
         path = route.path(the_map, margin_m)
         start = start_on_path(path, the_map, speed if spec.kind == "fixed_wing" else None)
-        terrain = the_map.ground_height if the_map.has_dem else None
+        terrain = TerrainGrid(the_map) if the_map.has_dem else None
         plane = Aircraft(aircraft, start, dt=dt, wind=wind, seed=seed, terrain_height=terrain)
         pilot = make_autopilot(spec, path, plane.trim, speed_mps=speed, rate_hz=autopilot_hz)
         return cls(plane, pilot, the_map.frame, nav_source=nav_source)
+
+
+class TerrainGrid:
+    """The map's DEM resampled once on a regular north/east grid, for the per-step
+    height-above-ground of the truth (a direct DEM lookup goes through two CRS transforms,
+    ~0.4 ms; this is a bilinear lookup in scalar math). Off the map it clamps to the edge."""
+
+    def __init__(self, ortho_map: OrthoMap, spacing_m: float = 1.0) -> None:
+        self.spacing = positive(spacing_m, "terrain.spacing_m", ConfigError)
+        n0, n1, e0, e1 = ortho_map.bounds_ne
+        self.n0, self.e0 = n0, e0
+        north = np.arange(n0, n1 + spacing_m, spacing_m)
+        east = np.arange(e0, e1 + spacing_m, spacing_m)
+        nn, ee = np.meshgrid(north, east, indexing="ij")
+        self._z = np.asarray(ortho_map.ground_height(nn, ee), dtype=np.float64)
+        self._last_i, self._last_j = len(north) - 2, len(east) - 2
+
+    def __call__(self, north: float, east: float) -> float:
+        x = (north - self.n0) / self.spacing
+        y = (east - self.e0) / self.spacing
+        i = min(max(int(math.floor(x)), 0), self._last_i)
+        j = min(max(int(math.floor(y)), 0), self._last_j)
+        u = min(max(x - i, 0.0), 1.0)
+        v = min(max(y - j, 0.0), 1.0)
+        z = self._z.item
+        return (1 - u) * ((1 - v) * z(i, j) + v * z(i, j + 1)) + u * ((1 - v) * z(i + 1, j) + v * z(i + 1, j + 1))
 
 
 def start_on_path(path: FlightPath, ortho_map: OrthoMap, airspeed_mps: float | None) -> StartState:

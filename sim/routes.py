@@ -23,6 +23,7 @@ from nav.validate import as_vector, finite, positive
 
 HEIGHT_REFS = ("agl", "ellipsoid")
 _ARC_STEP_RAD = math.radians(5.0)  # arcs are sampled every 5° (≤ 10 m at 110 m radius)
+_TERRAIN_STEP_M = 20.0  # over a DEM, AGL paths get a vertex at least this often
 
 
 @dataclass(frozen=True)
@@ -143,16 +144,37 @@ class Route:
                 )
 
     def path(self, ortho_map: OrthoMap, margin_m: float = 0.0) -> "FlightPath":
-        """Validate against `ortho_map` and resolve heights into the NED polyline to fly
-        (AGL heights over the map's terrain/DEM under each waypoint)."""
+        """Validate against `ortho_map` and resolve heights into the NED polyline to fly: AGL
+        heights over the map's terrain under each waypoint, and over a DEM also at vertices
+        inserted every 20 m, so the path follows the ground between waypoints."""
         self.validate(ortho_map, margin_m)
         pts = self.points_ne
+        if self.height_ref == "agl" and ortho_map.has_dem:
+            pts, _ = _densify(pts, self.heights_m, self.closed, _TERRAIN_STEP_M)
         if self.height_ref == "agl":
+            heights = self.heights_m
+            if len(pts) != len(self.points_ne):
+                _, heights = _densify(self.points_ne, self.heights_m, self.closed, _TERRAIN_STEP_M)
             ground_down = np.asarray(ortho_map.ground_down(pts[:, 0], pts[:, 1]), dtype=np.float64)
-            down = ground_down - self.heights_m
+            down = ground_down - heights
         else:
             down = ortho_map.frame.h0_m - self.heights_m
         return FlightPath(np.c_[pts, down], self.closed, self.name)
+
+
+def _densify(points: np.ndarray, heights: np.ndarray, closed: bool, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Insert vertices so no leg is longer than `step` (heights interpolated), so that an AGL
+    path over a DEM follows the terrain between waypoints, not just at them."""
+    ring_p = np.vstack([points, points[:1]]) if closed else points
+    ring_h = np.r_[heights, heights[:1]] if closed else heights
+    out_p, out_h = [points[:1]], [heights[:1]]
+    for k in range(len(ring_p) - 1):
+        n = max(1, int(math.ceil(np.linalg.norm(ring_p[k + 1] - ring_p[k]) / step)))
+        u = np.arange(1, n + 1) / n
+        out_p.append(ring_p[k] + u[:, None] * (ring_p[k + 1] - ring_p[k]))
+        out_h.append(ring_h[k] + u * (ring_h[k + 1] - ring_h[k]))
+    p, h = np.vstack(out_p), np.concatenate(out_h)
+    return (p[:-1], h[:-1]) if closed else (p, h)
 
 
 def _pick_height(agl, ellipsoid, name: str):

@@ -10,6 +10,10 @@ Bounds (measured values in brackets, with the gains in sim/autopilot.py at 50 Hz
   [4.3], height within 4 m [2.2].
 - J3Cub, lawnmower 700 m x 700 m at 230 m spacing, 600 s: cross-track max < 10 m [4.5], height
   within 2 m [0.6], never closer than 100 m to the map's edge [124].
+- J3Cub in a 5 m/s wind with light MIL-F-8785C turbulence (seed 2), racetrack r 170 m, 120 s:
+  cross-track RMS < 5 m [2.4], max < 20 m [10.7], height within 5 m [2.6].
+- F450 over Vienna's DEM at 60 m AGL: height above ground within 1 m [0.35] while the
+  ellipsoidal height follows the terrain.
 "Capture" is immediate (each flight starts on its path); the first 10 s are excluded anyway.
 """
 
@@ -21,8 +25,9 @@ import pytest
 from nav.errors import ConfigError
 from nav.maps import load_map
 from sim.autopilot import NavInput
-from sim.flight import FlightSim, fly
+from sim.flight import FlightSim, TerrainGrid, fly
 from sim.routes import Route, _inset_distance, lawnmower, racetrack
+from sim.wind import Wind
 
 HEIGHT = 120.0
 
@@ -39,14 +44,14 @@ def _arrays(truth):
     }
 
 
-def _check_flight(result, duration, xt_rms, xt_max, dh_max):
+def _check_flight(result, duration, xt_rms, xt_max, dh_max, height=HEIGHT):
     a = _arrays(result.truth)
     for name, values in a.items():
         assert np.isfinite(values).all(), name
     assert a["t"][-1] == pytest.approx(duration, abs=1e-6)
     after = a["t"] >= 10.0
     xt = result.sim.autopilot.path.cross_track(a["position_ned"][after, :2])
-    dh = a["height_agl_m"][after] - HEIGHT
+    dh = a["height_agl_m"][after] - height
     assert np.sqrt(np.mean(xt**2)) < xt_rms
     assert np.max(xt) < xt_max
     assert np.max(np.abs(dh)) < dh_max
@@ -84,6 +89,28 @@ def test_ten_minute_survey_stays_over_the_map(autzen):
     a = _check_flight(result, 600.0, 4.0, 10.0, 2.0)
     assert np.min(_inset_distance(a["position_ned"][:, :2], autzen.corners_ne)) > 100.0
     assert result.sim.autopilot.path.length_m < 25.0 * 600.0  # it lapped the pattern at least once
+
+
+def test_fixed_wing_in_wind_and_light_turbulence(autzen):
+    route = racetrack((0.0, 0.0), 600.0, 170.0, 0.0, height_agl_m=HEIGHT)
+    wind = Wind(north_mps=4.0, east_mps=-3.0, turbulence="light")
+    _check_flight(fly(route, 120.0, autzen, aircraft="J3Cub", wind=wind, seed=2, sample_every=20), 120.0, 5.0, 20.0, 5.0)
+
+
+def test_multirotor_follows_the_terrain_of_a_dem_map():
+    vienna = load_map("vienna")  # 500 m x 500 m with a DEM
+    route = racetrack((0.0, 0.0), 200.0, 40.0, 0.0, height_agl_m=60.0)
+    a = _check_flight(fly(route, 60.0, vienna, aircraft="F450", sample_every=20), 60.0, 1.5, 3.0, 1.0, height=60.0)
+    h = np.array([p[2] for p in a["position_ned"]])
+    assert np.ptp(h) > 1.0  # the ground under the route is not flat: the vehicle climbs and sinks
+
+
+def test_terrain_grid_matches_the_dem():
+    vienna = load_map("vienna")
+    grid = TerrainGrid(vienna)
+    pts = np.random.default_rng(0).uniform(-245.0, 245.0, size=(300, 2))
+    ref = vienna.ground_height(pts[:, 0], pts[:, 1])
+    assert np.max(np.abs(ref - [grid(n, e) for n, e in pts])) < 0.3
 
 
 def test_autopilot_flies_on_the_navigation_source_not_on_truth(autzen):
@@ -127,6 +154,8 @@ def test_bad_flight_inputs(autzen):
         FlightSim.from_route(racetrack((500.0, 0.0), 600.0, 130.0, height_agl_m=HEIGHT), autzen)
     with pytest.raises(ConfigError, match=r"turns of radius 50 m are tighter than J3Cub's 110 m"):
         FlightSim.from_route(racetrack((0.0, 0.0), 600.0, 50.0, height_agl_m=HEIGHT), autzen)
+    with pytest.raises(ConfigError, match=r"tighter than J3Cub's 159 m at 25 m/s \+ 5.0 m/s wind"):
+        FlightSim.from_route(on_map, autzen, wind=Wind(north_mps=3.0, east_mps=4.0))
     with pytest.raises(ConfigError, match=r"passes within .* it must stay 110\.\d m inside"):
         FlightSim.from_route(racetrack((0.0, 280.0), 600.0, 115.0, height_agl_m=HEIGHT), autzen)
     with pytest.raises(ConfigError, match=r"aircraft\.name: unknown aircraft 'B747'"):

@@ -70,12 +70,16 @@ def test_path_resolves_agl_and_ellipsoid_heights(autzen):
 
 
 def test_agl_over_a_dem_follows_the_terrain():
+    """Over a DEM the path gets a vertex every <= 20 m, each at the ground + AGL height."""
     vienna = load_map("vienna")
     pts = np.array([[-200.0, -200.0], [200.0, 150.0]])
     path = Route.from_ne(pts, height_agl_m=80.0).path(vienna)
-    ground = vienna.ground_height(pts[:, 0], pts[:, 1])
+    ne = path.points_ned[:, :2]
+    assert np.allclose(ne[[0, -1]], pts)
+    assert np.max(np.linalg.norm(np.diff(ne, axis=0), axis=1)) <= 20.0 + 1e-9
+    ground = vienna.ground_height(ne[:, 0], ne[:, 1])
     assert np.allclose(vienna.frame.h0_m - path.points_ned[:, 2], ground + 80.0)
-    assert abs(ground[0] - ground[1]) > 0.5  # the DEM is not flat there
+    assert np.ptp(ground) > 1.0  # the DEM is not flat there
 
 
 def test_waypoint_off_the_map_names_index_and_map(autzen):
