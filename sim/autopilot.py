@@ -65,7 +65,12 @@ class NavInput:
 
     @classmethod
     def from_truth(cls, truth: TruthState) -> "NavInput":
-        return cls(truth.t, truth.position_ned, truth.velocity_ned, truth.attitude, truth.angular_rate, truth.airspeed_mps)
+        """The truth as navigation input. TruthState has already checked every field, so this
+        skips the re-validation (it runs at the autopilot rate)."""
+        nav = object.__new__(cls)
+        for name in ("t", "position_ned", "velocity_ned", "attitude", "angular_rate", "airspeed_mps"):
+            object.__setattr__(nav, name, getattr(truth, name))
+        return nav
 
     @classmethod
     def from_estimate(cls, est: NavEstimate, angular_rate, airspeed_mps: float | None = None) -> "NavInput":

@@ -32,6 +32,7 @@ NavSource = Callable[[TruthState], NavInput]
 # Distance a multirotor's path keeps from the map's edge by default (its cross-track error
 # stays well below this; a fixed-wing keeps its turn radius).
 MULTIROTOR_MARGIN_M = 10.0
+AUTOPILOT_HZ = 50.0
 
 
 class FlightSim:
@@ -107,14 +108,17 @@ class FlightSim:
         aircraft: str = DEFAULT_AIRCRAFT,
         speed_mps: float | None = None,
         dt: float = DEFAULT_DT,
-        autopilot_hz: float = 50.0,
+        autopilot_hz: float | None = None,
         wind: Wind | None = None,
         seed: int = 0,
         margin_m: float | None = None,
         nav_source: NavSource | None = None,
     ) -> "FlightSim":
         """Check `route` against the map and the vehicle, start the aircraft at the route's
-        first point heading along it (trimmed, or hovering), and follow it."""
+        first point heading along it (trimmed, or hovering), and follow it. `autopilot_hz`
+        must divide the JSBSim rate 1/dt; by default the divisor nearest 50 Hz (50 Hz at the
+        default 200 Hz step). `margin_m` (default: the turn radius at airspeed + wind for a
+        fixed-wing, 10 m for a multirotor) is how far inside the map's edge the route stays."""
         spec = vehicle_spec(aircraft)
         if not isinstance(route, Route):
             raise ConfigError(f"route: expected a sim.routes.Route, got {type(route).__name__}")
@@ -135,6 +139,8 @@ class FlightSim:
         start = start_on_path(path, the_map, speed if spec.kind == "fixed_wing" else None)
         terrain = TerrainGrid(the_map) if the_map.has_dem else None
         plane = Aircraft(aircraft, start, dt=dt, wind=wind, seed=seed, terrain_height=terrain)
+        if autopilot_hz is None:  # the whole-step rate nearest the 50 Hz the gains were tuned at
+            autopilot_hz = 1.0 / (plane.dt * max(1, round(1.0 / (AUTOPILOT_HZ * plane.dt))))
         pilot = make_autopilot(spec, path, plane.trim, speed_mps=speed, rate_hz=autopilot_hz)
         return cls(plane, pilot, the_map.frame, nav_source=nav_source)
 

@@ -1,6 +1,10 @@
 """sim.aircraft: JSBSim headless and silent, its truth in SI and in the scenario frame."""
 
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +17,7 @@ from sim.autopilot import ControlCommand
 from sim.units import M_PER_FT
 from sim.wind import Wind
 
+REPO = Path(__file__).resolve().parents[2]
 FRAME = LocalFrame(44.05613, -123.06896, 108.0)  # Autzen's centre, flat terrain at 108 m
 LAT, LON = 44.0575, -123.0671  # ~160 m north, ~150 m east of the origin
 
@@ -23,17 +28,37 @@ def start(**kw):
     return StartState(**args)
 
 
+_SILENT_SCRIPT = """
+import math, sys
+from nav.geo import LocalFrame
+from sim.aircraft import Aircraft, StartState
+frame = LocalFrame(44.05613, -123.06896, 108.0)
+for name in sys.argv[1:]:
+    plane = Aircraft(name, StartState(44.0575, -123.0671, 228.0, math.radians(45.0), None, 108.0))
+    plane.step(200)
+    plane.state(frame)
+"""
+
+
+def test_load_trim_and_fly_is_silent_and_writes_no_files(tmp_path):
+    """In a fresh process (JSBSim prints its banner once per process, from C++): nothing on
+    stdout/stderr at the file-descriptor level and no CSV or other file in the working
+    directory (c172x declares CSV and socket outputs, F450 prints configuration warnings)."""
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.run(
+        [sys.executable, "-c", _SILENT_SCRIPT, *sorted(VEHICLES)], cwd=tmp_path, env=env, capture_output=True
+    )
+    assert proc.returncode == 0, proc.stderr.decode()
+    assert proc.stdout == b"" and proc.stderr == b""
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize("name", sorted(VEHICLES))
-def test_load_trim_and_fly_is_silent_and_writes_no_files(name, capfd, tmp_path, monkeypatch):
-    """Nothing on stdout/stderr at the file-descriptor level (JSBSim prints from C++), and no
-    CSV or other file in the working directory (c172x declares CSV + socket outputs)."""
+def test_silent_in_process_too(name, capfd, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     capfd.readouterr()
-    plane = Aircraft(name, start())
-    plane.step(200)
-    plane.state(FRAME)
-    out, err = capfd.readouterr()
-    assert out == "" and err == ""
+    Aircraft(name, start()).step(100)
+    assert capfd.readouterr() == ("", "")
     assert list(tmp_path.iterdir()) == []
 
 

@@ -143,3 +143,14 @@ def test_autopilot_does_not_depend_on_jsbsim():
     """The autopilot must run on an estimator's output: it cannot even import JSBSim."""
     code = "import sys, sim.autopilot; assert 'jsbsim' not in sys.modules, 'jsbsim imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_navinput_from_truth_carries_the_truth():
+    from nav.messages import TruthState
+
+    truth = TruthState(2.5, np.array([1.0, 2, 3]), np.array([4.0, 5, 6]), np.array([1.0, 0, 0, 0]), np.array([0.1, 0, 0]),
+                       np.array([0, 0, -9.8]), 44.0, -123.0, 228.0, 120.0, 25.0)
+    n = NavInput.from_truth(truth)
+    assert n.t == 2.5 and n.airspeed_mps == 25.0
+    for name in ("position_ned", "velocity_ned", "attitude", "angular_rate"):
+        assert np.array_equal(getattr(n, name), getattr(truth, name))
