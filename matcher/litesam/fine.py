@@ -3,8 +3,9 @@ match's windows, and the MinGRU sub-pixel head.
 
 The stride-1 map is the bilinear x2 upsampling of the FPN's 1/2 map. It is never built for
 the whole image: each match needs only an 8x8 (image 0) or 10x10 (image 1) window, and both
-windows of a cell come from the same 6x6 patch of the 1/2 map through a fixed 10x6 matrix,
-so gathering patches and applying that matrix gives exactly what upsample-then-unfold gives.
+windows of a cell come from the same 6x6 patch of the 1/2 map through a fixed linear map
+(kron of a 10x6 matrix with itself), so gathering patches and applying it gives exactly what
+upsample-then-unfold gives, in one GEMM for all matches.
 """
 
 from __future__ import annotations
@@ -36,9 +37,9 @@ class FineFPN(nn.Module):
         super().__init__()
         self.lat8 = _conv(d, d, 1)
         self.lat4 = _conv(c4, d, 1)
-        self.out4 = nn.Sequential(_conv(d, d, 3), nn.BatchNorm2d(d), nn.LeakyReLU(0.01), _conv(d, c4, 3))
+        self.out4 = nn.Sequential(_conv(d, d, 3), nn.BatchNorm2d(d), nn.LeakyReLU(0.01, inplace=True), _conv(d, c4, 3))
         self.lat2 = _conv(c2, c4, 1)
-        self.out2 = nn.Sequential(_conv(c4, c4, 3), nn.BatchNorm2d(c4), nn.LeakyReLU(0.01), _conv(c4, fine_dim, 3))
+        self.out2 = nn.Sequential(_conv(c4, c4, 3), nn.BatchNorm2d(c4), nn.LeakyReLU(0.01, inplace=True), _conv(c4, fine_dim, 3))
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
@@ -47,8 +48,9 @@ class FineFPN(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def forward(self, c: torch.Tensor, x4: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
-        a = self.out4(self.lat4(x4) + _up2(self.lat8(c)))
-        return self.out2(self.lat2(x2) + _up2(a))
+        # In-place adds onto fresh conv outputs: large maps, and a new allocation costs page faults.
+        a = self.out4(self.lat4(x4).add_(_up2(self.lat8(c))))
+        return self.out2(self.lat2(x2).add_(_up2(a)))
 
 
 def upsample_matrix(device: torch.device | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -69,45 +71,54 @@ def upsample_matrix(device: torch.device | None = None, dtype: torch.dtype = tor
 
 
 def gather_windows(half: torch.Tensor, b: torch.Tensor, cell: torch.Tensor, w_c: int,
-                   full_hw: tuple[int, int]) -> torch.Tensor:
-    """(M, 10, 10, C) stride-1 windows (1-px ring, zeros outside the image) around cells `cell`
-    of items `b`, from the 1/2 map `half` (N, C, H/2, W/2). The inner 8x8 is the cell's window."""
-    hp = F.pad(half, (1, 1, 1, 1), mode="replicate").permute(0, 2, 3, 1)  # (N, H/2+2, W/2+2, C)
+                   full_hw: tuple[int, int], ring: bool) -> torch.Tensor:
+    """Stride-1 windows of cells `cell` of items `b`, from the 1/2 map `half` (N, C, H/2, W/2),
+    channel-major in fp32: (M, C, 100) with the 1-px ring (zeros outside the image, as unfold's
+    padding) when `ring`, else the cell's own (M, C, 64). Pixels are row-major."""
+    hh, wh = half.shape[-2:]
+    cl = half.permute(0, 2, 3, 1)  # (N, H/2, W/2, C): a free view of a channels-last map
     r, c = cell // w_c, cell % w_c
-    ar = torch.arange(6, device=half.device)
-    rows = (4 * r)[:, None] + ar  # padded-map rows 4r .. 4r+5 = half-res rows 4r-1 .. 4r+4
-    cols = (4 * c)[:, None] + ar
-    patch = hp[b[:, None, None], rows[:, :, None], cols[:, None, :]]  # (M, 6, 6, C)
+    ar = torch.arange(-1, 5, device=half.device)
+    rows = ((4 * r)[:, None] + ar).clamp_(0, hh - 1)  # half-res rows 4r-1 .. 4r+4, replicated at edges
+    cols = ((4 * c)[:, None] + ar).clamp_(0, wh - 1)
+    patch = cl[b[:, None, None], rows[:, :, None], cols[:, None, :]]  # (M, 6, 6, C)
+    m, ch = len(patch), patch.shape[-1]
+    patch = at_least_fp32(patch).permute(0, 3, 1, 2).reshape(m * ch, 36)
     u = upsample_matrix(half.device, patch.dtype)
-    win = torch.einsum("ty,myxc,sx->mtsc", u, patch, u)
-    # The ring falls outside the image only at the map's edges: zero it there (unfold's padding).
+    if not ring:
+        u = u[1:-1]
+    k = torch.kron(u, u)  # (P, 36): both axes of the separable upsampling at once
+    win = (patch @ k.T).reshape(m, ch, len(k))  # one GEMM for all windows
     h, w = full_hw
-    ring = torch.arange(WIN1, device=half.device) - 1
-    ok_y = ((8 * r)[:, None] + ring >= 0) & ((8 * r)[:, None] + ring < h)
-    ok_x = ((8 * c)[:, None] + ring >= 0) & ((8 * c)[:, None] + ring < w)
-    return win * (ok_y[:, :, None] & ok_x[:, None, :])[..., None].to(win.dtype)
+    edge = (r == 0) | (c == 0) | (8 * r + 8 >= h) | (8 * c + 8 >= w)
+    if ring and bool(edge.any()):  # only cells on the map's edge have ring pixels outside it
+        t = torch.arange(WIN1, device=half.device) - 1
+        ok_y = ((8 * r)[:, None] + t >= 0) & ((8 * r)[:, None] + t < h)
+        ok_x = ((8 * c)[:, None] + t >= 0) & ((8 * c)[:, None] + t < w)
+        win = win * (ok_y[:, :, None] & ok_x[:, None, :]).reshape(m, 1, -1).to(win.dtype)
+    return win
 
 
 def pixel_matrix(w0: torch.Tensor, w1: torch.Tensor, pixel_dim: int) -> torch.Tensor:
-    """(M, 64, 64) pixel-level dual-softmax between the 8x8 window of image 0 and the 10x10 window
-    of image 1 (ring dropped after the softmax), on the first `pixel_dim` channels."""
-    f0 = at_least_fp32(w0[..., :pixel_dim])
-    f1 = at_least_fp32(w1[..., :pixel_dim])
-    # Each side is divided by sqrt of the full fine width (64), not of pixel_dim.
-    s = torch.einsum("mlc,mrc->mlr", f0, f1) / w0.shape[-1]
-    p = torch.softmax(s, 1) * torch.softmax(s, 2)  # (M, 64, 100)
+    """(M, 64, 64) pixel-level dual-softmax between the windows w0 (M, C, 64) of image 0 and
+    w1 (M, C, 100) of image 1 (ring dropped after the softmax), on the first `pixel_dim` channels."""
+    # Each side is divided by sqrt of the full fine width C (= 64), not of pixel_dim.
+    s = torch.bmm(w0[:, :pixel_dim].transpose(1, 2) * (1.0 / w0.shape[1]), w1[:, :pixel_dim])
+    a, b = torch.softmax(s, 1), torch.softmax(s, 2)
+    p = a.mul_(b) if not torch.is_grad_enabled() else a * b  # (M, 64, 100); softmax backward needs a
     return p.unflatten(2, (WIN1, WIN1))[:, :, 1:-1, 1:-1].flatten(2)
 
 
 def subpixel_patch(w0: torch.Tensor, w1: torch.Tensor, m: torch.Tensor, l: torch.Tensor, r: torch.Tensor,
                    pixel_dim: int) -> torch.Tensor:
     """(K, 9) raw correlations of pixel `l` of window 0 with the 3x3 block of window 1 centred on
-    inner pixel `r` (row-major, dy outer), on the channels after `pixel_dim`."""
-    f0 = at_least_fp32(w0[m, l, pixel_dim:])  # (K, c)
+    inner pixel `r` (row-major, dy outer), on the channels after `pixel_dim` (windows as in
+    `gather_windows`); only the image-1 side is scaled, by 1/sqrt(channels)."""
+    f0 = w0[m, pixel_dim:, l]  # (K, c)
     d = torch.arange(-1, 2, device=w0.device)
     ry, rx = r // WIN + 1, r % WIN + 1  # position in the 10x10 grid
     idx = ((ry[:, None] + d)[:, :, None] * WIN1 + (rx[:, None] + d)[:, None, :]).flatten(1)  # (K, 9)
-    f1 = at_least_fp32(w1[m[:, None], idx, pixel_dim:])  # (K, 9, c)
+    f1 = w1[:, pixel_dim:].transpose(1, 2)[m[:, None], idx]  # (K, 9, c)
     return torch.einsum("kc,knc->kn", f0, f1) / f1.shape[-1] ** 0.5
 
 
@@ -159,18 +170,21 @@ class FineResult:
 
 def fine_match(head: MinGRUHead, w0: torch.Tensor, w1: torch.Tensor, pixel_dim: int,
                teacher: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> FineResult:
-    """Pixel-level argmax and sub-pixel offsets for windows w0 (M, 8, 8, C) and w1 (M, 10, 10, C)."""
-    w0, w1 = w0.flatten(1, 2), w1.flatten(1, 2)
-    m = len(w0)
-    conf_f = pixel_matrix(w0, w1, pixel_dim)
-    if m:
-        best = conf_f.flatten(1).argmax(dim=1)
-    else:
-        best = torch.zeros(0, dtype=torch.long, device=w0.device)
-    idx_l, idx_r = best // (WIN * WIN), best % (WIN * WIN)
-    ids = torch.arange(m, device=w0.device)
-    offset = head(subpixel_patch(w0, w1, ids, idx_l, idx_r, pixel_dim))
-    offset_tf = None
-    if teacher is not None:
-        offset_tf = head(subpixel_patch(w0, w1, *teacher, pixel_dim))
+    """Pixel-level argmax and sub-pixel offsets for windows w0 (M, C, 64) and w1 (M, C, 100)
+    (`gather_windows`). Runs in fp32 (autocast off): the softmaxes and the 9 correlations are
+    precision-sensitive."""
+    with torch.autocast(w0.device.type, enabled=False):
+        w0, w1 = at_least_fp32(w0), at_least_fp32(w1)
+        m = len(w0)
+        conf_f = pixel_matrix(w0, w1, pixel_dim)
+        if m:
+            best = conf_f.flatten(1).max(dim=1).indices  # max: much faster than argmax on CPU
+        else:
+            best = torch.zeros(0, dtype=torch.long, device=w0.device)
+        idx_l, idx_r = best // (WIN * WIN), best % (WIN * WIN)
+        ids = torch.arange(m, device=w0.device)
+        offset = head(subpixel_patch(w0, w1, ids, idx_l, idx_r, pixel_dim))
+        offset_tf = None
+        if teacher is not None:
+            offset_tf = head(subpixel_patch(w0, w1, *teacher, pixel_dim))
     return FineResult(conf_f, idx_l, idx_r, offset, offset_tf)

@@ -15,7 +15,7 @@ from torch import nn
 from matcher.litesam.backbone import MobileOneBackbone
 from matcher.litesam.coarse import CoarseResult, at_least_fp32, coarse_match
 from matcher.litesam.fine import WIN1, FineFPN, MinGRUHead, fine_match, gather_windows
-from matcher.litesam.geometry import STRIDE, cell_centers, valid_cells, window_offsets
+from matcher.litesam.geometry import STRIDE, WIN, cell_centers, valid_cells, window_offsets
 from matcher.litesam.taiformer import TAIFormer
 from nav.errors import ConfigError, MatcherError
 
@@ -200,13 +200,13 @@ class LiteSAM(nn.Module):
             out.update(extra)
         m = len(co.b)
         if m == 0 and not self.training:  # nothing to refine: skip the FPN (most of the cost)
-            w0 = c0.new_zeros(0, WIN1 - 2, WIN1 - 2, cfg.fine_dim)
-            w1 = c0.new_zeros(0, WIN1, WIN1, cfg.fine_dim)
+            w0 = c0.new_zeros(0, cfg.fine_dim, WIN * WIN, dtype=torch.float32)
+            w1 = c0.new_zeros(0, cfg.fine_dim, WIN1 * WIN1, dtype=torch.float32)
         else:
             scale = cfg.d_model ** 0.5  # keeps the FPN input small (fp16/bf16 overflow guard)
             h0, h1 = _pairwise(self.fpn, (c0 / scale, x4_0, x2_0), (c1 / scale, x4_1, x2_1))
-            w0 = gather_windows(h0, co.b, co.i, g0[1], hw0)[:, 1:-1, 1:-1]
-            w1 = gather_windows(h1, co.b, co.j, g1[1], hw1)
+            w0 = gather_windows(h0, co.b, co.i, g0[1], hw0, ring=False)
+            w1 = gather_windows(h1, co.b, co.j, g1[1], hw1, ring=True)
         fr = fine_match(self.head, w0, w1, cfg.fine_dim - cfg.subpixel_dim, teacher)
         offset = at_least_fp32(fr.offset)
         mk0_f = out["mkpts0_c"].to(offset.dtype) + window_offsets(fr.idx_l).to(offset.dtype)

@@ -104,19 +104,20 @@ def test_gathered_windows_equal_upsample_then_unfold():
     ref0 = F.unfold(full, 8, stride=8).view(n, c, 8, 8, -1).permute(0, 4, 2, 3, 1)
     cells = torch.cat([torch.tensor([0, wc - 1, (hc - 1) * wc, hc * wc - 1]), torch.randint(0, hc * wc, (40,), generator=g)])
     b = torch.randint(0, n, (len(cells),), generator=g)
-    win = gather_windows(half, b, cells, wc, (h, w))
-    assert torch.allclose(win, ref1[b, cells], atol=1e-5)
-    assert torch.allclose(win[:, 1:-1, 1:-1], ref0[b, cells], atol=1e-5)
+    win1 = gather_windows(half, b, cells, wc, (h, w), ring=True)  # (M, C, 100), channel-major
+    win0 = gather_windows(half, b, cells, wc, (h, w), ring=False)
+    assert torch.allclose(win1, ref1[b, cells].flatten(1, 2).transpose(1, 2), atol=1e-5)
+    assert torch.allclose(win0, ref0[b, cells].flatten(1, 2).transpose(1, 2), atol=1e-5)
 
 
 def test_subpixel_patch_is_the_3x3_block_of_the_correlation():
     g = torch.Generator().manual_seed(4)
-    w0, w1 = torch.randn(5, 64, 64, generator=g), torch.randn(5, 100, 64, generator=g)
+    w0, w1 = torch.randn(5, 64, 64, generator=g), torch.randn(5, 64, 100, generator=g)  # (M, C, pixels)
     m = torch.arange(5)
     l = torch.tensor([0, 9, 63, 17, 40])
     r = torch.tensor([0, 7, 63, 56, 27])  # corners of the inner 8x8 use the ring
     patch = subpixel_patch(w0, w1, m, l, r, 56)
-    full = torch.einsum("mlc,mrc->mlr", w0[..., 56:], w1[..., 56:]).view(5, 64, 10, 10) / 8 ** 0.5
+    full = torch.einsum("mcl,mcr->mlr", w0[:, 56:], w1[:, 56:]).view(5, 64, 10, 10) / 8 ** 0.5
     for k in range(5):
         y, x = r[k] // 8 + 1, r[k] % 8 + 1
         assert torch.allclose(patch[k], full[k, l[k], y - 1 : y + 2, x - 1 : x + 2].reshape(9), atol=1e-5)
