@@ -148,6 +148,16 @@ _STATE_PROPS = (
 )
 
 
+def _truth_state(**fields) -> TruthState:
+    """A TruthState from fields that are already float64 arrays of the right shapes and finite
+    floats (checked in `Aircraft.state` with one sum), without TruthState's per-field
+    re-validation: at 200 Hz it was 40 % of the cost of a step."""
+    truth = object.__new__(TruthState)
+    for name, value in fields.items():
+        object.__setattr__(truth, name, value)
+    return truth
+
+
 class Aircraft:
     """One JSBSim vehicle, started trimmed (fixed-wing) or in hover (multirotor).
 
@@ -311,9 +321,11 @@ class Aircraft:
         `angular_rate` is the inertial body rate after the step."""
         rot, origin = self._frame_constants(frame)
         fdm = self._fdm
-        (x, y, z, vx, vy, vz, p, q, r, fx, fy, fz, mass, lat, lon, alt_ft, vt, phi, theta, psi) = [
-            fdm[k] for k in _STATE_PROPS
-        ]
+        values = [fdm[k] for k in _STATE_PROPS]
+        if not math.isfinite(sum(values)):  # one sum catches any NaN/inf; then say which
+            bad = [k for k, v in zip(_STATE_PROPS, values) if not math.isfinite(v)]
+            raise SimError(f"aircraft: JSBSim state is not finite at t={fdm.get_sim_time():.3f} s: {bad}")
+        (x, y, z, vx, vy, vz, p, q, r, fx, fy, fz, mass, lat, lon, alt_ft, vt, phi, theta, psi) = values
         pos = rot @ (np.array((x, y, z)) * M_PER_FT - origin)
         vel = rot @ np.array((vx * M_PER_FT, vy * M_PER_FT, vz * M_PER_FT))
         # JSBSim's Euler angles are relative to the geodetic NED axes at the vehicle.
@@ -321,7 +333,7 @@ class Aircraft:
         height = alt_ft * M_PER_FT
         ground = self.start.terrain_height_m if self._terrain is None else float(self._terrain(pos[0], pos[1]))
         k = M_PER_FT / mass
-        return TruthState(
+        return _truth_state(
             t=fdm.get_sim_time(),
             position_ned=pos,
             velocity_ned=vel,
@@ -333,6 +345,7 @@ class Aircraft:
             height_m=height,
             height_agl_m=height - ground,
             airspeed_mps=vt * M_PER_FT,
+            extra={},
         )
 
     def property(self, name: str) -> float:

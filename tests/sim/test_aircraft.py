@@ -204,3 +204,19 @@ def test_the_frame_helpers_the_truth_relies_on():
     assert np.allclose(FRAME.ecef_to_ned(ecef), FRAME.geodetic_to_ned(pts[:, 0], pts[:, 1], pts[:, 2]), atol=1e-6)
     for rpy in [(0.3, -0.2, 2.5), (-1.0, 1.2, -3.0)]:
         assert np.allclose(dcm_from_euler(*rpy), quat_to_dcm(quat_from_euler(*rpy)), atol=1e-12)
+
+
+def test_truth_is_a_complete_valid_truthstate():
+    """Aircraft.state builds TruthState without its per-field checks (speed); it must still
+    be exactly what the validating constructor makes of the same fields."""
+    from dataclasses import fields
+
+    from nav.messages import TruthState
+
+    truth = Aircraft("J3Cub", start()).state(FRAME)
+    again = TruthState(**{f.name: getattr(truth, f.name) for f in fields(TruthState)})
+    for f in fields(TruthState):
+        a, b = getattr(truth, f.name), getattr(again, f.name)
+        assert type(a) is type(b) and np.array_equal(a, b), f.name
+        if isinstance(a, np.ndarray):
+            assert a.dtype == np.float64
