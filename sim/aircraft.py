@@ -92,6 +92,8 @@ class StartState:
             object.__setattr__(self, name, finite(getattr(self, name), f"start.{name}", ConfigError))
         if not -90.0 < self.lat_deg < 90.0:
             raise ConfigError(f"start.lat_deg: expected a latitude in (-90, 90), got {self.lat_deg}")
+        if not -180.0 <= self.lon_deg <= 360.0:
+            raise ConfigError(f"start.lon_deg: expected a longitude in [-180, 360], got {self.lon_deg}")
         if self.airspeed_mps is not None:
             object.__setattr__(self, "airspeed_mps", non_negative(self.airspeed_mps, "start.airspeed_mps", ConfigError))
         if self.height_m <= self.terrain_height_m:

@@ -35,6 +35,8 @@ if TYPE_CHECKING:
     from sim.aircraft import VehicleSpec
 
 G = 9.80665
+# A fixed-wing at the end of an open route orbits its last waypoint at this many turn radii.
+LOITER_RADIUS_FACTOR = 1.5
 
 
 @dataclass(frozen=True)
@@ -194,7 +196,7 @@ class FixedWingAutopilot(_PathFollower):
         self.max_bank = positive(max_bank_rad, "autopilot.max_bank_rad", ConfigError)
         self.g = gains
         self.l1_ratio = gains.l1_damping * gains.l1_period_s / math.pi
-        self.loiter_radius = loiter_radius_m or 1.5 * airspeed_mps**2 / (G * math.tan(max_bank_rad))
+        self.loiter_radius = loiter_radius_m or LOITER_RADIUS_FACTOR * airspeed_mps**2 / (G * math.tan(max_bank_rad))
         self._i_roll = _Integrator(0.3)
         self._i_height = _Integrator(math.radians(8.0))
         self._i_speed = _Integrator(0.4)

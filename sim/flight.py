@@ -23,8 +23,8 @@ from nav.messages import TruthState
 from nav.orthomap import OrthoMap
 from nav.validate import non_negative, positive
 from sim.aircraft import DEFAULT_AIRCRAFT, DEFAULT_DT, Aircraft, StartState, vehicle_spec
-from sim.autopilot import Autopilot, NavInput, make_autopilot
-from sim.routes import FlightPath, Route
+from sim.autopilot import LOITER_RADIUS_FACTOR, Autopilot, NavInput, make_autopilot
+from sim.routes import FlightPath, Route, distance_inside
 from sim.wind import Wind
 
 NavSource = Callable[[TruthState], NavInput]
@@ -136,6 +136,16 @@ class FlightSim:
         if margin_m is None:
             margin_m = turn_radius if spec.kind == "fixed_wing" else MULTIROTOR_MARGIN_M
         path = route.path(the_map, margin_m)
+        if spec.kind == "fixed_wing" and not route.closed:
+            # an open route ends in an orbit of its last waypoint (FixedWingAutopilot)
+            orbit = LOITER_RADIUS_FACTOR * turn_radius
+            room = float(distance_inside(the_map, route.points_ne[-1])[0])
+            if room < orbit + margin_m:
+                raise ConfigError(
+                    f"route {route.name!r}: a fixed-wing orbits the last waypoint ({len(route.points_ne) - 1}) of an open "
+                    f"route at {orbit:.0f} m radius; it is only {room:.0f} m inside map {the_map.name!r}, needs "
+                    f"{orbit + margin_m:.0f} m (move it inwards or close the route)"
+                )
         start = start_on_path(path, the_map, speed if spec.kind == "fixed_wing" else None)
         terrain = TerrainGrid(the_map) if the_map.has_dem else None
         plane = Aircraft(aircraft, start, dt=dt, wind=wind, seed=seed, terrain_height=terrain)

@@ -40,12 +40,12 @@ class Route:
     min_radius_m: float = math.inf
 
     def __post_init__(self) -> None:
-        pts = np.asarray(self.points_ne, dtype=np.float64)
+        pts = _as_float_array(self.points_ne, f"route {self.name!r}.points_ne")
         if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
             raise ConfigError(f"route {self.name!r}.points_ne: expected at least 2 (north, east) pairs, got shape {pts.shape}")
         for i, p in enumerate(pts):
             as_vector(p, 2, f"route {self.name!r}.points_ne[{i}]", ConfigError)
-        h = np.asarray(self.heights_m, dtype=np.float64)
+        h = _as_float_array(self.heights_m, f"route {self.name!r}.heights_m")
         if h.ndim == 0:
             h = np.full(len(pts), float(h))
         if h.shape != (len(pts),):
@@ -82,7 +82,7 @@ class Route:
         """Waypoints in local north/east metres; exactly one of the two heights (a number for
         all waypoints, or one per waypoint)."""
         heights, ref = _pick_height(height_agl_m, height_ellipsoid_m, name)
-        return cls(np.asarray(points_ne, dtype=np.float64), heights, ref, closed, name)
+        return cls(points_ne, heights, ref, closed, name)
 
     @classmethod
     def from_latlon(
@@ -96,7 +96,7 @@ class Route:
         name: str = "route",
     ) -> "Route":
         """Waypoints as WGS84 (lat, lon) degrees, converted into `frame` (e.g. the map's)."""
-        ll = np.asarray(latlon_deg, dtype=np.float64)
+        ll = _as_float_array(latlon_deg, f"route {name!r}.latlon_deg")
         if ll.ndim != 2 or ll.shape[1] != 2:
             raise ConfigError(f"route {name!r}.latlon_deg: expected (lat, lon) pairs, got shape {ll.shape}")
         for i, p in enumerate(ll):
@@ -126,7 +126,7 @@ class Route:
         margin = finite(margin_m, "route margin_m", ConfigError)
         n0, n1, e0, e1 = ortho_map.bounds_ne
         where = f"map {ortho_map.name!r} (north {n0:.0f}..{n1:.0f} m, east {e0:.0f}..{e1:.0f} m)"
-        inside = _inset_distance(self.points_ne, ortho_map.corners_ne)
+        inside = distance_inside(ortho_map, self.points_ne)
         for i, d in enumerate(inside):
             if d < 0:
                 n, e = self.points_ne[i]
@@ -177,16 +177,24 @@ def _densify(points: np.ndarray, heights: np.ndarray, closed: bool, step: float)
     return (p[:-1], h[:-1]) if closed else (p, h)
 
 
+def _as_float_array(value, what: str) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{what}: expected numbers, got {value!r}") from None
+
+
 def _pick_height(agl, ellipsoid, name: str):
     if (agl is None) == (ellipsoid is None):
         raise ConfigError(f"route {name!r}: give exactly one of height_agl_m or height_ellipsoid_m")
     return (agl, "agl") if agl is not None else (ellipsoid, "ellipsoid")
 
 
-def _inset_distance(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    """Signed distance (m) of (N, 2) points inside the convex quadrilateral `corners`
-    (positive inside, negative outside; the map's outline in north/east)."""
-    c = np.asarray(corners, dtype=np.float64)
+def distance_inside(ortho_map: OrthoMap, points_ne) -> np.ndarray:
+    """Signed distance (m) of (N, 2) north/east points from the map's edge: positive inside,
+    negative outside (the map's outline, a convex quadrilateral in north/east)."""
+    points = np.atleast_2d(np.asarray(points_ne, dtype=np.float64))
+    c = ortho_map.corners_ne
     centroid = c.mean(axis=0)
     out = np.full(len(points), np.inf)
     for k in range(len(c)):

@@ -71,6 +71,8 @@ def test_unknown_aircraft_names_the_field_and_the_valid_names():
     "field, value, pattern",
     [
         ("lat_deg", float("nan"), r"start\.lat_deg"),
+        ("lat_deg", 91.0, r"start\.lat_deg: expected a latitude"),
+        ("lon_deg", 400.0, r"start\.lon_deg: expected a longitude"),
         ("height_m", float("inf"), r"start\.height_m"),
         ("heading_rad", "north", r"start\.heading_rad"),
         ("height_m", 100.0, r"start\.height_m.*not above the terrain"),

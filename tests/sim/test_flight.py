@@ -26,7 +26,7 @@ from nav.errors import ConfigError
 from nav.maps import load_map
 from sim.autopilot import NavInput
 from sim.flight import FlightSim, TerrainGrid, fly
-from sim.routes import Route, _inset_distance, lawnmower, racetrack
+from sim.routes import Route, distance_inside, lawnmower, racetrack
 from sim.wind import Wind
 
 HEIGHT = 120.0
@@ -87,7 +87,7 @@ def test_ten_minute_survey_stays_over_the_map(autzen):
     route = lawnmower((0.0, 0.0), 700.0, 700.0, 230.0, 0.0, height_agl_m=HEIGHT)
     result = fly(route, 600.0, autzen, aircraft="J3Cub", sample_every=100)
     a = _check_flight(result, 600.0, 4.0, 10.0, 2.0)
-    assert np.min(_inset_distance(a["position_ned"][:, :2], autzen.corners_ne)) > 100.0
+    assert np.min(distance_inside(autzen, a["position_ned"][:, :2])) > 100.0
     assert result.sim.autopilot.path.length_m < 25.0 * 600.0  # it lapped the pattern at least once
 
 
@@ -134,6 +134,18 @@ def test_multirotor_stops_at_the_end_of_an_open_route(autzen):
     last = result.truth[-1]
     assert np.linalg.norm(last.position_ned[:2] - [60.0, 40.0]) < 1.5
     assert np.linalg.norm(last.velocity_ned) < 0.5
+
+
+def test_fixed_wing_orbits_the_end_of_an_open_route(autzen):
+    route = Route.from_ne([[-300.0, 0.0], [0.0, 0.0]], height_agl_m=HEIGHT)
+    result = fly(route, 90.0, autzen, aircraft="J3Cub", sample_every=20)
+    pilot = result.sim.autopilot
+    assert pilot.path.closed and "loiter" in pilot.path.name
+    late = np.array([s.position_ned[:2] for s in result.truth if s.t > 60.0])
+    radius = np.linalg.norm(late, axis=1)  # distance from the last waypoint (0, 0)
+    assert np.all(np.abs(radius - pilot.loiter_radius) < 15.0)
+    with pytest.raises(ConfigError, match=r"orbits the last waypoint \(1\) of an open route"):
+        FlightSim.from_route(Route.from_ne([[0.0, 0.0], [450.0, 0.0]], height_agl_m=HEIGHT), autzen)
 
 
 def test_step_and_run_agree(autzen):

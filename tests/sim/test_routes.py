@@ -108,6 +108,8 @@ def test_racetrack_too_big_for_the_map(autzen):
     "make, pattern",
     [
         (lambda: Route.from_ne([[0, 0], [float("nan"), 5]], height_agl_m=100.0), r"points_ne\[1\]"),
+        (lambda: Route.from_ne([[0, 0], [5]], height_agl_m=100.0), r"points_ne: expected numbers"),
+        (lambda: Route.from_ne([[0, 0], [5, 5]], height_agl_m="high"), r"heights_m: expected numbers"),
         (lambda: Route.from_ne([[0, 0], [5, 5]], height_agl_m=[100.0, float("inf")]), r"heights_m\[1\]"),
         (lambda: Route.from_ne([[0, 0], [5, 5]], height_agl_m=[100.0]), r"heights_m: expected one height per waypoint"),
         (lambda: Route.from_ne([[0, 0], [5, 5]]), r"exactly one of height_agl_m or height_ellipsoid_m"),
