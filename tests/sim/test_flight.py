@@ -5,7 +5,7 @@ Bounds (measured values in brackets, with the gains in sim/autopilot.py at 50 Hz
 - J3Cub, racetrack 600 m x r 130 m, 120 s: cross-track RMS < 4 m [1.5], max < 8 m [3.9],
   height within 2 m [0.5].
 - F450, racetrack 200 m x r 40 m at 8 m/s, 120 s: cross-track RMS < 1.5 m [0.8], max < 3 m [1.6],
-  height within 0.5 m [0.07].
+  height within 0.5 m [0.01].
 - c172x at 33 m/s, racetrack 600 m x r 170 m, 60 s: cross-track RMS < 5 m [2.1], max < 10 m
   [4.3], height within 4 m [2.2].
 - J3Cub, lawnmower 700 m x 700 m at 230 m spacing, 600 s: cross-track max < 10 m [4.5], height
