@@ -30,6 +30,12 @@ def at_least_fp32(t: torch.Tensor) -> torch.Tensor:
     return t if t.dtype in (torch.float32, torch.float64) else t.float()
 
 
+def dual_softmax(s: torch.Tensor) -> torch.Tensor:
+    """softmax over dim 1 times softmax over dim 2 (in place when no gradient is recorded)."""
+    a, b = torch.softmax(s, 1), torch.softmax(s, 2)
+    return a.mul_(b) if not torch.is_grad_enabled() else a * b  # softmax backward needs a intact
+
+
 def cell_mask(shape: tuple[int, int], valid: tuple[int, int], border: int, device: torch.device) -> torch.Tensor:
     """(rows*cols,) bool: cell inside `valid` and at least `border` cells from its edges."""
     rows, cols = shape
@@ -118,7 +124,7 @@ def coarse_match(f0: torch.Tensor, f1: torch.Tensor, shape0: tuple[int, int], sh
             s[:, :, ~inside1] = low
         conf = s
         if mode == "full":
-            conf = torch.softmax(s, 1) * torch.softmax(s, 2)
+            conf = dual_softmax(s)
             if pad0:  # a padded row against padded columns would otherwise hold 1/(L0 L1)
                 conf[:, ~inside0] = 0.0
             if pad1:

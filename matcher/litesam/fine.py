@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from matcher.litesam.coarse import at_least_fp32
+from matcher.litesam.coarse import at_least_fp32, dual_softmax
 from matcher.litesam.geometry import WIN
 
 WIN1 = WIN + 2  # image-1 window with its 1-px ring
@@ -104,8 +104,7 @@ def pixel_matrix(w0: torch.Tensor, w1: torch.Tensor, pixel_dim: int) -> torch.Te
     w1 (M, C, 100) of image 1 (ring dropped after the softmax), on the first `pixel_dim` channels."""
     # Each side is divided by sqrt of the full fine width C (= 64), not of pixel_dim.
     s = torch.bmm(w0[:, :pixel_dim].transpose(1, 2) * (1.0 / w0.shape[1]), w1[:, :pixel_dim])
-    a, b = torch.softmax(s, 1), torch.softmax(s, 2)
-    p = a.mul_(b) if not torch.is_grad_enabled() else a * b  # (M, 64, 100); softmax backward needs a
+    p = dual_softmax(s)  # (M, 64, 100)
     return p.unflatten(2, (WIN1, WIN1))[:, :, 1:-1, 1:-1].flatten(2)
 
 

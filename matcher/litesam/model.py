@@ -175,18 +175,14 @@ class LiteSAM(nn.Module):
         gt = None
         if self.training and "gt_b_ids" in batch:
             gt = (batch["gt_b_ids"], batch["gt_i_ids"], batch["gt_j_ids"])
-        low = None
-        if mode == "opt":
-            dev = c0.device.type
-            low = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else (
-                torch.float16 if dev == "cuda" else None)
         co = coarse_match(c0.flatten(2).transpose(1, 2), c1.flatten(2).transpose(1, 2), g0, g1, v0_c, v1_c,
-                          mode=mode, thr=thr, temperature=cfg.temperature, border=cfg.border, low_precision=low,
-                          train_gt=gt, train_percent=cfg.train_coarse_percent, train_min_gt=cfg.train_pad_num_gt_min,
+                          mode=mode, thr=thr, temperature=cfg.temperature, border=cfg.border,
+                          low_precision=_opt_dtype(c0.device) if mode == "opt" else None, train_gt=gt,
+                          train_percent=cfg.train_coarse_percent, train_min_gt=cfg.train_pad_num_gt_min,
                           generator=generator)
         if coarse_ids is not None:
             b, i, j = (t.to(device=c0.device, dtype=torch.long) for t in coarse_ids)
-            co = CoarseResult(co.conf, b, i, j, co.conf[b, i, j].float(), torch.zeros_like(b, dtype=torch.bool))
+            co = CoarseResult(co.conf, b, i, j, at_least_fp32(co.conf[b, i, j]), torch.zeros_like(b, dtype=torch.bool))
         out: dict[str, Any] = {
             "conf_matrix": co.conf, "hw0_c": g0, "hw1_c": g1, "hw0_i": hw0, "hw1_i": hw1,
             "valid0_c": v0_c, "valid1_c": v1_c, "b_ids": co.b, "i_ids": co.i, "j_ids": co.j,
@@ -194,19 +190,11 @@ class LiteSAM(nn.Module):
             "mkpts0_c": cell_centers(co.i, g0[1]), "mkpts1_c": cell_centers(co.j, g1[1]),
         }
         teacher = None
-        if fine_targets_fn is not None:
+        if fine_targets_fn is not None:  # supervision must see the coarse matches before the fine stage
             extra = dict(fine_targets_fn(out) or {})
             teacher = extra.pop("teacher", None)
             out.update(extra)
-        m = len(co.b)
-        if m == 0 and not self.training:  # nothing to refine: skip the FPN (most of the cost)
-            w0 = c0.new_zeros(0, cfg.fine_dim, WIN * WIN, dtype=torch.float32)
-            w1 = c0.new_zeros(0, cfg.fine_dim, WIN1 * WIN1, dtype=torch.float32)
-        else:
-            scale = cfg.d_model ** 0.5  # keeps the FPN input small (fp16/bf16 overflow guard)
-            h0, h1 = _pairwise(self.fpn, (c0 / scale, x4_0, x2_0), (c1 / scale, x4_1, x2_1))
-            w0 = gather_windows(h0, co.b, co.i, g0[1], hw0, ring=False)
-            w1 = gather_windows(h1, co.b, co.j, g1[1], hw1, ring=True)
+        w0, w1 = self._windows(co, (c0, x4_0, x2_0), (c1, x4_1, x2_1), hw0, hw1)
         fr = fine_match(self.head, w0, w1, cfg.fine_dim - cfg.subpixel_dim, teacher)
         offset = at_least_fp32(fr.offset)
         mk0_f = out["mkpts0_c"].to(offset.dtype) + window_offsets(fr.idx_l).to(offset.dtype)
@@ -219,6 +207,28 @@ class LiteSAM(nn.Module):
         if fr.offset_tf is not None:
             out["offset_tf"] = at_least_fp32(fr.offset_tf)
         return out
+
+    def _windows(self, co: CoarseResult, feats0: tuple, feats1: tuple, hw0: tuple[int, int],
+                 hw1: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Fine windows (M, C, 64) of image 0 and (M, C, 100) of image 1 for the coarse matches."""
+        cfg = self.config
+        if len(co.b) == 0 and not self.training:  # nothing to refine: skip the FPN (most of the cost)
+            dev = co.b.device
+            return (torch.zeros(0, cfg.fine_dim, WIN * WIN, device=dev),
+                    torch.zeros(0, cfg.fine_dim, WIN1 * WIN1, device=dev))
+        scale = cfg.d_model ** 0.5  # keeps the FPN input small (fp16/bf16 overflow guard)
+        (c0, x4_0, x2_0), (c1, x4_1, x2_1) = feats0, feats1
+        h0, h1 = _pairwise(self.fpn, (c0 / scale, x4_0, x2_0), (c1 / scale, x4_1, x2_1))
+        w_c0, w_c1 = c0.shape[-1], c1.shape[-1]
+        return (gather_windows(h0, co.b, co.i, w_c0, hw0, ring=False),
+                gather_windows(h1, co.b, co.j, w_c1, hw1, ring=True))
+
+
+def _opt_dtype(device: torch.device) -> torch.dtype | None:
+    """Opt mode's similarity dtype: the autocast dtype, else fp16 on CUDA, else None (fp32)."""
+    if torch.is_autocast_enabled(device.type):
+        return torch.get_autocast_dtype(device.type)
+    return torch.float16 if device.type == "cuda" else None
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -98,3 +98,10 @@ def test_bad_options_and_images_raise(matcher, tmp_path):
         matcher.match(_img(40, 200, 8), _img(128, 128, 9))
     with pytest.raises(MatcherError, match="uint8"):
         matcher.match(np.zeros((128, 128), np.float32), _img(128, 128, 9))
+
+
+def test_registry_builds_litesam_with_the_named_mode():
+    import matcher
+
+    m = matcher.load("litesam-opt", weights="random", device="cpu")
+    assert isinstance(m, LiteSAMMatcher) and m.mode == "opt" and m.threshold == 25.0
