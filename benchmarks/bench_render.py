@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -28,6 +26,7 @@ from nav.maps import load_map  # noqa: E402
 from nav.rotation import quat_from_euler  # noqa: E402
 from sim.camera import CameraConfig, CameraRenderer  # noqa: E402
 from sim.effects import EffectsConfig, effects_preset  # noqa: E402
+from benchmarks.machine import machine_info  # noqa: E402
 
 # "All effects on": the harsh preset.
 FULL_EFFECTS = effects_preset("harsh")
@@ -49,32 +48,6 @@ CASES = (
     Case("dem", "vienna", "dem"),
     Case("dem + effects", "vienna", "dem", effects=FULL_EFFECTS),
 )
-
-
-def machine_info() -> dict:
-    """CPU model, cores, library versions: what a timing means depends on all of them."""
-    model = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    # The renderer does not use torch: report it only if the caller has imported it.
-    torch = sys.modules.get("torch")
-    torch_info = {"torch": torch.__version__ if torch else None, "torch_threads": torch.get_num_threads() if torch else None}
-    return {
-        "cpu_model": model,
-        "cpu_count": os.cpu_count(),
-        "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "opencv_threads": cv2.getNumThreads(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "opencv": cv2.__version__,
-        **torch_info,
-    }
 
 
 def _poses(n: int, seed: int, height: float) -> list[tuple[np.ndarray, np.ndarray]]:
