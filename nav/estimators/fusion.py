@@ -187,11 +187,12 @@ class FusionEstimator(Estimator):
         if m.t - t0 > self.cfg.max_imu_gap_s:
             self.imu_gaps += 1  # integrated over the gap with the new sample held constant
         self._last_imu_t = m.t
-        self._last_fw = (m.z[:3], m.z[3:])
+        f, w = rotation_compensated(m.z[:3], m.z[3:], m.t - t0)
+        self._last_fw = (f, w)
         self.log.accept("imu")
         if self._backend is None and self._aligner is None:
             self._start(from_prior(self.cfg.init, t0, self.cfg))
-        self._imu.append((t0, m.t, m.z[:3], m.z[3:]))
+        self._imu.append((t0, m.t, f, w))
         self._advance()
         return True
 
@@ -319,6 +320,20 @@ class FusionEstimator(Estimator):
         if reasons:
             return EstimatorStatus.DEGRADED, "; ".join(reasons)
         return EstimatorStatus.HEALTHY, ""
+
+
+def rotation_compensated(f: np.ndarray, w: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Specific force expressed in the mid-interval body axes, f + (dt/2) w x f.
+
+    Both backends (GTSAM's preintegration and the EKF mechanization) rotate a constant
+    sample by the attitude at the *start* of its interval; for a sample that represents the
+    interval (a mean, as ImuSample.dt says) that leaves an acceleration error of
+    |w x f| dt / 2 -- about 5e-3 m/s² at 100 Hz in a 0.1 rad/s manoeuvre, as large as a
+    converged accelerometer-bias sigma, which made long runs overconfident."""
+    h = 0.5 * dt
+    return np.array([f[0] + h * (w[1] * f[2] - w[2] * f[1]),
+                     f[1] + h * (w[2] * f[0] - w[0] * f[2]),
+                     f[2] + h * (w[0] * f[1] - w[1] * f[0])]), w
 
 
 def _safe_time(m) -> float:

@@ -57,14 +57,19 @@ _COLS_J = np.r_[9:18, 24:30]
 @dataclass(frozen=True)
 class GtsamConfig:
     """Solver options. `lag_s` only applies to the fixed-lag smoother; `extra_updates` runs
-    more iSAM2 iterations after each keyframe (helps after a large correction)."""
+    more iSAM2 iterations after each keyframe (helps after a large correction).
+
+    Relinearization (None = by smoother): 0.01 / every update inside the fixed-lag window,
+    which is bounded so eager relinearization is cheap; GTSAM's own 0.1 / every 10th update
+    for the full iSAM2 graph, where eager relinearization costs O(graph) per update
+    (see benchmarks/bench_fusion.py)."""
 
     smoother: str = "fixed_lag"
     lag_s: float = 10.0
     keyframe_interval_s: float = 1.0
     factorization: str = "QR"
-    relinearize_threshold: float = 0.01
-    relinearize_skip: int = 1
+    relinearize_threshold: float | None = None
+    relinearize_skip: int | None = None
     extra_updates: int = 0
     integration_sigma: float = 1e-4
 
@@ -77,6 +82,11 @@ class GtsamConfig:
         if positive(self.keyframe_interval_s, "gtsam.keyframe_interval_s", EstimatorError) < 10 * MIN_KEYFRAME_DT:
             raise EstimatorError(f"gtsam.keyframe_interval_s: expected >= {10 * MIN_KEYFRAME_DT}, "
                                  f"got {self.keyframe_interval_s}")
+        eager = self.smoother == "fixed_lag"
+        if self.relinearize_threshold is None:
+            object.__setattr__(self, "relinearize_threshold", 0.01 if eager else 0.1)
+        if self.relinearize_skip is None:
+            object.__setattr__(self, "relinearize_skip", 1 if eager else 10)
         non_negative(self.relinearize_threshold, "gtsam.relinearize_threshold", EstimatorError)
         for name in ("relinearize_skip", "extra_updates"):
             v = getattr(self, name)

@@ -41,12 +41,13 @@ def test_noiseless_imu_prediction_follows_truth(noiseless_runs, name):
     vel_err = np.linalg.norm(np.array([e.velocity_ned for e in r.estimates]) - flight.velocity(r.t), axis=1)
     q_err = quat_multiply(np.array([e.attitude for e in r.estimates]), quat_conjugate(flight.attitude(r.t)))
     att_err = np.linalg.norm(quat_to_rotvec(q_err), axis=1)
-    # Only discretization error of 200 Hz midpoint samples is left: centimetres after a
-    # minute of 20 m/s flight through turns, while an error in gravity sign, frame or bias
+    # Only the discretization error of 200 Hz interval-mean samples is left (about 0.05 mm
+    # after a minute of 20 m/s flight through turns, with the mid-interval rotation
+    # compensation; ~9 cm without it), while an error in gravity sign, frame or bias
     # convention would be hundreds of metres.
-    assert pos_err.max() < 0.3, pos_err.max()
-    assert vel_err.max() < 0.02
-    assert att_err.max() < 1e-4
+    assert pos_err.max() < 1e-3, pos_err.max()
+    assert vel_err.max() < 1e-4
+    assert att_err.max() < 1e-6
     assert all(s.value == "healthy" for s in r.status[:10])
 
 
