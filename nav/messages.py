@@ -58,6 +58,18 @@ def _scalar(obj, name: str, positive: bool = False) -> None:
     object.__setattr__(obj, name, v)
 
 
+def trusted(cls: type, **fields):
+    """An instance of the message dataclass `cls` from `fields` without `__post_init__`'s checks.
+
+    For producers that built every field themselves in the checked types and shapes (float
+    times, finite float64 arrays): the simulator's truth and sensors at 200 Hz, where the
+    re-validation cost more than the sampling. Every field must be given; anything taking
+    outside data uses the public constructor."""
+    obj = object.__new__(cls)
+    obj.__dict__.update(fields)  # frozen dataclasses block setattr, not their instance dict
+    return obj
+
+
 @dataclass(frozen=True)
 class ImuSample:
     """One IMU sample. `specific_force` f = a - g in body FRD (m/s², level at rest ≈ (0, 0, -9.81));

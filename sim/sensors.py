@@ -13,6 +13,7 @@ recorded flight, a synthetic trajectory in a test).
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any, Protocol
@@ -21,7 +22,7 @@ import numpy as np
 
 from nav.errors import ConfigError, SimError
 from nav.imu_model import ImuNoise, imu_preset
-from nav.messages import BaroSample, GpsFix, HeadingSample, ImuSample, TruthState
+from nav.messages import BaroSample, GpsFix, HeadingSample, ImuSample, TruthState, trusted
 from nav.rng import rng_for
 from nav.rotation import euler_from_quat, quat_normalize, wrap_angle
 from nav.validate import finite, non_negative, positive
@@ -51,7 +52,7 @@ class SampleClock:
         self.index = max(0, math.ceil(t * self.rate_hz - TIME_TOL_S * self.rate_hz))
 
     def due(self, t: float) -> bool:
-        return self.next_time <= t + TIME_TOL_S
+        return self.index / self.rate_hz <= t + TIME_TOL_S  # next_time, inlined (called per sensor per step)
 
     def take(self, t: float) -> float:
         """Consume the next stamp for truth at time `t` (which must be that stamp)."""
@@ -83,12 +84,27 @@ class _NormalBuffer:
         self.rng, self.width, self.block = rng, width, block
         self.buf = np.empty((0, width))
         self.pos = 0
+        self._rows: list[list[float]] | None = None  # the block as Python floats, for `row`
+
+    def _refill(self) -> None:
+        self.buf, self.pos, self._rows = self.rng.standard_normal((self.block, self.width)), 0, None
+
+    def row(self) -> list[float]:
+        """The next row as Python floats (the per-sample path: scalar math on a list is several
+        times faster than numpy on a 1-row array, and rounds the same)."""
+        if self.pos == len(self.buf):
+            self._refill()
+        rows = self._rows
+        if rows is None:
+            rows = self._rows = self.buf.tolist()
+        self.pos += 1
+        return rows[self.pos - 1]
 
     def take(self, n: int) -> np.ndarray:
         out = []
         while n > 0:
             if self.pos == len(self.buf):
-                self.buf, self.pos = self.rng.standard_normal((self.block, self.width)), 0
+                self._refill()
             k = min(n, len(self.buf) - self.pos)
             out.append(self.buf[self.pos : self.pos + k])
             self.pos += k
@@ -166,21 +182,49 @@ class ImuSensor(_ClockedSensor):
         nz, rate = config.noise, config.rate_hz
         # Fixed per-run errors first, always the same number of draws whatever the config.
         z = self._rng.standard_normal(24)
-        self.accel_bias = z[0:3] * nz.accelerometer_bias_sigma
-        self.gyro_bias = z[3:6] * nz.gyroscope_bias_sigma
+        # current true biases (accel xyz, gyro xyz) as Python floats: the state of the walk
+        self._bias: list[float] = [*(z[0:3] * nz.accelerometer_bias_sigma).tolist(), *(z[3:6] * nz.gyroscope_bias_sigma).tolist()]
         self.accel_matrix = _error_matrix(z[6:15], nz.scale_factor_sigma, nz.misalignment_sigma)
         self.gyro_matrix = _error_matrix(z[15:24], nz.scale_factor_sigma, nz.misalignment_sigma)
         self._ideal_axes = nz.scale_factor_sigma == 0 and nz.misalignment_sigma == 0
         self._sigma = np.repeat([nz.accel_sigma(rate), nz.gyro_sigma(rate)], 3)
         self._step = np.repeat([nz.accel_bias_step_sigma(rate), nz.gyro_bias_step_sigma(rate)], 3)
+        self._sigma_l, self._step_l = self._sigma.tolist(), self._step.tolist()
+        self._matrices_l = (self.accel_matrix.ravel().tolist(), self.gyro_matrix.ravel().tolist())
         self._record = record_bias
-        self._hist_t: list[np.ndarray] = []
-        self._hist_b: list[np.ndarray] = []
+        self._hist = array("d")  # (t, bias x 6) per emitted sample, flat
+
+    @property
+    def accel_bias(self) -> np.ndarray:
+        """True accelerometer bias now (m/s², body FRD)."""
+        return np.array(self._bias[:3])
+
+    @property
+    def gyro_bias(self) -> np.ndarray:
+        """True gyroscope bias now (rad/s, body FRD)."""
+        return np.array(self._bias[3:])
 
     def sample(self, truth: TruthState) -> ImuSample:
+        """One sample in scalar float math, operation for operation as `_measure` (so the same
+        numbers as `simulate`): numpy on 1-row arrays cost ~20 us per sample at 200 Hz."""
         t = self.clock.take(truth.t)
-        f, w, _ = self._measure(np.array([t]), truth.specific_force[None, :], truth.angular_rate[None, :])
-        return ImuSample(t, f[0], w[0], self.clock.period)
+        z = self._normals.row()
+        b = self._bias
+        f0, f1, f2 = truth.specific_force.tolist()
+        w0, w1, w2 = truth.angular_rate.tolist()
+        if not self._ideal_axes:
+            (a00, a01, a02, a10, a11, a12, a20, a21, a22), (g00, g01, g02, g10, g11, g12, g20, g21, g22) = self._matrices_l
+            f0, f1, f2 = f0 * a00 + f1 * a01 + f2 * a02, f0 * a10 + f1 * a11 + f2 * a12, f0 * a20 + f1 * a21 + f2 * a22
+            w0, w1, w2 = w0 * g00 + w1 * g01 + w2 * g02, w0 * g10 + w1 * g11 + w2 * g12, w0 * g20 + w1 * g21 + w2 * g22
+        s = self._sigma_l
+        f = np.array((f0 + b[0] + z[0] * s[0], f1 + b[1] + z[1] * s[1], f2 + b[2] + z[2] * s[2]))
+        w = np.array((w0 + b[3] + z[3] * s[3], w1 + b[4] + z[4] * s[4], w2 + b[5] + z[5] * s[5]))
+        if self._record:
+            self._hist.append(t)
+            self._hist.extend(b)
+        st = self._step_l
+        self._bias = [b[i] + z[6 + i] * st[i] for i in range(6)]
+        return trusted(ImuSample, t=t, specific_force=f, angular_rate=w, dt=self.clock.period)
 
     def simulate(self, specific_force: np.ndarray, angular_rate: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorised run over N consecutive stamps from the next one: truth (N, 3) arrays in,
@@ -199,23 +243,20 @@ class ImuSensor(_ClockedSensor):
         z = self._normals.take(n)
         # Bias in effect at sample k = state + steps 0..k-1, summed in sample order so batch
         # and one-by-one runs round identically.
-        state = np.concatenate([self.accel_bias, self.gyro_bias])[None, :]
+        state = np.array(self._bias)[None, :]
         walk = np.cumsum(np.concatenate([state, z[:, 6:12] * self._step]), axis=0)
         bias = walk[:-1]
-        self.accel_bias, self.gyro_bias = walk[-1, :3].copy(), walk[-1, 3:].copy()
+        self._bias = walk[-1].tolist()
         if not self._ideal_axes:
             f, w = _apply_matrix(self.accel_matrix, f), _apply_matrix(self.gyro_matrix, w)
         noise = z[:, :6] * self._sigma
         if self._record:
-            self._hist_t.append(t)
-            self._hist_b.append(bias)
+            self._hist.frombytes(np.column_stack([t, bias]).tobytes())
         return f + bias[:, :3] + noise[:, :3], w + bias[:, 3:] + noise[:, 3:], bias
 
     def bias_history(self) -> ImuBiasHistory:
-        if not self._hist_t:
-            return ImuBiasHistory(np.empty(0), np.empty((0, 3)), np.empty((0, 3)))
-        b = np.concatenate(self._hist_b)
-        return ImuBiasHistory(np.concatenate(self._hist_t), b[:, :3], b[:, 3:])
+        h = np.frombuffer(self._hist, dtype=np.float64).reshape(-1, 7).copy()  # copy: the buffer keeps growing
+        return ImuBiasHistory(h[:, 0], h[:, 1:4], h[:, 4:])
 
 
 # -- GPS -----------------------------------------------------------------------------------
@@ -288,7 +329,9 @@ class GpsSensor(_ClockedSensor):
         if self.config.denied(t):
             return None
         vel = truth.velocity_ned + z[3:] * self.config.sigma_velocity_mps
-        return GpsFix(t, truth.position_ned + self.position_error, vel, self.cov_position, self.cov_velocity)
+        # fields built here from checked truth and finite noise: no re-validation
+        return trusted(GpsFix, t=t, position_ned=truth.position_ned + self.position_error, velocity_ned=vel,
+                       cov_position=self.cov_position, cov_velocity=self.cov_velocity)
 
 
 # -- Barometer -----------------------------------------------------------------------------
@@ -337,10 +380,10 @@ class BaroSensor(_ClockedSensor):
 
     def sample(self, truth: TruthState) -> BaroSample:
         t = self.clock.take(truth.t)
-        z = self._normals.take(1)[0]
-        height = -truth.position_ned[2] + self.bias_m + z[0] * self.config.sigma_m
-        self.bias_m = self._decay * self.bias_m + self._drive * float(z[1])
-        return BaroSample(t, float(height), self._sigma_report)
+        z = self._normals.row()
+        height = -float(truth.position_ned[2]) + self.bias_m + z[0] * self.config.sigma_m
+        self.bias_m = self._decay * self.bias_m + self._drive * z[1]
+        return trusted(BaroSample, t=t, height_m=height, sigma_m=self._sigma_report)
 
 
 # -- Heading -------------------------------------------------------------------------------
@@ -373,8 +416,9 @@ class HeadingSensor(_ClockedSensor):
     def sample(self, truth: TruthState) -> HeadingSample:
         t = self.clock.take(truth.t)
         yaw = float(euler_from_quat(truth.attitude)[2])
-        z = float(self._normals.take(1)[0, 0])
-        return HeadingSample(t, float(wrap_angle(yaw + self.config.bias_rad + z * self.config.sigma_rad)), self._sigma_report)
+        z = self._normals.row()[0]
+        yaw_meas = float(wrap_angle(yaw + self.config.bias_rad + z * self.config.sigma_rad))
+        return trusted(HeadingSample, t=t, yaw_rad=yaw_meas, sigma_rad=self._sigma_report)
 
 
 # -- Scheduling ----------------------------------------------------------------------------
@@ -408,6 +452,10 @@ def interpolate_truth(a: TruthState, b: TruthState, t: float) -> TruthState:
         airspeed_mps=lerp(a.airspeed_mps, b.airspeed_mps),
         extra=b.extra,
     )
+
+
+def _time_then_order(item: tuple) -> tuple[float, int]:
+    return item[0], item[1]
 
 
 class SensorSuite:
@@ -468,12 +516,14 @@ class SensorSuite:
             raise SimError(f"sensors: truth time must increase; got t={truth.t} after t={prev.t}")
         out = []
         between: dict[float, TruthState] = {}  # interpolated states, shared by sensors with the same stamp
+        t = truth.t
         for order, s in enumerate(self.sensors):
-            while s.clock.due(truth.t):
-                stamp = s.clock.next_time
+            clock = s.clock
+            while clock.due(t):
+                stamp = clock.next_time
                 # Within TIME_TOL_S of a stamp the truth itself serves (the sensor stamps its
                 # message with the exact stamp from its clock).
-                if prev is None or abs(stamp - truth.t) <= TIME_TOL_S:
+                if prev is None or abs(stamp - t) <= TIME_TOL_S:
                     state = truth
                 else:
                     state = between.get(stamp) or between.setdefault(stamp, interpolate_truth(prev, truth, stamp))
@@ -481,5 +531,6 @@ class SensorSuite:
                 if msg is not None:
                     out.append((stamp, order, s.name, msg))
         self._prev = truth
-        out.sort(key=lambda item: (item[0], item[1]))
+        if len(out) > 1:
+            out.sort(key=_time_then_order)
         return [(name, msg) for _, _, name, msg in out]

@@ -1,7 +1,7 @@
 """Sensors: noise statistics match their configuration, exact rates, independent seeded streams."""
 
 import math
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
@@ -153,6 +153,20 @@ def test_each_sensor_runs_at_its_rate_with_exact_stamps():
         t = [m.t for m in msgs if isinstance(m, kind)]
         assert t == [k / rate for k in range(2 * rate + 1)], kind
     assert [m.t for m in msgs] == sorted(m.t for m in msgs)
+
+
+def test_messages_equal_what_the_validating_constructors_make():
+    # The sensors build their messages without re-validation; the public constructors (which
+    # coerce and check every field) must give the same fields with the same types.
+    cfg = ImuConfig(replace(imu_preset("consumer-mems"), scale_factor_sigma=0.01, misalignment_sigma=1e-3))
+    suite = SensorSuite.build(5, imu=cfg)
+    msgs = run_suite(suite, 200.0, 1.0, lambda t: truth_at(t, velocity=(3.0, 1.0, 0.5), yaw=0.3, w=(0.1, 0.0, -0.2)))
+    assert {type(m) for m in msgs} == {ImuSample, GpsFix, BaroSample, HeadingSample}
+    for m in msgs:
+        again = type(m)(**{f.name: getattr(m, f.name) for f in fields(m)})
+        for f in fields(m):
+            a, b = getattr(m, f.name), getattr(again, f.name)
+            assert type(a) is type(b) and np.array_equal(a, b), (type(m).__name__, f.name)
 
 
 def test_clocks_start_at_the_first_truth():
