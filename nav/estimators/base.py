@@ -18,7 +18,7 @@ import numpy as np
 from nav.errors import EstimatorError
 from nav.imu_model import ImuNoise
 from nav.messages import NavEstimate
-from nav.rotation import quat_normalize
+from nav.rotation import quat_normalize, quat_to_dcm
 from nav.validate import as_vector, non_negative, positive
 
 # Reason codes of rejected measurements (stable strings: tests, logs and reports key on them).
@@ -30,6 +30,7 @@ GATE = "gate"  # Mahalanobis gate against the prediction
 NOT_INITIALIZED = "not_initialized"  # arrived before the estimator had an initial state
 GEOMETRY = "geometry"  # unobservable at this attitude (heading near +-90 deg pitch)
 FAILED = "estimator_failed"  # the estimator is in the failed state
+AHEAD = "ahead_of_imu"  # stamped further ahead of the newest IMU sample than max_lead_s (clock error)
 UNSUPPORTED = "unsupported_type"  # not a measurement type estimators consume
 
 KINDS = ("imu", "fix", "gps", "baro", "heading")
@@ -82,6 +83,20 @@ class PriorInit:
         for name in ("accel_bias_sigma", "gyro_bias_sigma"):
             if getattr(self, name) is not None:
                 positive(getattr(self, name), f"init.{name}", EstimatorError)
+
+    @classmethod
+    def from_estimate(cls, est: NavEstimate, inflate: float = 1.0) -> PriorInit:
+        """A prior from another estimate (restart after a failure, or hand-over between
+        estimators): its state and per-axis sigmas (cross-correlations dropped), inflated."""
+        cov = np.asarray(est.covariance, float)
+        sig = lambda sl: np.sqrt(np.clip(np.diag(cov)[sl], 1e-18, None)) * float(inflate)  # noqa: E731
+        c = quat_to_dcm(est.attitude)
+        yaw = float(np.arctan2(c[1, 0], c[0, 0]))
+        rz = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        att = np.sqrt(np.clip(np.diag(rz.T @ cov[6:9, 6:9] @ rz), 1e-18, None)) * float(inflate)
+        return cls(est.position_ned, est.velocity_ned, est.attitude, sig(slice(0, 3)), sig(slice(3, 6)),
+                   np.minimum(att, math.pi), t=est.t, accel_bias=est.accel_bias, gyro_bias=est.gyro_bias,
+                   accel_bias_sigma=float(np.max(sig(slice(9, 12)))), gyro_bias_sigma=float(np.max(sig(slice(12, 15)))))
 
 
 @dataclass(frozen=True)
@@ -157,6 +172,8 @@ class EstimatorConfig:
     `fix_timeout_s` / `max_horizontal_sigma_m`: when no absolute fix was accepted for that
     long, or the horizontal 1-sigma (largest axis of the NE ellipse) outgrows it, the status
     becomes degraded and `relocalization()` says so.
+    `max_lead_s`: a measurement stamped further ahead of the newest IMU sample is rejected
+    ("ahead_of_imu"), so a bad clock cannot park it in the queue for ever.
     `earth_rate_ned`: rotation rate of the nav frame seen by inertial gyros (zero: ignored;
     see nav.estimators.strapdown)."""
 
@@ -169,6 +186,7 @@ class EstimatorConfig:
     fix_timeout_s: float = 10.0
     max_horizontal_sigma_m: float = 50.0
     max_extrapolation_s: float = 0.1
+    max_lead_s: float = 1.0
     max_imu_gap_s: float = 0.1
     max_specific_force_mps2: float = 500.0
     max_angular_rate_rps: float = 35.0
@@ -189,7 +207,7 @@ class EstimatorConfig:
         positive(self.gravity_mps2, "gravity_mps2", EstimatorError)
         object.__setattr__(self, "earth_rate_ned", tuple(as_vector(self.earth_rate_ned, 3, "earth_rate_ned",
                                                                    EstimatorError).tolist()))
-        for name in ("max_latency_s", "max_extrapolation_s"):
+        for name in ("max_latency_s", "max_extrapolation_s", "max_lead_s"):
             non_negative(getattr(self, name), name, EstimatorError)
         for name in ("fix_timeout_s", "max_horizontal_sigma_m", "max_imu_gap_s", "max_specific_force_mps2",
                      "max_angular_rate_rps", "min_fix_sigma_m"):
@@ -280,7 +298,9 @@ class Estimator(ABC):
     @abstractmethod
     def estimate(self, t: float | None = None) -> NavEstimate:
         """The state at `t` (default: the newest IMU time), IMU-predicted from the fused
-        horizon, with status healthy/degraded/failed and a reason."""
+        horizon, with status healthy/degraded/failed and a reason. Raises EstimatorError
+        only for a `t` outside [fused horizon, newest IMU + max_extrapolation_s] (a caller
+        bug, not bad data)."""
 
     @abstractmethod
     def relocalization(self, t: float | None = None) -> Relocalization:

@@ -140,6 +140,11 @@ class FusionEstimator(Estimator):
                             f"{type(measurement).__name__} at t={m.t:.3f} is older than the fused horizon "
                             f"{self._t_proc:.3f} (latency above max_latency_s={self.cfg.max_latency_s})")
             return False
+        if self._last_imu_t is not None and m.t > self._last_imu_t + self.cfg.max_lead_s:
+            self.log.reject(m.t, kind, base.AHEAD, f"{type(measurement).__name__} at t={m.t:.3f} is more than "
+                                                   f"max_lead_s={self.cfg.max_lead_s} ahead of the newest IMU sample "
+                                                   f"(t={self._last_imu_t:.3f})")
+            return False
         heapq.heappush(self._pending, (m.t, next(self._seq), m))
         self._advance()
         return True
@@ -148,6 +153,8 @@ class FusionEstimator(Estimator):
         if t is None:
             t = self._last_imu_t if self._last_imu_t is not None else self._t_proc
         t = float(t)
+        if not math.isfinite(t):
+            raise EstimatorError(f"estimate(t={t}): expected a finite time")
         if self._backend is None:
             why = self._aligner.waiting_for() if self._aligner is not None else "waiting for the first IMU sample"
             return _blank(t if math.isfinite(t) else 0.0, f"not initialized: {why}")

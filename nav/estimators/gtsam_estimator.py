@@ -220,32 +220,37 @@ class GtsamBackend(Backend):
         return self._kf.index if self.t - self._kf.t < MIN_KEYFRAME_DT else self._kf.index + 1
 
     def _commit(self, factors: list) -> None:
+        """Add a keyframe at `self.t` with `factors` (or attach them to the current keyframe
+        when it is less than MIN_KEYFRAME_DT old), update the smoother, read the new state."""
         k = self._target_index()
+        new = k != self._kf.index
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
-        if k != self._kf.index:
+        if new:
             kf = self._kf
             graph.add(gtsam.CombinedImuFactor(X(kf.index), V(kf.index), X(k), V(k), B(kf.index), B(k), self.pim))
             nav = self.pim.predict(gtsam.NavState(kf.pose, kf.vel), kf.bias)
             values.insert(X(k), nav.pose())
             values.insert(V(k), nav.velocity())
             values.insert(B(k), kf.bias)
-            pose, vel = nav.pose(), nav.velocity()
+            pose, vel, t_key = nav.pose(), nav.velocity(), self.t
         else:
-            pose, vel = self._kf.pose, self._kf.vel
+            pose, vel, t_key = self._kf.pose, self._kf.vel, self._kf.t
         for f in factors:
             graph.add(f)
-        self._add_aux(graph, k, pose, vel)
+        self._add_aux(graph, k, pose, vel, t_key)
         start = time.perf_counter()
-        self._update(graph, values, k if k != self._kf.index else None, self.t)
-        self._kf = self._read(k, self.t)
+        self._update(graph, values, k if new else None, t_key)
+        self._kf = self._read(k, t_key)
         self.update_seconds.append(time.perf_counter() - start)
         if len(self.update_seconds) > 100_000:
             del self.update_seconds[:50_000]
-        self.pim.resetIntegrationAndSetBias(self._kf.bias)
+        if new:  # else the (sub-millisecond) preintegration since the keyframe stays valid
+            self.pim.resetIntegrationAndSetBias(self._kf.bias)
         self.version += 1
 
-    def _add_aux(self, graph: gtsam.NonlinearFactorGraph, k: int, pose: gtsam.Pose3, vel: np.ndarray) -> None:
+    def _add_aux(self, graph: gtsam.NonlinearFactorGraph, k: int, pose: gtsam.Pose3, vel: np.ndarray,
+                 t_key: float) -> None:
         """One factor per aux stream: the information-weighted mean innovation of its samples
         since the last keyframe, on top of the keyframe's prediction."""
         g = self.cfg.gate
@@ -257,7 +262,7 @@ class GtsamBackend(Backend):
             mean = float(np.sum(y / r) / info)
             noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(np.sqrt(1.0 / info))), g.kernel, g.kernel_k)
             if kind == "baro":
-                lead = max(self.t - float(np.sum(ts / r) / info), 0.0)
+                lead = max(t_key - float(np.sum(ts / r) / info), 0.0)
                 target = float(-pose.translation()[2]) + float(vel[2]) * lead + mean
                 graph.add(altitude_factor(X(k), V(k), target, lead, noise))
             else:  # yaw drifts by the gyro-bias error over < 1 s: negligible against compass noise

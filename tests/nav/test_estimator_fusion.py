@@ -3,7 +3,7 @@ accuracy, Monte-Carlo consistency, outlier rejection and late fixes, for both es
 
 import numpy as np
 import pytest
-from synthetic_flight import Flight, fix_scenario
+from synthetic_flight import fix_scenario
 
 from nav.estimators.base import EstimatorConfig, GateConfig
 from nav.estimators.ekf import EkfEstimator

@@ -63,6 +63,7 @@ def test_bad_measurements_are_rejected_with_reasons(name):
         (unchecked(BaroSample, t=0.9, height_m=float("nan"), sigma_m=1.0), "baro", base.INVALID),
         (unchecked(HeadingSample, t=0.9, yaw_rad=0.1, sigma_rad=0.0), "heading", base.BAD_COVARIANCE),
         (AbsoluteFix(0.3, p, np.eye(3) * 9.0, 1.0), "fix", base.TOO_LATE),  # capture 0.7 s ago > horizon
+        (AbsoluteFix(1e6, p, np.eye(3) * 9.0, 1e6), "fix", base.AHEAD),  # a bad clock
         (CameraFrame(0.9, np.zeros((4, 4), np.uint8)), "CameraFrame", base.UNSUPPORTED),
         ("not a measurement", "str", base.UNSUPPORTED),
     ]
@@ -151,3 +152,32 @@ def test_configuration_errors_name_the_field():
         GtsamConfig(smoother="batch")
     with pytest.raises(EstimatorError, match="config"):
         EkfEstimator({"imu": "industrial"})
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_restart_from_a_previous_estimate(name):
+    """After a failure the caller restarts from the last estimate (PriorInit.from_estimate)."""
+    est = make(name)
+    feed(est, 2.0)
+    last = est.estimate()
+    prior = PriorInit.from_estimate(last, inflate=2.0)
+    assert prior.t == last.t and np.allclose(prior.position_ned, last.position_ned)
+    assert np.allclose(prior.position_sigma_m, 2.0 * np.sqrt(np.diag(last.covariance)[:3]))
+    again = ESTIMATORS[name](EstimatorConfig(imu=imu_preset("industrial"), init=prior, max_latency_s=0.0))
+    for s in IMU:
+        if s.t > last.t:
+            again.push(s)
+    e = again.estimate()
+    assert np.linalg.norm(e.position_ned - FLIGHT.position(e.t)[0]) < 0.1
+    assert np.allclose(np.sqrt(e.covariance[0, 0]), 2.0 * np.sqrt(last.covariance[0, 0]), rtol=0.5)
+
+
+def test_fixes_at_one_capture_time_share_a_keyframe():
+    est = make("gtsam")
+    feed(est, 1.3)
+    n = est.keyframes()
+    assert est.push(good_fix(1.2)) and est.push(good_fix(1.2))
+    feed(est, 1.6)
+    assert est.log.accepted["fix"] == 2
+    assert est.keyframes() == n + 1
+    assert np.linalg.norm(est.estimate().position_ned - FLIGHT.position(1.6)[0]) < 1.0
