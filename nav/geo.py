@@ -79,6 +79,15 @@ def ecef_to_ned_rotation(lat_deg: float, lon_deg: float) -> np.ndarray:
     return np.array([[-sl * co, -sl * so, cl], [-so, co, 0.0], [-cl * co, -cl * so, -sl]])
 
 
+def ned_to_ecef_quat(lat_deg: float, lon_deg: float) -> tuple[float, float, float, float]:
+    """Quaternion (w, x, y, z) of the rotation NED -> ECEF at a geodetic latitude/longitude
+    (deg), i.e. of `ecef_to_ned_rotation(lat, lon).T`, as 4 floats: Rz(lon) · Ry(-lat - 90°)."""
+    half_lon = math.radians(lon_deg) * 0.5
+    half_y = -(math.radians(lat_deg) * 0.5 + math.pi / 4)
+    cz, sz, cy, sy = math.cos(half_lon), math.sin(half_lon), math.cos(half_y), math.sin(half_y)
+    return (cz * cy, -sz * sy, cz * sy, sz * cy)
+
+
 @lru_cache(maxsize=32)
 def _transformer(src: str, dst: str) -> Transformer:
     return Transformer.from_crs(CRS.from_user_input(src), CRS.from_user_input(dst), always_xy=True)

@@ -74,6 +74,42 @@ def dcm_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
     )
 
 
+def quat_from_euler_floats(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """`quat_from_euler` for scalar angles, in float math and without the sign canonicalisation
+    (w may come out negative; `quat_normalize_floats` fixes it); for per-step use."""
+    cr, sr = math.cos(roll * 0.5), math.sin(roll * 0.5)
+    cp, sp = math.cos(pitch * 0.5), math.sin(pitch * 0.5)
+    cy, sy = math.cos(yaw * 0.5), math.sin(yaw * 0.5)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def quat_multiply_floats(a, b) -> tuple[float, float, float, float]:
+    """`quat_multiply` of two single quaternions given as 4 floats each, in float math (numpy's
+    per-call overhead on 4-vectors is most of the cost of a per-step product)."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return (
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    )
+
+
+def quat_normalize_floats(q) -> np.ndarray:
+    """`quat_normalize` of one quaternion given as 4 floats: unit length, w >= 0, as an array."""
+    w, x, y, z = q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0:
+        n = -n
+    return np.array((w / n, x / n, y / n, z / n))
+
+
 def euler_from_quat(q: np.ndarray) -> np.ndarray:
     """(roll, pitch, yaw) in rad from a body->NED quaternion; yaw in (-pi, pi]."""
     q = np.asarray(q, dtype=np.float64)
@@ -125,10 +161,7 @@ def dcm_to_quat(c: np.ndarray) -> np.ndarray:
     else:
         s = math.sqrt(1.0 + c22 - c00 - c11) * 2
         q = ((c10 - c01) / s, (c02 + c20) / s, (c12 + c21) / s, 0.25 * s)
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if q[0] < 0:  # canonical sign (w >= 0), as quat_normalize
-        n = -n
-    return np.array((q[0] / n, q[1] / n, q[2] / n, q[3] / n))
+    return quat_normalize_floats(q)
 
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:

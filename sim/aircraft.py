@@ -2,9 +2,10 @@
 
 JSBSim runs in imperial units and in a local-level frame that moves with the vehicle; this
 wrapper is the boundary: it converts through `sim.units` and maps JSBSim's ECEF position,
-ECEF velocity and ECEF->body DCM into the scenario's fixed NED frame with one constant
-rotation (`LocalFrame.ecef_to_ned_rotation`), so positions, velocities and attitudes are
-exact in that frame rather than in the vehicle's own tangent plane.
+ECEF velocity and attitude (Euler angles in the vehicle's geodetic NED, composed with that
+NED's rotation into ECEF) into the scenario's fixed NED frame with one constant rotation
+(`LocalFrame.ecef_to_ned_rotation`), so positions, velocities and attitudes are exact in that
+frame rather than in the vehicle's own tangent plane.
 
 Silence: JSBSim prints a banner, XML echoes and (for F450) configuration warnings, and some
 models write CSV files into the working directory. A custom `FGLogger` routes all console
@@ -24,9 +25,9 @@ import jsbsim
 import numpy as np
 
 from nav.errors import ConfigError, SimError
-from nav.geo import LocalFrame, ecef_to_ned_rotation
-from nav.messages import TruthState
-from nav.rotation import dcm_from_euler, dcm_to_quat
+from nav.geo import LocalFrame, ned_to_ecef_quat
+from nav.messages import TruthState, trusted
+from nav.rotation import dcm_to_quat, quat_from_euler_floats, quat_multiply_floats, quat_normalize_floats
 from nav.validate import finite, non_negative, positive
 from sim.autopilot import G, ControlCommand, ControlTrim
 from sim.units import M_PER_FT
@@ -150,14 +151,14 @@ _STATE_PROPS = (
 )
 
 
-def _truth_state(**fields) -> TruthState:
-    """A TruthState from fields that are already float64 arrays of the right shapes and finite
-    floats (checked in `Aircraft.state` with one sum), without TruthState's per-field
-    re-validation: at 200 Hz it was 40 % of the cost of a step."""
-    truth = object.__new__(TruthState)
-    for name, value in fields.items():
-        object.__setattr__(truth, name, value)
-    return truth
+@dataclass(frozen=True)
+class _FrameConstants:
+    """What `Aircraft.state` needs of a frame, as Python floats for scalar math."""
+
+    frame: LocalFrame
+    rot: tuple[float, ...]  # ECEF -> frame NED, row-major 3x3
+    origin: tuple[float, float, float]  # frame origin in ECEF, m
+    quat: tuple[float, float, float, float]  # of `rot`
 
 
 class Aircraft:
@@ -195,8 +196,10 @@ class Aircraft:
         self._terrain = terrain_height
         self._fdm, self._logger = self._load(name, dt, int(seed))
         self.trim = self._initialise()
-        self._get = self._fdm.get_property_value
-        self._frame_cache: tuple[LocalFrame, np.ndarray, np.ndarray] | None = None
+        # Bound node getters: half the cost of fdm[name] per read, 20 reads per step.
+        nodes = self._fdm.get_property_manager()
+        self._state_getters = tuple(nodes.get_node(k).get_double_value for k in _STATE_PROPS)
+        self._frame_cache: _FrameConstants | None = None
 
     # -- set-up ----------------------------------------------------------------------------
     @staticmethod
@@ -308,12 +311,14 @@ class Aircraft:
                 raise SimError(f"aircraft: JSBSim stopped at t={self.t:.3f} s")
 
     # -- truth -------------------------------------------------------------------------------
-    def _frame_constants(self, frame: LocalFrame) -> tuple[np.ndarray, np.ndarray]:
+    def _frame_constants(self, frame: LocalFrame) -> _FrameConstants:
         cache = self._frame_cache
-        if cache is None or cache[0] is not frame:
-            cache = (frame, frame.ecef_to_ned_rotation, frame.origin_ecef_m)
+        if cache is None or cache.frame is not frame:
+            rot = frame.ecef_to_ned_rotation
+            cache = _FrameConstants(frame, tuple(rot.ravel().tolist()), tuple(frame.origin_ecef_m.tolist()),
+                                    tuple(dcm_to_quat(rot).tolist()))
             self._frame_cache = cache
-        return cache[1], cache[2]
+        return cache
 
     def state(self, frame: LocalFrame) -> TruthState:
         """The true state now, in SI and in `frame` (see module docstring).
@@ -321,25 +326,35 @@ class Aircraft:
         `specific_force` is the non-gravitational force over mass at the CG — what an ideal
         accelerometer there measures — as JSBSim applied it over the step just taken;
         `angular_rate` is the inertial body rate after the step."""
-        rot, origin = self._frame_constants(frame)
+        # Scalar float math throughout: numpy's per-call overhead on 3-vectors and 3x3s was
+        # most of the cost of a step.
+        c = self._frame_constants(frame)
         fdm = self._fdm
-        values = [fdm[k] for k in _STATE_PROPS]
+        values = [get() for get in self._state_getters]
         if not math.isfinite(sum(values)):  # one sum catches any NaN/inf; then say which
             bad = [k for k, v in zip(_STATE_PROPS, values) if not math.isfinite(v)]
             raise SimError(f"aircraft: JSBSim state is not finite at t={fdm.get_sim_time():.3f} s: {bad}")
         (x, y, z, vx, vy, vz, p, q, r, fx, fy, fz, mass, lat, lon, alt_ft, vt, phi, theta, psi) = values
-        pos = rot @ (np.array((x, y, z)) * M_PER_FT - origin)
-        vel = rot @ np.array((vx * M_PER_FT, vy * M_PER_FT, vz * M_PER_FT))
-        # JSBSim's Euler angles are relative to the geodetic NED axes at the vehicle.
-        c_nb = rot @ ecef_to_ned_rotation(lat, lon).T @ dcm_from_euler(phi, theta, psi)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = c.rot
+        ox, oy, oz = c.origin
+        x, y, z = x * M_PER_FT - ox, y * M_PER_FT - oy, z * M_PER_FT - oz
+        north, east = r00 * x + r01 * y + r02 * z, r10 * x + r11 * y + r12 * z
+        pos = np.array((north, east, r20 * x + r21 * y + r22 * z))
+        vx, vy, vz = vx * M_PER_FT, vy * M_PER_FT, vz * M_PER_FT
+        vel = np.array((r00 * vx + r01 * vy + r02 * vz, r10 * vx + r11 * vy + r12 * vz, r20 * vx + r21 * vy + r22 * vz))
+        # JSBSim's Euler angles are relative to the geodetic NED axes at the vehicle:
+        # body -> vehicle NED -> ECEF -> frame NED.
+        q_vehicle_ned = quat_multiply_floats(c.quat, ned_to_ecef_quat(lat, lon))
+        attitude = quat_normalize_floats(quat_multiply_floats(q_vehicle_ned, quat_from_euler_floats(phi, theta, psi)))
         height = alt_ft * M_PER_FT
-        ground = self.start.terrain_height_m if self._terrain is None else float(self._terrain(pos[0], pos[1]))
+        ground = self.start.terrain_height_m if self._terrain is None else float(self._terrain(north, east))
         k = M_PER_FT / mass
-        return _truth_state(
+        return trusted(
+            TruthState,
             t=fdm.get_sim_time(),
             position_ned=pos,
             velocity_ned=vel,
-            attitude=dcm_to_quat(c_nb),
+            attitude=attitude,
             angular_rate=np.array((p, q, r)),
             specific_force=np.array((fx * k, fy * k, fz * k)),
             lat_deg=lat,

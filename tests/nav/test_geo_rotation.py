@@ -4,12 +4,15 @@ import numpy as np
 import pytest
 
 from nav.errors import ConfigError
-from nav.geo import LocalFrame, crs_to_wgs84, wgs84_to_crs
+from nav.geo import LocalFrame, crs_to_wgs84, ecef_to_ned_rotation, ned_to_ecef_quat, wgs84_to_crs
 from nav.rotation import (
     dcm_to_quat,
     euler_from_quat,
     quat_from_euler,
+    quat_from_euler_floats,
     quat_multiply,
+    quat_multiply_floats,
+    quat_normalize_floats,
     quat_rotate,
     quat_to_dcm,
     quat_to_rotvec,
@@ -55,6 +58,21 @@ def test_euler_quat_dcm_consistency():
         assert np.allclose(dcm_to_quat(c), q, atol=1e-9)
         v = rng.normal(size=3)
         assert np.allclose(quat_rotate(q, v), c @ v)
+
+
+def test_float_fast_paths_match_the_array_functions():
+    # The per-step truth composes attitudes through these scalar helpers.
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        rpy = rng.uniform(-3.1, 3.1), rng.uniform(-1.5, 1.5), rng.uniform(-3.1, 3.1)
+        q = quat_from_euler_floats(*rpy)
+        assert np.allclose(quat_normalize_floats(q), quat_from_euler(*rpy), atol=1e-12)
+        a, b = quat_from_euler(*rng.normal(size=3)), -quat_from_euler(*rng.normal(size=3))
+        assert np.allclose(quat_multiply_floats(a, b), quat_multiply(a, b), atol=1e-15)
+        n = quat_normalize_floats(2.0 * b)  # w < 0 in, canonical sign out
+        assert n[0] >= 0 and np.allclose(n, -b)
+        lat, lon = rng.uniform(-89.0, 89.0), rng.uniform(-180.0, 360.0)
+        assert np.allclose(quat_to_dcm(np.array(ned_to_ecef_quat(lat, lon))), ecef_to_ned_rotation(lat, lon).T, atol=1e-12)
 
 
 def test_yaw_rotates_body_forward_to_heading():
