@@ -211,6 +211,9 @@ class Aircraft:
         while fdm.get_output_filename(n):  # no CSV or socket output anywhere
             fdm.set_output_filename(n, os.devnull)
             n += 1
+        # ... and none written at all: formatting c172x's declared outputs for the null device
+        # still cost a third of its JSBSim step.
+        fdm.disable_output()
         fdm.set_dt(dt)
         fdm["simulation/randomseed"] = seed
         return fdm, logger
