@@ -114,19 +114,21 @@ def euler_from_quat(q: np.ndarray) -> np.ndarray:
     """(roll, pitch, yaw) in rad from a body->NED quaternion; yaw in (-pi, pi]."""
     q = np.asarray(q, dtype=np.float64)
     if q.shape == (4,):  # scalar math for the per-step single-attitude case
-        w, x, y, z = q.tolist()
-        return np.array(
-            (
-                math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
-                math.asin(min(max(2 * (w * y - z * x), -1.0), 1.0)),
-                math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)),
-            )
-        )
+        return np.array(euler_from_quat_floats(*q.tolist()))
     w, x, y, z = np.moveaxis(q, -1, 0)
     roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
     yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def euler_from_quat_floats(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """`euler_from_quat` of one unit quaternion given as 4 floats, as 3 floats (per-step use)."""
+    return (
+        math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+        math.asin(min(max(2 * (w * y - z * x), -1.0), 1.0)),
+        math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)),
+    )
 
 
 def quat_to_dcm(q: np.ndarray) -> np.ndarray:

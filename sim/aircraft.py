@@ -149,6 +149,8 @@ _STATE_PROPS = (
     "position/lat-geod-deg", "position/long-gc-deg", "position/geod-alt-ft", "velocities/vt-fps",
     "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
 )
+# Properties `apply()` sets, in ControlCommand's order.
+_CONTROL_PROPS = ("fcs/aileron-cmd-norm", "fcs/elevator-cmd-norm", "fcs/rudder-cmd-norm", "fcs/throttle-cmd-norm")
 
 
 @dataclass(frozen=True)
@@ -199,6 +201,7 @@ class Aircraft:
         # Bound node getters: half the cost of fdm[name] per read, 20 reads per step.
         nodes = self._fdm.get_property_manager()
         self._state_getters = tuple(nodes.get_node(k).get_double_value for k in _STATE_PROPS)
+        self._control_setters = tuple(nodes.get_node(k).set_double_value for k in _CONTROL_PROPS)
         self._frame_cache: _FrameConstants | None = None
 
     # -- set-up ----------------------------------------------------------------------------
@@ -300,11 +303,11 @@ class Aircraft:
     def apply(self, cmd: ControlCommand) -> None:
         """Set the normalised control inputs (multirotor: stick = body-rate reference, 0.75 rad/s
         per unit; throttle = collective)."""
-        fdm = self._fdm
-        fdm["fcs/aileron-cmd-norm"] = cmd.aileron
-        fdm["fcs/elevator-cmd-norm"] = cmd.elevator
-        fdm["fcs/rudder-cmd-norm"] = cmd.rudder
-        fdm["fcs/throttle-cmd-norm"] = cmd.throttle
+        aileron, elevator, rudder, throttle = self._control_setters
+        aileron(cmd.aileron)
+        elevator(cmd.elevator)
+        rudder(cmd.rudder)
+        throttle(cmd.throttle)
 
     def step(self, n: int = 1) -> None:
         """Advance `n` JSBSim steps of `dt`."""

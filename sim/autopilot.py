@@ -27,7 +27,7 @@ import numpy as np
 
 from nav.errors import ConfigError, MeasurementError
 from nav.messages import NavEstimate, TruthState
-from nav.rotation import euler_from_quat
+from nav.rotation import euler_from_quat_floats
 from nav.validate import positive
 from sim.routes import FlightPath
 
@@ -228,7 +228,7 @@ class FixedWingAutopilot(_PathFollower):
         g, dt, trim = self.g, self.dt, self.trim
         n, e, d = nav.position_ned.tolist()
         vn, ve, vd = nav.velocity_ned.tolist()
-        roll, pitch, yaw = euler_from_quat(nav.attitude).tolist()
+        roll, pitch, yaw = euler_from_quat_floats(*nav.attitude.tolist())
         p, q, r = nav.angular_rate.tolist()
         ground_speed = max(math.hypot(vn, ve), 1.0)
         airspeed = nav.airspeed_mps if nav.airspeed_mps is not None else ground_speed
@@ -317,7 +317,7 @@ class MultirotorAutopilot(_PathFollower):
         g, dt, path = self.g, self.dt, self.path
         n, e, d = nav.position_ned.tolist()
         vn, ve, vd = nav.velocity_ned.tolist()
-        roll, pitch, yaw = euler_from_quat(nav.attitude).tolist()
+        roll, pitch, yaw = euler_from_quat_floats(*nav.attitude.tolist())
 
         seg, s, dist = path.locate(n, e, self._seg)
         self._seg = seg

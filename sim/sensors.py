@@ -24,7 +24,7 @@ from nav.errors import ConfigError, SimError
 from nav.imu_model import ImuNoise, imu_preset
 from nav.messages import BaroSample, GpsFix, HeadingSample, ImuSample, TruthState, trusted
 from nav.rng import rng_for
-from nav.rotation import euler_from_quat, quat_normalize, wrap_angle
+from nav.rotation import euler_from_quat_floats, quat_normalize, wrap_angle
 from nav.validate import finite, non_negative, positive
 
 # Stamps and truth times closer than this are the same instant (physics clocks accumulate
@@ -415,7 +415,7 @@ class HeadingSensor(_ClockedSensor):
 
     def sample(self, truth: TruthState) -> HeadingSample:
         t = self.clock.take(truth.t)
-        yaw = float(euler_from_quat(truth.attitude)[2])
+        yaw = euler_from_quat_floats(*truth.attitude.tolist())[2]
         z = self._normals.row()[0]
         yaw_meas = float(wrap_angle(yaw + self.config.bias_rad + z * self.config.sigma_rad))
         return trusted(HeadingSample, t=t, yaw_rad=yaw_meas, sigma_rad=self._sigma_report)
