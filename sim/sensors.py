@@ -223,7 +223,8 @@ class ImuSensor(_ClockedSensor):
             self._hist.append(t)
             self._hist.extend(b)
         st = self._step_l
-        self._bias = [b[i] + z[6 + i] * st[i] for i in range(6)]
+        self._bias = [b[0] + z[6] * st[0], b[1] + z[7] * st[1], b[2] + z[8] * st[2],
+                      b[3] + z[9] * st[3], b[4] + z[10] * st[4], b[5] + z[11] * st[5]]  # fmt: skip
         return trusted(ImuSample, t=t, specific_force=f, angular_rate=w, dt=self.clock.period)
 
     def simulate(self, specific_force: np.ndarray, angular_rate: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -504,10 +505,14 @@ class SensorSuite:
 
     def step(self, truth: TruthState) -> list:
         """The measurements due up to `truth.t`, in time order (then in sensor order)."""
-        return [msg for _, msg in self.step_named(truth)]
+        return [item[3] for item in self._collect(truth)]
 
     def step_named(self, truth: TruthState) -> list[tuple[str, Any]]:
         """Like `step`, with the name of the sensor that produced each message."""
+        return [(name, msg) for _, _, name, msg in self._collect(truth)]
+
+    def _collect(self, truth: TruthState) -> list[tuple[float, int, str, Any]]:
+        """(stamp, sensor index, name, message) of the measurements due up to `truth.t`, sorted."""
         prev = self._prev
         if prev is None:
             for s in self.sensors:
@@ -533,4 +538,4 @@ class SensorSuite:
         self._prev = truth
         if len(out) > 1:
             out.sort(key=_time_then_order)
-        return [(name, msg) for _, _, name, msg in out]
+        return out
