@@ -1,8 +1,8 @@
 """Simulator benchmark (foundation issue): how fast the simulated world runs on this machine.
 
 `sim_realtime_factor`: simulated seconds per wall second of JSBSim + our autopilot + the
-IMU (200 Hz), GPS (5 Hz), baro (20 Hz) and heading (10 Hz) sensors, for the fixed-wing
-(J3Cub) and the multirotor (F450) flying a closed route over Autzen.
+IMU (200 Hz), GPS (5 Hz), baro (20 Hz) and heading (10 Hz) sensors, for the fixed-wings
+(J3Cub, c172x) and the multirotor (F450) flying a closed racetrack over Autzen.
 `render_ms_640x480`: median camera render time, with and without appearance effects.
 Targets on 2 cores: sim >= 100x real time, render <= 15 ms per frame.
 
