@@ -1,0 +1,552 @@
+"""The scenario schema: what a scenario TOML file may say, validated strictly (pydantic v2).
+
+Every table rejects unknown keys and wrong types (`extra="forbid"`, `strict=True`; an int is
+accepted where a float is expected, nothing else is coerced). Sections that configure an
+existing component are generated from that component's dataclass (`GpsConfig`,
+`LocalizerConfig`, `GtsamConfig`, the effect stages, ...): one set of defaults and one set of
+range checks, the component's own, run at validation time so that a bad value is reported with
+its field path like any other schema error. `scenarios.loader` reads the file, applies
+`--set` overrides and turns validation errors into messages naming the file and the field.
+
+Units are SI, as everywhere; the few angles a user types in degrees say so in their names.
+Denial windows are (t_start, t_end) in scenario seconds; `inf` ends a window with the run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, create_model, model_validator
+
+import matcher as matcher_registry
+from matcher.localizer import LocalizerConfig
+from nav.camera import PinholeCamera
+from nav.errors import OrthonavError
+from nav.estimators.base import EstimatorConfig, GateConfig, GpsInit
+from nav.estimators.gtsam_estimator import GtsamConfig
+from nav.imu_model import IMU_PRESETS, ImuNoise
+from sim.aircraft import VEHICLES
+from sim.camera import CameraConfig
+from sim.effects import EFFECT_PRESETS, ColorShift, Clouds, EffectsConfig, Haze, Jpeg, MotionBlur, Photometric, SensorNoise
+from sim.sensors import BaroConfig, GpsConfig, HeadingConfig
+from sim.wind import Wind
+
+STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
+Pair = Annotated[list[float], Field(min_length=2, max_length=2)]
+# A time window; its end may be `inf` (until the end of the run).
+Window = Annotated[list[Annotated[float, Field(allow_inf_nan=True)]], Field(min_length=2, max_length=2)]
+NonNeg = Annotated[float, Field(ge=0.0)]
+Pos = Annotated[float, Field(gt=0.0)]
+Fraction = Annotated[float, Field(ge=0.0, le=1.0)]
+
+
+class Section(BaseModel):
+    """Base of every table: strict, closed, immutable."""
+
+    model_config = STRICT
+
+
+# -- sections generated from component dataclasses ------------------------------------------------
+_SIMPLE = {float, int, bool, str}
+
+
+def _field_type(tp: Any, owner: type, name: str) -> Any:
+    """The pydantic type of a dataclass field: scalars as is, `X | None` as optional, fixed
+    tuples of floats as fixed-length lists (TOML has arrays, not tuples)."""
+    if tp in _SIMPLE:
+        return tp
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (Union, types.UnionType) and type(None) in args:
+        rest = [a for a in args if a is not type(None)]
+        if len(rest) == 1:
+            return _field_type(rest[0], owner, name) | None
+    if origin is tuple and args and all(a is float for a in args):
+        return Annotated[list[float], Field(min_length=len(args), max_length=len(args))]
+    raise TypeError(f"{owner.__name__}.{name}: type {tp!r} has no scenario representation; exclude it")
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return list(f.default) if isinstance(f.default, tuple) else f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return ...
+
+
+def _fields_of(cls: type, exclude: tuple[str, ...] = ()) -> dict[str, tuple[Any, Any]]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: (_field_type(hints[f.name], cls, f.name), _default(f))
+            for f in dataclasses.fields(cls) if f.name not in exclude and f.init}
+
+
+def build_dataclass(cls: type, section: BaseModel, names: typing.Iterable[str] | None = None, **extra) -> Any:
+    """Instantiate component dataclass `cls` from a section's fields (all those `cls` has, or
+    `names`; lists back to tuples) and `extra`."""
+    keys = set(f.name for f in dataclasses.fields(cls) if f.init) - set(extra)
+    values = {k: getattr(section, k) for k in (names if names is not None else type(section).model_fields) if k in keys}
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    return cls(**values, **extra)
+
+
+class ComponentSection(Section):
+    """A section generated from component dataclasses (`_components`), which validates by
+    building them: their range checks become schema errors."""
+
+    _components: typing.ClassVar[tuple[tuple[type, tuple[str, ...]], ...]] = ()
+
+    @model_validator(mode="after")
+    def _build_components(self):
+        for cls, exclude in self._components:
+            try:
+                self.build(cls)
+            except OrthonavError as exc:
+                raise ValueError(_strip_prefix(str(exc), type(self).model_fields)) from None
+        return self
+
+    def build(self, cls: type, **extra) -> Any:
+        """The component `cls` from this section (fields excluded from the section come from
+        `extra` or the dataclass defaults)."""
+        exclude = dict(self._components)[cls]
+        return build_dataclass(cls, self, set(_fields_of(cls, exclude)), **extra)
+
+
+def _strip_prefix(message: str, fields: dict) -> str:
+    """'gps.rate_hz: expected ...' -> 'rate_hz: expected ...' (the loader prefixes the path)."""
+    head, sep, rest = message.partition(": ")
+    leaf = head.rsplit(".", 1)[-1]
+    return f"{leaf}: {rest}" if sep and leaf in fields else message
+
+
+def component_section(name: str, *parts: tuple[type, tuple[str, ...]], doc: str, base: type = ComponentSection,
+                      **extra: tuple[Any, Any]) -> type[ComponentSection]:
+    """A strict section with the fields of each (dataclass, excluded fields) in `parts`."""
+    fields: dict[str, tuple[Any, Any]] = {}
+    for cls, exclude in parts:
+        fields.update(_fields_of(cls, exclude))
+    fields.update(extra)
+    model = create_model(name, __base__=base, __doc__=doc, **fields)
+    model._components = tuple(parts)
+    return model
+
+
+# -- effects --------------------------------------------------------------------------------------
+_EFFECT_STAGES = {"color": ColorShift, "photometric": Photometric, "clouds": Clouds, "haze": Haze,
+                  "blur": MotionBlur, "noise": SensorNoise, "jpeg": Jpeg}
+_STAGE_SECTIONS = {k: component_section(f"{cls.__name__}Section", (cls, ()), doc=f"sim.effects.{cls.__name__}.")
+                   for k, cls in _EFFECT_STAGES.items()}
+
+
+class Effects(Section):
+    """Appearance effects (sim.effects): start from `preset` (default "off") and replace the
+    stages given as tables, e.g. `effects = {preset = "mild", clouds = {coverage = 0.3}}`."""
+
+    preset: str = "off"
+    color: _STAGE_SECTIONS["color"] | None = None  # type: ignore[valid-type]
+    photometric: _STAGE_SECTIONS["photometric"] | None = None  # type: ignore[valid-type]
+    clouds: _STAGE_SECTIONS["clouds"] | None = None  # type: ignore[valid-type]
+    haze: _STAGE_SECTIONS["haze"] | None = None  # type: ignore[valid-type]
+    blur: _STAGE_SECTIONS["blur"] | None = None  # type: ignore[valid-type]
+    noise: _STAGE_SECTIONS["noise"] | None = None  # type: ignore[valid-type]
+    jpeg: _STAGE_SECTIONS["jpeg"] | None = None  # type: ignore[valid-type]
+
+    @model_validator(mode="after")
+    def _known_preset(self):
+        if self.preset not in EFFECT_PRESETS:
+            raise ValueError(f"preset: unknown effects preset {self.preset!r}; expected one of {sorted(EFFECT_PRESETS)}")
+        return self
+
+    def config(self) -> EffectsConfig:
+        """The sim.effects.EffectsConfig: the preset with the given stages replaced."""
+        stages = {k: getattr(self, k).build(cls) for k, cls in _EFFECT_STAGES.items() if getattr(self, k) is not None}
+        return dataclasses.replace(EFFECT_PRESETS[self.preset], **stages)
+
+
+def effects_config(value: "str | Effects | None") -> EffectsConfig:
+    """A preset name, an Effects table or None (off) as an EffectsConfig."""
+    if value is None:
+        return EFFECT_PRESETS["off"]
+    return EFFECT_PRESETS[value] if isinstance(value, str) else value.config()
+
+
+def _effects_preset(name: str) -> str:
+    if name not in EFFECT_PRESETS:
+        raise ValueError(f"unknown effects preset {name!r}; expected one of {sorted(EFFECT_PRESETS)} or an effects table")
+    return name
+
+
+def _effects_kind(value: Any) -> str | None:
+    return "str" if isinstance(value, str) else ("Effects" if isinstance(value, (dict, Effects)) else None)
+
+
+# A preset name or a table; the tags are the branch names scenarios.loader strips from error paths.
+EffectsValue = Annotated[
+    Union[Annotated[Annotated[str, AfterValidator(_effects_preset)], Tag("str")], Annotated[Effects, Tag("Effects")]],
+    Discriminator(_effects_kind, custom_error_type="effects_value",
+                  custom_error_message="expected an effects preset name or an effects table"),
+]
+
+
+# -- scenario sections ----------------------------------------------------------------------------
+WindSection = component_section("WindSection", (Wind, ()), doc="sim.wind.Wind.")
+
+
+class Vehicle(Section):
+    """The aircraft (a JSBSim model from sim.aircraft.VEHICLES), optionally its kind as a check,
+    its speed (default: the vehicle's cruise speed) and the wind."""
+
+    aircraft: str = "J3Cub"
+    kind: Literal["fixed_wing", "multirotor"] | None = None
+    speed_mps: Pos | None = None
+    wind: WindSection | None = None  # type: ignore[valid-type]
+
+    @model_validator(mode="after")
+    def _known_aircraft(self):
+        spec = VEHICLES.get(self.aircraft)
+        if spec is None:
+            raise ValueError(f"aircraft: unknown aircraft {self.aircraft!r}; expected one of {sorted(VEHICLES)}")
+        if self.kind is not None and self.kind != spec.kind:
+            raise ValueError(f"kind: {self.aircraft} is a {spec.kind}, not a {self.kind}")
+        return self
+
+
+class MapSection(Section):
+    """`name`: a shipped map (`autzen`, `vienna`) or a georeferenced raster path (relative to
+    the scenario file). `render`: optionally another raster of the same area for the camera to
+    render from (a second epoch or source); the localizer always matches against `name`."""
+
+    name: str
+    render: str | None = None
+
+
+class _Heights(Section):
+    """Exactly one of a height above the ground or above the WGS84 ellipsoid (m)."""
+
+    height_agl_m: Pos | list[Pos] | None = None
+    height_ellipsoid_m: float | list[float] | None = None
+
+    @model_validator(mode="after")
+    def _one_height(self):
+        if (self.height_agl_m is None) == (self.height_ellipsoid_m is None):
+            raise ValueError("give exactly one of height_agl_m or height_ellipsoid_m")
+        return self
+
+    def heights(self) -> dict[str, Any]:
+        return {"height_agl_m": self.height_agl_m, "height_ellipsoid_m": self.height_ellipsoid_m}
+
+
+class RacetrackRoute(_Heights):
+    """sim.routes.racetrack: a closed clockwise racetrack."""
+
+    kind: Literal["racetrack"]
+    center_ne: Pair = [0.0, 0.0]
+    length_m: Pos
+    turn_radius_m: Pos
+    heading_deg: float = 0.0
+
+
+class LawnmowerRoute(_Heights):
+    """sim.routes.lawnmower: a closed survey pattern."""
+
+    kind: Literal["lawnmower"]
+    center_ne: Pair = [0.0, 0.0]
+    width_m: Pos
+    length_m: Pos
+    spacing_m: Pos
+    heading_deg: float = 0.0
+
+
+class WaypointRoute(_Heights):
+    """Waypoints in local north/east metres (`points_ne`) or WGS84 degrees (`latlon_deg`)."""
+
+    kind: Literal["waypoints"]
+    points_ne: list[Pair] | None = None
+    latlon_deg: list[Pair] | None = None
+    closed: bool = False
+
+    @model_validator(mode="after")
+    def _one_point_list(self):
+        if (self.points_ne is None) == (self.latlon_deg is None):
+            raise ValueError("give exactly one of points_ne or latlon_deg")
+        return self
+
+
+RouteSection = Annotated[Union[RacetrackRoute, LawnmowerRoute, WaypointRoute], Field(discriminator="kind")]
+
+DEFAULT_IMU = "consumer-mems"
+ImuNoiseSection = component_section("ImuNoiseSection", (ImuNoise, ()), doc="nav.imu_model.ImuNoise (Kalibr units).")
+
+
+class Imu(Section):
+    """IMU noise: a preset of nav.imu_model.IMU_PRESETS, or explicit Kalibr parameters in
+    `noise` (not both; neither: "consumer-mems"), and the rate."""
+
+    preset: str | None = None
+    noise: ImuNoiseSection | None = None  # type: ignore[valid-type]
+    rate_hz: Pos = 200.0
+
+    @model_validator(mode="after")
+    def _preset_or_noise(self):
+        if self.noise is not None and self.preset is not None:
+            raise ValueError("give either preset or noise, not both")
+        if self.noise is None and self.preset_name not in IMU_PRESETS:
+            raise ValueError(f"preset: unknown IMU preset {self.preset!r}; expected one of {sorted(IMU_PRESETS)}")
+        return self
+
+    @property
+    def preset_name(self) -> str:
+        return self.preset if self.preset is not None else DEFAULT_IMU
+
+    def imu_noise(self) -> ImuNoise:
+        return self.noise.build(ImuNoise) if self.noise is not None else IMU_PRESETS[self.preset_name]
+
+
+_ENABLED = (bool, True)
+Gps = component_section("Gps", (GpsConfig, ("denial",)), doc="sim.sensors.GpsConfig (denial: see gps_denial).")
+Baro = component_section("Baro", (BaroConfig, ()), doc="sim.sensors.BaroConfig; `enabled = false` leaves it out.",
+                         enabled=_ENABLED)
+Heading = component_section("Heading", (HeadingConfig, ()),
+                            doc="sim.sensors.HeadingConfig; `enabled = false` leaves it out.", enabled=_ENABLED)
+
+
+class Sensors(Section):
+    imu: Imu = Imu()
+    gps: Gps = Gps()  # type: ignore[valid-type]
+    baro: Baro = Baro()  # type: ignore[valid-type]
+    heading: Heading = Heading()  # type: ignore[valid-type]
+
+
+class GpsDenial(Section):
+    """Windows [t_start, t_end) without GPS, in time order, not overlapping; `inf` = to the end."""
+
+    windows: list[Window] = []
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        prev_end = -math.inf
+        for i, (t0, t1) in enumerate(self.windows):
+            if not (math.isfinite(t0) and t0 >= 0 and t1 > t0):
+                raise ValueError(f"windows[{i}]: expected [t_start >= 0, t_end > t_start], got {[t0, t1]}")
+            if t0 < prev_end:
+                raise ValueError(f"windows[{i}]: starts at {t0} s before the previous window ends ({prev_end} s)")
+            prev_end = t1
+        return self
+
+
+Camera = component_section(
+    "Camera", (PinholeCamera, ("r_cam_body", "lever_arm_body")), (CameraConfig, ("effects",)),
+    doc="nav.camera.PinholeCamera (nadir mount) + sim.camera.CameraConfig; `effects` per frame.",
+    effects=(EffectsValue | None, None),
+)
+
+Localizer = component_section("Localizer", (LocalizerConfig, ("latency_s",)),
+                              doc="matcher.LocalizerConfig (latency: fix_source.latency_s).")
+
+
+class MatcherSection(Section):
+    """The matcher (`matcher.available()`), LiteSAM's own settings (mode "full"/"opt",
+    precision "fp32"/"bf16", `weights`: a safetensors path relative to the scenario file,
+    "random" for a seeded random init (plumbing only) or unset for the shipped weights;
+    `input_size`: its longest image side), extra `options` passed to `matcher.load`, and the
+    localizer's settings."""
+
+    name: str = "sift"
+    mode: Literal["full", "opt"] | None = None
+    weights: str | None = None
+    precision: Literal["fp32", "bf16"] | None = None
+    input_size: Annotated[int, Field(ge=64)] | None = None
+    num_threads: Annotated[int, Field(ge=1)] | None = None
+    options: dict[str, Union[bool, int, float, str]] = {}
+    localizer: Localizer = Localizer()  # type: ignore[valid-type]
+
+    @model_validator(mode="after")
+    def _known_matcher(self):
+        names = [n for n in matcher_registry.available() if n != "litesam-opt"]
+        if self.name not in names:
+            raise ValueError(f"name: unknown matcher {self.name!r}; expected one of {names} "
+                             "(LiteSAM's optimized variant is name = 'litesam', mode = 'opt')")
+        if self.name != "litesam":
+            for key in ("mode", "weights", "precision", "input_size"):
+                if getattr(self, key) is not None:
+                    raise ValueError(f"{key}: only applies to name = 'litesam' (this is {self.name!r})")
+        return self
+
+    @property
+    def registry_name(self) -> str:
+        return "litesam-opt" if self.name == "litesam" and self.mode == "opt" else self.name
+
+
+class Oracle(Section):
+    """Fixes from the truth (camera centre at capture) plus Gaussian noise of these sigmas,
+    reported with covariance (scale · sigma)²: scale != 1 states a wrong covariance."""
+
+    sigma_horizontal_m: NonNeg = 2.0
+    sigma_vertical_m: NonNeg = 3.0
+    reported_sigma_scale: Pos = 1.0
+
+
+class FixSource(Section):
+    """Where absolute fixes come from: `matcher` (render, match, localize on the estimate) or
+    `oracle` (perturbed truth, for isolating fusion). `latency_s`: capture -> arrival."""
+
+    kind: Literal["matcher", "oracle"] = "matcher"
+    latency_s: NonNeg = 0.2
+    oracle: Oracle = Oracle()
+
+
+class PriorSection(Section):
+    """`init = "prior"`: the estimator starts from the truth plus an error drawn from these
+    1-sigma values (stream "estimator.init") and is told these sigmas."""
+
+    position_sigma_m: Pos = 5.0
+    velocity_sigma_mps: Pos = 0.5
+    attitude_sigma_rad: Annotated[list[Annotated[float, Field(gt=0.0, le=math.pi)]], Field(min_length=3, max_length=3)] = [
+        0.02, 0.02, 0.05]
+
+
+_ESTIMATOR_EXCLUDE = ("imu", "init", "gate", "earth_rate_ned")
+_EstimatorBase = component_section(
+    "_EstimatorBase", (EstimatorConfig, _ESTIMATOR_EXCLUDE), doc="", base=Section,
+    max_latency_s=(NonNeg | None, None),
+)
+GpsInitSection = component_section("GpsInitSection", (GpsInit, ()), doc="nav.estimators.GpsInit.")
+GateSection = component_section("GateSection", (GateConfig, ()), doc="nav.estimators.GateConfig.")
+GtsamSection = component_section("GtsamSection", (GtsamConfig, ()), doc="nav.estimators.GtsamConfig.")
+
+
+class Estimator(_EstimatorBase):  # type: ignore[valid-type,misc]
+    """The estimator (`gtsam`, default, or `ekf`), how it starts (`gps`: aligned from the
+    first GPS fixes; `prior`: see PriorSection), and nav.estimators.EstimatorConfig's scalar
+    settings at this level. `max_latency_s` unset: the largest fix latency plus a margin."""
+
+    name: Literal["gtsam", "ekf"] = "gtsam"
+    init: Literal["gps", "prior"] = "gps"
+    prior: PriorSection = PriorSection()
+    gps_init: GpsInitSection = GpsInitSection()  # type: ignore[valid-type]
+    gate: GateSection = GateSection()  # type: ignore[valid-type]
+    gtsam: GtsamSection | None = None  # type: ignore[valid-type]
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.name != "gtsam" and self.gtsam is not None:
+            raise ValueError(f"gtsam: only applies to name = 'gtsam' (this is {self.name!r})")
+        try:  # EstimatorConfig's own range checks (imu and init are placeholders here)
+            self.config(IMU_PRESETS[DEFAULT_IMU], GpsInit(), self.max_latency_s or 0.0)
+        except OrthonavError as exc:
+            raise ValueError(_strip_prefix(str(exc), type(self).model_fields)) from None
+        return self
+
+    def gtsam_config(self) -> GtsamConfig | None:
+        if self.name != "gtsam":
+            return None
+        return (self.gtsam or GtsamSection()).build(GtsamConfig)
+
+    def config(self, imu: ImuNoise, init: Any, max_latency_s: float) -> EstimatorConfig:
+        """The EstimatorConfig for `imu` and `init` with this section's settings."""
+        names = [n for n in _fields_of(EstimatorConfig, _ESTIMATOR_EXCLUDE) if n != "max_latency_s"]
+        return build_dataclass(EstimatorConfig, self, names, imu=imu, init=init, max_latency_s=max_latency_s,
+                               gate=self.gate.build(GateConfig))
+
+
+class Faults(Section):
+    """Injected faults. On every fix (matcher or oracle), each from its own stream:
+    `outlier_rate` of them moved `outlier_magnitude_m` in a random horizontal direction;
+    `fix_bias_ne_m` added to all (a misregistered map); `dropout_probability` dropped, and
+    all inside `dropout_windows` or inside random bursts (`burst_rate_per_min` starts of
+    `burst_duration_s`); `extra_latency_s` + uniform [0, `latency_jitter_s`] added to the
+    arrival. On the camera: `clouds` coverage per frame. On the world: `appearance_shift`
+    applied once to the rendered map (a preset name or an effects table)."""
+
+    outlier_rate: Fraction = 0.0
+    outlier_magnitude_m: NonNeg = 50.0
+    fix_bias_ne_m: Pair = [0.0, 0.0]
+    dropout_probability: Fraction = 0.0
+    dropout_windows: list[Window] = []
+    burst_rate_per_min: NonNeg = 0.0
+    burst_duration_s: NonNeg = 0.0
+    extra_latency_s: NonNeg = 0.0
+    latency_jitter_s: NonNeg = 0.0
+    clouds: Fraction = 0.0
+    appearance_shift: EffectsValue | None = None
+
+    @model_validator(mode="after")
+    def _windows(self):
+        for i, (t0, t1) in enumerate(self.dropout_windows):
+            if not (math.isfinite(t0) and t1 > t0):
+                raise ValueError(f"dropout_windows[{i}]: expected [t_start, t_end] with t_end > t_start, got {[t0, t1]}")
+        return self
+
+
+class Termination(Section):
+    """When a run stops early (besides leaving the map and a solver failure): `lost_error_m`,
+    the horizontal error of the estimate against the truth (the simulator's judgement, never
+    fed back); `min_height_agl_m`, a crash."""
+
+    lost_error_m: Pos = 500.0
+    min_height_agl_m: NonNeg = 2.0
+
+
+class Record(Section):
+    """What goes into flight.mcap and flight.rrd. Estimates and truth at `rate_hz`; IMU,
+    GPS, baro, heading and fixes always; every `camera_every_n`-th camera frame."""
+
+    enabled: bool = True
+    rate_hz: Pos = 10.0
+    camera_every_n: Annotated[int, Field(ge=0)] = 1  # 0: no frames
+    image_format: Literal["png", "jpeg"] = "png"
+    rerun: bool = True
+
+
+class Scenario(Section):
+    """A closed-loop GPS-denied run (see the module docstring and scenarios/*.toml)."""
+
+    name: str
+    description: str = ""
+    duration_s: Pos
+    seed: Annotated[int, Field(ge=0)] = 0
+    vehicle: Vehicle = Vehicle()
+    map: MapSection
+    route: RouteSection
+    sensors: Sensors = Sensors()
+    gps_denial: GpsDenial = GpsDenial()
+    camera: Camera = Camera()  # type: ignore[valid-type]
+    matcher: MatcherSection = MatcherSection()
+    fix_source: FixSource = FixSource()
+    estimator: Estimator = Estimator()
+    faults: Faults = Faults()
+    termination: Termination = Termination()
+    record: Record = Record()
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        windows = self.gps_denial.windows
+        if self.estimator.init == "gps" and windows:
+            need = self.estimator.gps_init.min_span_s + self.estimator.gps_init.min_fixes / self.sensors.gps.rate_hz
+            if windows[0][0] < need:
+                raise ValueError(
+                    f"estimator.init: 'gps' aligns from about {need:.1f} s of GPS, but gps_denial.windows[0] starts "
+                    f"at {windows[0][0]} s; start later or use init = 'prior'"
+                )
+        return self
+
+    def _clip(self, windows: list[list[float]]) -> list[tuple[float, float]]:
+        end = self.duration_s + 1.0
+        return [(t0, min(t1, end)) for t0, t1 in windows if t0 < self.duration_s]
+
+    def denial_windows(self) -> list[tuple[float, float]]:
+        """Denial windows within the run (an `inf` end becomes just past duration_s)."""
+        return self._clip(self.gps_denial.windows)
+
+    def dropout_windows(self) -> list[tuple[float, float]]:
+        return self._clip(self.faults.dropout_windows)
+
+    def as_run(self) -> dict:
+        """The scenario as plain JSON-safe data, windows clipped to the run (no `inf`): what a
+        recording stores, and what `scenarios.loader.scenario_from_dict` reads back."""
+        data = self.model_dump(mode="python")
+        data["gps_denial"]["windows"] = [list(w) for w in self.denial_windows()]
+        data["faults"]["dropout_windows"] = [list(w) for w in self.dropout_windows()]
+        return data
