@@ -419,11 +419,13 @@ GtsamSection = component_section("GtsamSection", (GtsamConfig, ()), doc="nav.est
 
 class Estimator(_EstimatorBase):  # type: ignore[valid-type,misc]
     """The estimator (`gtsam`, default, or `ekf`), how it starts (`gps`: aligned from the
-    first GPS fixes; `prior`: see PriorSection), and nav.estimators.EstimatorConfig's scalar
-    settings at this level. `max_latency_s` unset: the largest fix latency plus a margin."""
+    first GPS fixes; `prior`: see PriorSection), whether it models the Earth's rotation (the
+    simulated gyros are inertial), and nav.estimators.EstimatorConfig's scalar settings at
+    this level. `max_latency_s` unset: the largest fix latency plus a margin."""
 
     name: Literal["gtsam", "ekf"] = "gtsam"
     init: Literal["gps", "prior"] = "gps"
+    earth_rate: bool = True
     prior: PriorSection = PriorSection()
     gps_init: GpsInitSection = GpsInitSection()  # type: ignore[valid-type]
     gate: GateSection = GateSection()  # type: ignore[valid-type]
@@ -444,11 +446,12 @@ class Estimator(_EstimatorBase):  # type: ignore[valid-type,misc]
             return None
         return (self.gtsam or GtsamSection()).build(GtsamConfig)
 
-    def config(self, imu: ImuNoise, init: Any, max_latency_s: float) -> EstimatorConfig:
+    def config(self, imu: ImuNoise, init: Any, max_latency_s: float,
+               earth_rate_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> EstimatorConfig:
         """The EstimatorConfig for `imu` and `init` with this section's settings."""
         names = [n for n in _fields_of(EstimatorConfig, _ESTIMATOR_EXCLUDE) if n != "max_latency_s"]
         return build_dataclass(EstimatorConfig, self, names, imu=imu, init=init, max_latency_s=max_latency_s,
-                               gate=self.gate.build(GateConfig))
+                               gate=self.gate.build(GateConfig), earth_rate_ned=earth_rate_ned)
 
 
 class Faults(Section):
