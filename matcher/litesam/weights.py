@@ -4,10 +4,14 @@ The header metadata says which ("state": "train" | "deploy") and carries the con
 deploy model can load either kind: a train-time file is loaded into a fresh train-time model
 and folded. Every failure is a WeightsError naming the file and, for a mismatch, the first
 tensor that does not fit (name, expected shape, got shape).
+
+A sidecar `<stem>.json` beside the file (written by matcher.training's export) carries its
+sha256; when present, the file is checked against it before loading.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -35,9 +39,36 @@ def save_weights(model: LiteSAM, path: str | Path) -> Path:
     return path
 
 
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def verify_checksum(path: Path) -> None:
+    """Raise WeightsError when `path` has a sidecar `<stem>.json` whose sha256 it does not match."""
+    sidecar = path.with_suffix(".json")
+    if not sidecar.is_file():
+        return
+    try:
+        meta = json.loads(sidecar.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise WeightsError(f"{sidecar}: unreadable checksum sidecar of {path.name} ({exc})") from exc
+    expected = meta.get("sha256") if isinstance(meta, dict) else None
+    if not expected:
+        return
+    got = file_sha256(path)
+    if got != expected:
+        raise WeightsError(f"{path}: sha256 {got} does not match {expected} in {sidecar.name} "
+                           "(corrupt or replaced file; re-export it or restore it from git)")
+
+
 def _open(path: Path) -> tuple[dict[str, str], dict[str, torch.Tensor]]:
     if not path.is_file():
         raise WeightsError(f"LiteSAM weights file not found: {path}")
+    verify_checksum(path)
     try:
         with safe_open(str(path), framework="pt", device="cpu") as f:
             meta = dict(f.metadata() or {})

@@ -40,13 +40,27 @@ def focal_positive(p: torch.Tensor, weight: torch.Tensor, alpha: float, gamma: f
     return (loss * weight.to(loss.dtype)).mean()
 
 
+def focal_positive_log(logp: torch.Tensor, weight: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
+    """focal_positive from log-probabilities: no clamp, so the gradient never vanishes for
+    confidently wrong positives (p -> 0), and the value is the same where p >= 1e-6."""
+    if logp.numel() == 0:
+        return logp.sum() * 0.0
+    logp = logp.float().clamp(max=0.0)
+    loss = -alpha * (1.0 - logp.exp()).pow(gamma) * logp
+    return (loss * weight.to(loss.dtype)).mean()
+
+
 def litesam_loss(out: dict, coarse: CoarseTargets, fine: FineTargets, cfg: LossConfig) -> LossParts:
     """The training loss from a training-mode forward `out` (full mode: conf_matrix holds the
-    dual-softmax probabilities) and its targets."""
+    dual-softmax probabilities; optional "coarse_logp" the log-probabilities at the coarse
+    targets, which are then used instead) and its targets."""
     conf = out["conf_matrix"]
     dev = conf.device
-    pc = conf[coarse.b.to(dev), coarse.i.to(dev), coarse.j.to(dev)]
-    l_c = focal_positive(pc, coarse.weight.to(dev), cfg.focal_alpha, cfg.focal_gamma)
+    if "coarse_logp" in out:  # stable form (see trainer.coarse_log_prob)
+        l_c = focal_positive_log(out["coarse_logp"], coarse.weight.to(dev), cfg.focal_alpha, cfg.focal_gamma)
+    else:
+        pc = conf[coarse.b.to(dev), coarse.i.to(dev), coarse.j.to(dev)]
+        l_c = focal_positive(pc, coarse.weight.to(dev), cfg.focal_alpha, cfg.focal_gamma)
     conf_f = out["conf_matrix_f"]
     pf = conf_f[fine.m, fine.u, fine.v] if len(fine.m) else conf_f.new_zeros(0)
     l_f = focal_positive(pf, fine.weight, cfg.focal_alpha, cfg.focal_gamma)

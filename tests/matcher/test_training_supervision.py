@@ -140,7 +140,7 @@ def test_loss_parts_on_a_training_forward():
     out = model(batch, fine_targets_fn=targets, generator=g)
     parts = litesam_loss(out, ct, box["ft"], LossConfig())
     assert parts.n_coarse == len(ct.i) and parts.n_fine == len(box["ft"].m) > 0
-    assert float(parts.total) == pytest.approx(float(parts.coarse + parts.fine + 0.15 * parts.subpixel), rel=1e-5)
+    assert float(parts.total.detach()) == pytest.approx(float(parts.coarse + parts.fine + 0.15 * parts.subpixel), rel=1e-5)
     assert out["offset_tf"].shape == (len(box["ft"].m), 2)
     parts.total.backward()
     assert model.head.out.weight.grad is not None and float(model.head.out.weight.grad.abs().sum()) > 0

@@ -1,0 +1,49 @@
+"""Matcher evaluation table: LiteSAM (full / opt), ALIKED+LightGlue, SIFT and ORB on the same
+held-out orthophoto pairs (sim effects), the real WHU-CD cross-date pairs when present, and
+the localizer's success rate within 5 m on rendered frames. Same code as `orthonav eval-matcher`.
+
+    python benchmarks/eval_matcher.py --json runs/bench/eval_matcher.json [--pairs 100] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.machine import machine_info  # noqa: E402
+from scenarios.matcher_eval import DEFAULT_MATCHERS, run_eval  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, help="write results here")
+    ap.add_argument("--matchers", default=",".join(DEFAULT_MATCHERS))
+    ap.add_argument("--pairs", type=int, default=100)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-crossdate", action="store_true")
+    ap.add_argument("--localizer-frames", type=int, default=20)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--weights", default=None, help="LiteSAM weights (default: the shipped file)")
+    a = ap.parse_args(argv)
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
+    result = run_eval([n for n in a.matchers.split(",") if n], pairs=a.pairs, size=a.size, seed=a.seed,
+                      crossdate=not a.no_crossdate, localizer_frames=a.localizer_frames, threads=a.threads,
+                      weights=a.weights, log=lambda m: print(m, file=sys.stderr))
+    result["machine"] = machine_info()
+    print(result["table"])
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(result, indent=2, default=str) + "\n")
+    return result
+
+
+if __name__ == "__main__":
+    main()

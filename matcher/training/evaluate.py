@@ -1,0 +1,192 @@
+"""Matcher evaluation on pairs with known homographies: one set of pairs, every matcher.
+
+Metrics (reference §11, HPatches-style):
+- homography AUC: H estimated from all matches by OpenCV RANSAC (3 px), error = mean distance
+  of image 0's four corners mapped by the estimate and by the truth; AUC of the recall curve up
+  to 3/5/10 px (a failed estimate counts as an infinite error);
+- match precision at 1/3/5 px: share of a pair's matches within t px of the true point
+  (pairs without matches count as 0), averaged over pairs;
+- matches per pair and seconds per pair.
+
+Pairs come from the hold-out strips of the maps (`heldout_pairs`, deterministic from a seed,
+with random sim effects on both images) and, when the folder exists, from real cross-date
+aerial pairs (`crossdate_pairs`: image b warped by a known homography, scored against a).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from matcher.base import Matches
+from matcher.training.config import DataConfig
+from matcher.training.data import PairSampler, flight_homography, warp_points
+from nav.camera import to_cv_index
+from nav.errors import ConfigError, MatcherError
+from nav.orthomap import OrthoMap
+from nav.rng import rng_for
+
+AUC_THRESHOLDS = (3.0, 5.0, 10.0)
+PRECISION_THRESHOLDS = (1.0, 3.0, 5.0)
+RANSAC_PX = 3.0
+CROSSDATE_DIR = Path("/work/shared/data/pairs/whu_cd_christchurch")
+
+
+@dataclass(frozen=True)
+class EvalPair:
+    """Two gray uint8 images and the true homography image 0 -> image 1 (continuous pixels)."""
+
+    name: str
+    image0: np.ndarray
+    image1: np.ndarray
+    H: np.ndarray
+    source: str  # "heldout" or "crossdate"
+
+
+@dataclass
+class MatcherScore:
+    """Per-matcher results over a pair set (per-pair lists kept for inspection)."""
+
+    matcher: str
+    corner_errors: list[float] = field(default_factory=list)
+    precisions: list[list[float]] = field(default_factory=list)  # per pair, one per threshold
+    n_matches: list[int] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
+    error: str | None = None  # set when the matcher could not be built or run
+
+    def summary(self) -> dict:
+        if self.error is not None:
+            return {"matcher": self.matcher, "error": self.error}
+        out: dict = {"matcher": self.matcher, "pairs": len(self.corner_errors)}
+        aucs = homography_auc(self.corner_errors, AUC_THRESHOLDS)
+        out.update({f"auc@{t:g}": a for t, a in zip(AUC_THRESHOLDS, aucs)})
+        prec = np.array(self.precisions).reshape(-1, len(PRECISION_THRESHOLDS))
+        out.update({f"prec@{t:g}": float(prec[:, k].mean()) if len(prec) else 0.0
+                    for k, t in enumerate(PRECISION_THRESHOLDS)})
+        out["matches_per_pair"] = float(np.mean(self.n_matches)) if self.n_matches else 0.0
+        out["s_per_pair"] = float(np.mean(self.seconds)) if self.seconds else 0.0
+        return out
+
+
+def homography_auc(errors, thresholds=AUC_THRESHOLDS) -> list[float]:
+    """Area under the recall-vs-error curve up to each threshold, normalised to [0, 1]
+    (LoFTR/SuperGlue's `error_auc`; infinite errors never count as recalled)."""
+    e = np.sort(np.asarray(errors, float))
+    n = len(e)
+    if n == 0:
+        return [0.0 for _ in thresholds]
+    recall = np.arange(1, n + 1) / n
+    e = np.r_[0.0, e]
+    recall = np.r_[0.0, recall]
+    out = []
+    for t in thresholds:
+        last = int(np.searchsorted(e, t))
+        xs = np.r_[e[:last], t]
+        ys = np.r_[recall[:last], recall[last - 1]]
+        out.append(float(np.trapezoid(ys, xs) / t))
+    return out
+
+
+def corner_error(h_est: np.ndarray | None, h_true: np.ndarray, shape0: tuple[int, int]) -> float:
+    """Mean distance (px) between image 0's corners mapped by the estimate and by the truth."""
+    if h_est is None or not np.all(np.isfinite(h_est)):
+        return math.inf
+    h, w = shape0
+    c = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
+    d = np.linalg.norm(warp_points(h_est, c) - warp_points(h_true, c), axis=1)
+    return float(d.mean()) if np.all(np.isfinite(d)) else math.inf
+
+
+def estimate_homography(m: Matches) -> np.ndarray | None:
+    """RANSAC homography 0 -> 1 from all matches, in continuous pixels (None below 4 matches)."""
+    if len(m) < 4:
+        return None
+    h, _ = cv2.findHomography(m.kpts0, m.kpts1, cv2.RANSAC, RANSAC_PX, maxIters=5000, confidence=0.9999)
+    return h
+
+
+def match_precision(m: Matches, h_true: np.ndarray, thresholds=PRECISION_THRESHOLDS) -> list[float]:
+    if len(m) == 0:
+        return [0.0 for _ in thresholds]
+    err = np.linalg.norm(warp_points(h_true, m.kpts0) - m.kpts1, axis=1)
+    err = np.where(np.isfinite(err), err, np.inf)
+    return [float((err < t).mean()) for t in thresholds]
+
+
+def score_matcher(matcher, pairs: list[EvalPair], name: str | None = None) -> MatcherScore:
+    """Run `matcher.match` on every pair and collect the metrics (errors of one pair are
+    recorded as a failed pair, not raised: a benchmark compares, it does not crash)."""
+    score = MatcherScore(name or str(getattr(matcher, "name", type(matcher).__name__)))
+    for p in pairs:
+        t0 = time.perf_counter()
+        try:
+            m = matcher.match(p.image0, p.image1)
+        except MatcherError:
+            m = Matches.empty()
+        score.seconds.append(time.perf_counter() - t0)
+        score.n_matches.append(len(m))
+        score.precisions.append(match_precision(m, p.H))
+        score.corner_errors.append(corner_error(estimate_homography(m), p.H, p.image0.shape))
+    return score
+
+
+# -- pair sets ----------------------------------------------------------------------------------
+def heldout_pairs(maps: list[OrthoMap], cfg: DataConfig, n: int, seed: int) -> list[EvalPair]:
+    """`n` pairs from the hold-out strips (pair k from stream "litesam.eval/k" of `seed`, so
+    the set is the same on every machine and a prefix of a larger set)."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError(f"eval pairs: expected a positive integer, got {n!r}")
+    sampler = PairSampler(maps, cfg, "holdout")
+    out = []
+    for k in range(n):
+        p = sampler.sample(rng_for(seed, f"litesam.eval/{k}"))
+        out.append(EvalPair(f"{p.map_name}/{k:03d}", p.image0, p.image1, p.H, "heldout"))
+    return out
+
+
+def crossdate_pairs(folder: Path | str = CROSSDATE_DIR, cfg: DataConfig | None = None, seed: int = 0) -> list[EvalPair]:
+    """Real two-date pairs NNN_a.png / NNN_b.png (co-registered): image 0 = a, image 1 = b
+    warped by a flight homography drawn from `cfg` (no synthetic effects: the dates differ).
+    Read at run time only; empty when the folder is absent."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    cfg = cfg or DataConfig()
+    out = []
+    for a_path in sorted(folder.glob("*_a.png")):
+        b_path = a_path.with_name(a_path.name.replace("_a.png", "_b.png"))
+        a = cv2.imread(str(a_path), cv2.IMREAD_GRAYSCALE)
+        b = cv2.imread(str(b_path), cv2.IMREAD_GRAYSCALE)
+        if a is None or b is None or a.shape != b.shape:
+            continue
+        size = min(a.shape) // 32 * 32
+        a, b = a[:size, :size], b[:size, :size]
+        rng = rng_for(seed, f"litesam.crossdate/{a_path.stem}")
+        u = rng.random(7)
+        shift_px = cfg.max_shift * size * 0.5  # real pairs: keep most of the tile in view
+        h = flight_homography(size, math.radians(cfg.heading_error_deg) * (2 * u[0] - 1),
+                              math.exp(math.log(cfg.scale_range[0]) + u[1] * math.log(cfg.scale_range[1] / cfg.scale_range[0])),
+                              math.radians(cfg.tilt_deg) * (2 * u[2] - 1), math.radians(cfg.tilt_deg) * (2 * u[3] - 1),
+                              (shift_px * (2 * u[4] - 1), shift_px * (2 * u[5] - 1)), cfg.hfov_deg)
+        b1 = cv2.warpPerspective(b, to_cv_index(h), (size, size), flags=cv2.INTER_LINEAR, borderValue=0)
+        out.append(EvalPair(f"crossdate/{a_path.stem[:-2]}", a, b1, h, "crossdate"))
+    return out
+
+
+def format_table(rows: list[dict], title: str = "") -> str:
+    """Plain-text table of `MatcherScore.summary()` rows (percentages for AUC/precision)."""
+    cols = [f"auc@{t:g}" for t in AUC_THRESHOLDS] + [f"prec@{t:g}" for t in PRECISION_THRESHOLDS]
+    head = f"{'matcher':<18}" + "".join(f"{c:>9}" for c in cols) + f"{'matches':>9}{'s/pair':>8}"
+    lines = [title, head, "-" * len(head)] if title else [head, "-" * len(head)]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"{r['matcher']:<18}  unavailable: {r['error']}")
+            continue
+        lines.append(f"{r['matcher']:<18}" + "".join(f"{100 * r[c]:>9.1f}" for c in cols)
+                     + f"{r['matches_per_pair']:>9.0f}{r['s_per_pair']:>8.2f}")
+    return "\n".join(lines)

@@ -1,0 +1,152 @@
+"""The training loop: one real step, bit-exact resume, schedule and EMA, export with checksum."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import matcher
+from matcher.litesam import build_litesam
+from matcher.training.config import OptimConfig, config_from_dict, load_config
+from matcher.training.trainer import EMA, Trainer, export_weights, forward_with_targets, load_checkpoint, lr_factor
+from nav.errors import ConfigError, WeightsError
+
+torch.set_num_threads(1)
+
+
+def _cfg(**train):
+    d = load_config("tiny_test").to_dict()
+    d["train"].update(train)
+    return config_from_dict(d)
+
+
+@pytest.fixture(scope="module")
+def one_step(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train")
+    trainer = Trainer(_cfg(), out)
+    init = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    summary = trainer.run(max_steps=1)
+    return out, trainer, init, summary
+
+
+def test_one_training_step_smoke(one_step):
+    out, trainer, init, s = one_step
+    assert s.step == 1 and s.pairs_seen == 1 and s.stopped == "max_steps"
+    assert math.isfinite(s.last_loss["loss"]) and s.last_loss["n_coarse"] > 0 and s.last_loss["n_fine"] > 0
+    changed = [k for k, v in trainer.model.state_dict().items() if v.is_floating_point() and not torch.equal(v, init[k])]
+    assert len(changed) > 50  # the optimizer moved the weights
+    state = load_checkpoint(out / "last.pt")
+    for key in ("model", "ema", "optimizer", "scheduler", "torch_rng", "config", "sessions", "code"):
+        assert key in state
+    assert state["step"] == 1 and state["sessions"][0]["hardware"]["torch_threads"] == 1
+    rec = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert rec[-1]["step"] == 1 and rec[-1]["lr"] > 0
+
+
+def test_resume_is_bit_identical(tmp_path):
+    straight = Trainer(_cfg(), tmp_path / "a")
+    straight.run(max_steps=2)
+    first = Trainer(_cfg(), tmp_path / "b")
+    first.run(max_steps=1)
+    resumed = Trainer(_cfg(), tmp_path / "b", resume=True)
+    assert resumed.step == 1 and resumed.pairs_seen == 1
+    resumed.run(max_steps=1)
+    for a, b in ((straight.model, resumed.model), (straight.ema.model, resumed.ema.model)):
+        for (k, v), w in zip(a.state_dict().items(), b.state_dict().values()):
+            assert torch.equal(v, w), k
+    sa, sb = straight.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
+    assert all(torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"]) for k in sa)
+    assert len(load_checkpoint(tmp_path / "b" / "last.pt")["sessions"]) == 2
+
+
+def test_resume_refuses_another_experiment(one_step, tmp_path):
+    out = one_step[0]
+    d = _cfg().to_dict()
+    d["optim"]["lr"] = 0.5
+    with pytest.raises(ConfigError, match="optim.lr"):
+        Trainer(config_from_dict(d), out, resume=True)
+    with pytest.raises(ConfigError, match="no checkpoint"):
+        Trainer(_cfg(), tmp_path / "empty", resume=True)
+
+
+def test_schedule_warmup_then_cosine():
+    o = OptimConfig(warmup_steps=10, total_steps=110, warmup_start=0.1, min_lr_ratio=0.0)
+    assert lr_factor(0, o) == pytest.approx(0.1) and lr_factor(5, o) == pytest.approx(0.55)
+    assert lr_factor(10, o) == pytest.approx(1.0) and lr_factor(60, o) == pytest.approx(0.5)
+    assert lr_factor(110, o) == pytest.approx(0.0, abs=1e-12) and lr_factor(500, o) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_ema_tracks_the_weights():
+    net = torch.nn.Linear(2, 1)
+    ema = EMA(net, 0.5)
+    with torch.no_grad():
+        net.weight.fill_(1.0)
+    w0 = ema.model.weight.clone()
+    ema.update(net)  # decay min(0.5, 2/11)
+    d = 2.0 / 11.0
+    assert torch.allclose(ema.model.weight, d * w0 + (1 - d))
+    assert not ema.model.weight.requires_grad
+
+
+def test_loss_decreases_on_a_repeated_batch():
+    """Overfitting one 64 px pair for 15 steps lowers the loss (the gradients are right)."""
+    d = _cfg().to_dict()
+    d["data"]["size"] = 64
+    d["optim"].update(lr=2e-3, warmup_steps=1)
+    trainer = Trainer(config_from_dict(d), None)
+    batch, _ = trainer.batch_for_step(0)
+    losses, coarse, fine = [], [], []
+    for _ in range(15):
+        res = forward_with_targets(trainer.model, batch, trainer.cfg.loss, torch.Generator().manual_seed(0), trainer.device)
+        trainer.optimizer.zero_grad()
+        res.loss.total.backward()
+        trainer.optimizer.step()
+        losses.append(float(res.loss.total.detach()))
+        coarse.append(float(res.loss.coarse))
+        fine.append(float(res.loss.fine))
+    assert np.mean(losses[-3:]) < 0.5 * np.mean(losses[:3]), losses
+    assert coarse[-1] < 0.1 * coarse[0] and fine[-1] < 0.9 * fine[0], (coarse, fine)
+
+
+def test_coarse_log_prob_is_the_log_of_the_models_dual_softmax():
+    """The loss's stable log P equals log(conf_matrix) of the model wherever P is representable."""
+    trainer = Trainer(_cfg(), None)
+    batch, gen = trainer.batch_for_step(0)
+    res = forward_with_targets(trainer.model, batch, trainer.cfg.loss, gen, trainer.device)
+    c = res.coarse
+    p = res.out["conf_matrix"][c.b, c.i, c.j].detach()
+    logp = res.out["coarse_logp"].detach()
+    ok = p > 1e-30
+    assert int(ok.sum()) > 5
+    assert torch.allclose(p[ok].log(), logp[ok], atol=1e-3)
+    assert bool((logp <= 1e-6).all())
+
+
+def test_export_writes_checked_weights(one_step, tmp_path):
+    out = one_step[0]
+    path = tmp_path / "litesam_ortho.safetensors"
+    sc = export_weights(out / "last.pt", path, check_pairs=1)
+    assert sc["dtype"] in ("fp16", "fp32") and sc["step"] == 1 and sc["pairs_seen"] == 1
+    side = json.loads(path.with_suffix(".json").read_text())
+    assert side["sha256"] == sc["sha256"] and side["training_config"]["data"]["size"] == 128
+    model = build_litesam(path)
+    assert model.is_reparameterized
+    m = matcher.load("litesam", weights=str(path))
+    g = np.random.default_rng(0)
+    img = g.integers(0, 255, (96, 96), dtype=np.uint8)
+    assert len(m.match(img, img).kpts0) >= 0
+    # forced fp32 keeps the EMA exactly
+    sc32 = export_weights(out / "last.pt", tmp_path / "w32.safetensors", fp16=False, check_pairs=1)
+    ema = load_checkpoint(out / "last.pt")["ema"]["model"]
+    w32 = build_litesam(tmp_path / "w32.safetensors", reparameterize=False).state_dict()
+    assert sc32["dtype"] == "fp32" and torch.equal(w32["head.out.weight"], ema["head.out.weight"])
+    # a changed byte fails the checksum
+    raw = bytearray(path.read_bytes())
+    raw[-10] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    with pytest.raises(WeightsError, match="sha256"):
+        build_litesam(path)
