@@ -19,6 +19,11 @@ navigation prior (the estimator's belief, never the truth) and the georeferenced
    the map has its own error, which the residual spread does not see) plus a floor
    `sigma_floor_m` for the map's georeferencing error.
 
+When the prior's ±nσ region does not fit one crop at the matching GSD (`needs_search`), the
+localizer hands the frame to `matcher.relocalize.Relocalizer`, which searches the region with
+windows at a coarser GSD and refines the best candidate with this pipeline
+(`LocalizerConfig.relocalize`; off -> the one crop is coarsened instead, as before).
+
 Anything that goes wrong at run time is a `Rejection` with a reason and the stage timings;
 malformed arguments raise.
 """
@@ -30,6 +35,7 @@ import enum
 import math
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -40,6 +46,9 @@ from nav.messages import AbsoluteFix, CameraFrame, NavEstimate
 from nav.orthomap import Crop, OrthoMap
 from nav.rotation import dcm_to_quat, euler_from_quat, quat_conjugate, quat_multiply, quat_to_rotvec
 from nav.validate import as_covariance, as_vector, non_negative, positive
+
+if TYPE_CHECKING:  # the relocalizer imports this module; it is loaded lazily at run time
+    from matcher.relocalize import RelocalizationDetail, RelocalizerConfig
 
 
 @dataclass(frozen=True)
@@ -88,6 +97,9 @@ class RejectReason(str, enum.Enum):
     OFF_MAP = "off_map"
     MATCHER_ERROR = "matcher_error"
     IMPLAUSIBLE = "implausible"
+    NO_CANDIDATE = "no_candidate"  # relocalization: no search window matched confidently
+    AMBIGUOUS = "ambiguous"  # relocalization: two far-apart candidates score alike
+    SEARCH_TOO_LARGE = "search_too_large"  # relocalization: more windows than allowed
 
 
 @dataclass(frozen=True)
@@ -129,6 +141,7 @@ class Localization:
     vehicle_position_ned: np.ndarray | None = None
     crop: Crop | None = None
     frame_scale: float = 1.0
+    search: "RelocalizationDetail | None" = None  # set when the frame went through the relocalizer
 
 
 @dataclass(frozen=True)
@@ -152,6 +165,7 @@ class LocalizerConfig:
     gate_sigma: float = 5.0  # Mahalanobis gate of fix vs prior (combined covariance)
     max_attitude_error_deg: float = 25.0  # PnP attitude vs prior attitude
     min_height_agl_m: float = 5.0
+    relocalize: bool = True  # search (matcher.relocalize) when the ±nσ region does not fit one crop
 
     def __post_init__(self) -> None:
         for name in ("latency_s", "crop_margin_m"):
@@ -170,6 +184,8 @@ class LocalizerConfig:
                 raise ConfigError(f"localizer.{name}: expected an integer >= {lo}, got {v!r}")
         if self.max_crop_px > 8192:
             raise ConfigError(f"localizer.max_crop_px: expected at most 8192 (OrthoMap.crop's limit), got {self.max_crop_px}")
+        if not isinstance(self.relocalize, bool):
+            raise ConfigError(f"localizer.relocalize: expected true or false, got {self.relocalize!r}")
 
 
 class _Reject(Exception):
@@ -202,6 +218,33 @@ def _timed(timings: dict[str, float], stage: str):
 
 
 @dataclass(frozen=True)
+class Footprint:
+    """Where the prior says the frame sees the ground: image-up `heading` (rad from north), the
+    camera's nadir point `nadir_ne`, the box [`lo`, `hi`] (metres along (right, forward) of
+    image-up, relative to the nadir) holding the frame's corners under ±nσ of heading, the
+    frame's nadir GSD and the camera height above the ground."""
+
+    heading: float
+    nadir_ne: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    frame_gsd: float
+    agl: float
+
+    @property
+    def axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Unit (right, forward) vectors in north/east."""
+        return (np.array([-math.sin(self.heading), math.cos(self.heading)]),
+                np.array([math.cos(self.heading), math.sin(self.heading)]))
+
+    def to_ne(self, local: np.ndarray) -> np.ndarray:
+        """(…, 2) (right, forward) offsets from the nadir -> north/east."""
+        right, fwd = self.axes
+        local = np.asarray(local, float)
+        return self.nadir_ne + local[..., :1] * right + local[..., 1:2] * fwd
+
+
+@dataclass(frozen=True)
 class _SearchWindow:
     center_ne: np.ndarray
     heading: float
@@ -222,7 +265,7 @@ class _Pnp:
 class Localizer:
     """Turns camera frames into `AbsoluteFix`es with a `Matcher` (see the module docstring)."""
 
-    def __init__(self, matcher, config: LocalizerConfig | None = None) -> None:
+    def __init__(self, matcher, config: LocalizerConfig | None = None, search: "RelocalizerConfig | None" = None) -> None:
         if not callable(getattr(matcher, "match", None)):
             raise ConfigError(
                 f"localizer.matcher: expected an object with a match(img0, img1) method, got {type(matcher).__name__}"
@@ -232,14 +275,21 @@ class Localizer:
         self.matcher = matcher
         self.config = config or LocalizerConfig()
         self.matcher_name = str(getattr(matcher, "name", type(matcher).__name__))
+        self._search_config = search
+        self._relocalizer = None
+        if search is not None:
+            self.relocalizer  # noqa: B018 - validates `search` now, not at the first far-off prior
 
     def localize(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> AbsoluteFix | Rejection:
         """A fix for `frame`, or the reason there is none."""
         return self.localize_detailed(frame, camera, prior, ortho).result
 
     def localize_detailed(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> Localization:
-        """`localize` with its diagnostics (quality, timings, recovered attitude, the crop)."""
+        """`localize` with its diagnostics (quality, timings, recovered attitude, the crop; the
+        search's candidates and windows in `search` when the frame was relocalized)."""
         _check_inputs(frame, camera, prior, ortho)
+        if self.config.relocalize and self.needs_search(camera, prior, ortho):
+            return self.relocalizer.relocalize_detailed(frame, camera, prior, ortho).localization
         trace = _Trace()
         t0 = time.perf_counter()
         attitude = vehicle = rejection = None
@@ -252,6 +302,26 @@ class Localizer:
         if rejection is not None:
             fix = Rejection(frame.t, rejection.reason, rejection.detail, trace.n_matches, trace.n_inliers, timings)
         return Localization(fix, timings, trace.quality, attitude, vehicle, trace.crop, trace.frame_scale)
+
+    @property
+    def relocalizer(self):
+        """The `Relocalizer` this localizer dispatches to (built on first use)."""
+        if self._relocalizer is None:
+            from matcher.relocalize import Relocalizer
+
+            self._relocalizer = Relocalizer(self.matcher, self._search_config, self.config)
+        return self._relocalizer
+
+    def needs_search(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> bool:
+        """Does the prior's ±nσ region (plus the footprint) outgrow one crop of `max_crop_px` at
+        the matching GSD (the frame's nadir GSD, or the map's when finer)? A prior whose
+        geometry is degenerate answers False (the one-crop path rejects it with the reason)."""
+        try:
+            foot = self.footprint(camera, prior, ground_down_near(prior, ortho))
+        except _Reject:
+            return False
+        extent = foot.hi - foot.lo + 2 * (self.config.search_sigma * horizontal_sigma(prior) + self.config.crop_margin_m)
+        return float(extent.max()) / self.config.max_crop_px > max(foot.frame_gsd, ortho.gsd) * (1 + 1e-9)
 
     # -- pipeline ---------------------------------------------------------------------------
     def _run(
@@ -283,7 +353,7 @@ class Localizer:
             trace.n_matches = len(pts_frame)
             if trace.n_matches < cfg.min_matches:
                 raise _Reject(RejectReason.TOO_FEW_MATCHES, f"{trace.n_matches} usable matches (need {cfg.min_matches})")
-            h_inliers = self._homography_inliers(pts_frame * window.frame_scale, pts_crop, trace)
+            _, h_inliers = self._homography_inliers(pts_frame * window.frame_scale, pts_crop, trace)
             ne = pts_crop @ crop.pixel_to_ne[:2, :2].T + crop.pixel_to_ne[:2, 2]
             down = np.full(len(ne), ground_down) if prior.ground_down is not None else ortho.ground_down(ne[:, 0], ne[:, 1])
             world = np.c_[ne, down]
@@ -311,6 +381,17 @@ class Localizer:
         """Where to cut the map: the prior footprint (±n σ of heading and position), image-up
         along the frame's, at the frame's nadir GSD unless the map or `max_crop_px` forbid."""
         cfg = self.config
+        foot = self.footprint(camera, prior, ground_down)
+        extent = foot.hi - foot.lo + 2 * (cfg.search_sigma * horizontal_sigma(prior) + cfg.crop_margin_m)  # (width, height), m
+        gsd = max(foot.frame_gsd, ortho.gsd, float(extent.max()) / cfg.max_crop_px)
+        size = (int(math.ceil(extent[0] / gsd)), int(math.ceil(extent[1] / gsd)))
+        center = foot.to_ne((foot.lo + foot.hi) / 2)
+        return _SearchWindow(center, foot.heading, gsd, size, min(1.0, foot.frame_gsd / gsd))
+
+    def footprint(self, camera: PinholeCamera, prior: NavPrior, ground_down: float) -> Footprint:
+        """The frame's ground footprint under the prior pose, widened by ±nσ of heading about
+        the nadir (see `Footprint`); raises _Reject when the geometry is degenerate."""
+        cfg = self.config
         pose = camera_pose(camera, prior.position_ned, prior.attitude)
         agl = ground_down - pose.position_ned[2]
         if agl < cfg.min_height_agl_m:
@@ -325,20 +406,14 @@ class Localizer:
         # Footprint corners rotated by the heading uncertainty about the camera's nadir point.
         nadir = pose.position_ned[:2]
         dpsi = cfg.search_sigma * prior.heading_sigma_rad
-        corners = np.vstack([(ground[:4] - nadir) @ _rot2(a).T + nadir for a in (-dpsi, 0.0, dpsi)])
+        corners = np.vstack([(ground[:4] - nadir) @ _rot2(a).T for a in (-dpsi, 0.0, dpsi)])
         fwd = np.array([math.cos(heading), math.sin(heading)])
         right = np.array([-math.sin(heading), math.cos(heading)])
-        local = np.c_[corners @ right, corners @ fwd]  # (right, forward) coordinates
-        lo, hi = local.min(axis=0), local.max(axis=0)
-        sigma_h = math.sqrt(max(float(np.linalg.eigvalsh(prior.cov_position[:2, :2]).max()), 0.0))
-        extent = hi - lo + 2 * (cfg.search_sigma * sigma_h + cfg.crop_margin_m)  # (width, height), m
-        mid = (lo + hi) / 2
-        frame_gsd = camera.gsd_at(agl)
-        gsd = max(frame_gsd, ortho.gsd, float(extent.max()) / cfg.max_crop_px)
-        size = (int(math.ceil(extent[0] / gsd)), int(math.ceil(extent[1] / gsd)))
-        return _SearchWindow(mid[0] * right + mid[1] * fwd, heading, gsd, size, min(1.0, frame_gsd / gsd))
+        local = np.c_[corners @ right, corners @ fwd]  # (right, forward) offsets from the nadir
+        return Footprint(heading, nadir.copy(), local.min(axis=0), local.max(axis=0), camera.gsd_at(agl), agl)
 
-    def _homography_inliers(self, pts_small: np.ndarray, pts_crop: np.ndarray, trace: _Trace) -> np.ndarray:
+    def _homography_inliers(self, pts_small: np.ndarray, pts_crop: np.ndarray, trace: _Trace) -> tuple[np.ndarray, np.ndarray]:
+        """The MAGSAC homography frame -> crop and its inlier mask; raises _Reject."""
         cfg = self.config
         h, mask = cv2.findHomography(
             pts_small, pts_crop, cv2.USAC_MAGSAC, cfg.homography_threshold_px, maxIters=10000, confidence=0.9999
@@ -361,7 +436,7 @@ class Localizer:
                 RejectReason.DEGENERATE_GEOMETRY,
                 f"homography frame->crop is implausible (singular values {sv.round(3).tolist()})",
             )
-        return inliers
+        return h, inliers
 
     def _solve_pnp(self, camera: PinholeCamera, world: np.ndarray, pts: np.ndarray, inliers: np.ndarray, trace: _Trace) -> _Pnp:
         cfg = self.config
@@ -423,6 +498,13 @@ class Localizer:
 def _check_inputs(frame, camera, prior, ortho) -> None:
     if not isinstance(frame, CameraFrame):
         raise MatcherError(f"localize.frame: expected a nav.messages.CameraFrame, got {type(frame).__name__}")
+    _check_prior_inputs(camera, prior, ortho)
+    h, w = frame.image.shape[:2]
+    if (w, h) != (camera.width, camera.height):
+        raise MatcherError(f"localize.frame: image is {w}x{h} but the camera model is {camera.width}x{camera.height}")
+
+
+def _check_prior_inputs(camera, prior, ortho) -> None:
     if not isinstance(camera, PinholeCamera):
         raise MatcherError(f"localize.camera: expected a nav.camera.PinholeCamera, got {type(camera).__name__}")
     if not isinstance(prior, NavPrior):
@@ -431,9 +513,6 @@ def _check_inputs(frame, camera, prior, ortho) -> None:
         )
     if not isinstance(ortho, OrthoMap):
         raise MatcherError(f"localize.map: expected a nav.orthomap.OrthoMap, got {type(ortho).__name__}")
-    h, w = frame.image.shape[:2]
-    if (w, h) != (camera.width, camera.height):
-        raise MatcherError(f"localize.frame: image is {w}x{h} but the camera model is {camera.width}x{camera.height}")
 
 
 def _ground_below_prior(prior: NavPrior, ortho: OrthoMap) -> float:
@@ -444,6 +523,22 @@ def _ground_below_prior(prior: NavPrior, ortho: OrthoMap) -> float:
         raise _Reject(
             RejectReason.OFF_MAP, f"prior position (N {n:.1f}, E {e:.1f}) m is outside the map {ortho.name!r} {_fmt_bounds(ortho)}"
         )
+    return float(ortho.ground_down(n, e))
+
+
+def horizontal_sigma(prior: NavPrior) -> float:
+    """1σ of the prior's horizontal position along its least certain direction (m)."""
+    return math.sqrt(max(float(np.linalg.eigvalsh(prior.cov_position[:2, :2]).max()), 0.0))
+
+
+def ground_down_near(prior: NavPrior, ortho: OrthoMap) -> float:
+    """Terrain down under the prior, or under the nearest map point when the prior is off the
+    map (a far-off prior may lie beyond the map edge while its region still covers the map)."""
+    if prior.ground_down is not None:
+        return prior.ground_down
+    px = ortho.ne_to_px(prior.position_ned[:2])[0]
+    px = np.clip(px, 0.0, [ortho.width_px, ortho.height_px])
+    n, e = ortho.px_to_ne(px)[0]
     return float(ortho.ground_down(n, e))
 
 

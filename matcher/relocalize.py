@@ -1,0 +1,396 @@
+"""Relocalization: a fix from a prior that is off by more than one map crop can hold.
+
+The first fix after a take-off without GPS, or the first after a long outage, comes with a
+prior whose 3σ is hundreds of metres. One crop covering that region would have to be so
+coarse that the frame no longer matches it, so the region is searched instead:
+
+1. Windows. The prior footprint (`Localizer.footprint`: the frame's corners on the ground,
+   widened by ±nσ of heading) fixes the window orientation (image-up along the frame's) and
+   the search GSD: the frame is shrunk so its long side is `search_frame_px` (never finer than
+   the map or the frame). Windows of `window_px` (at least twice the footprint) are laid on a
+   grid whose cells ("cores") are window minus footprint, so every camera position in a core
+   sees its whole footprint inside that core's window; cores that miss the prior's ±nσ
+   ellipse, and windows whose on-map area is below `min_footprint_on_map` of one frame
+   footprint (no frame could see enough map there), are skipped. Cost: windows ≈ ellipse area ∩ map / core area, each one matcher call on a
+   `window_px`² window and the shrunk frame — linear in the searched area (2-D: quadratic in
+   the search radius) until the map edge caps it.
+2. Scores. Each window is matched against the shrunk frame with the localizer's own matcher
+   (the same appearance model the refine trusts, so no second descriptor has to generalize);
+   a MAGSAC homography frame -> window gives the score (inlier count) and the candidate
+   position (where the frame centre lands). Homographies that mirror, rescale beyond
+   `max_scale_ratio` or rotate beyond ±nσ heading + `rotation_margin_deg` are dropped.
+3. Candidates. Scores are sorted; a candidate within `ambiguity_distance_m` of a better one is
+   the same place seen from an overlapping window and is merged into it. No candidate with
+   `min_candidate_inliers` -> NO_CANDIDATE; a second place scoring ≥ `ambiguity_ratio` of the
+   best -> AMBIGUOUS (a repeated texture, or nothing distinctive: picking one would be a guess).
+4. Refine. The best candidate becomes a tight prior (σ `candidate_sigma_m`, the prior's
+   attitude and height) and goes through the normal `Localizer` pipeline at full resolution
+   (crop centred on the candidate, match, homography, PnP, covariance). If it is rejected the
+   next candidate is tried (up to `refine_candidates`). The fix must also pass the
+   Mahalanobis gate against the original prior.
+
+The fix's covariance is the refine's (PnP Jacobian, inflated, floored); the search only picks
+where to look.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from matcher.localizer import (
+    Footprint,
+    Localization,
+    Localizer,
+    LocalizerConfig,
+    NavPrior,
+    Rejection,
+    RejectReason,
+    _check_inputs,
+    _check_prior_inputs,
+    _Reject,
+    _resample,
+    _Trace,
+    _usable_matches,
+    ground_down_near,
+)
+from nav.camera import PinholeCamera, camera_pose, image_to_ground
+from nav.errors import ConfigError
+from nav.messages import AbsoluteFix, CameraFrame
+from nav.orthomap import OrthoMap
+from nav.validate import positive
+
+
+@dataclass(frozen=True)
+class RelocalizerConfig:
+    """Search settings (units in the names); see the module docstring for the steps."""
+
+    search_frame_px: int = 192  # long side of the shrunk frame at the search GSD
+    window_px: int = 768  # search window side (grown to twice the footprint if smaller)
+    min_footprint_on_map: float = 0.25  # skip windows with less map than this share of a footprint
+    max_windows: int = 400  # more -> SEARCH_TOO_LARGE (bounds the cost of a huge prior)
+    min_candidate_inliers: int = 20  # best window's homography inliers below this -> NO_CANDIDATE
+    ambiguity_ratio: float = 0.8  # second place scoring ≥ this fraction of the best -> AMBIGUOUS
+    ambiguity_distance_m: float = 30.0  # candidates closer than this are the same place
+    keep_candidates: int = 5  # candidates kept in the report (best first)
+    refine_candidates: int = 2  # candidates tried at full resolution before giving up
+    candidate_sigma_m: float = 5.0  # 1σ horizontal of the refine prior (floor; ≥ 3 search pixels)
+    max_scale_ratio: float = 1.5  # window/frame scale of a candidate homography within [1/r, r]
+    rotation_margin_deg: float = 10.0  # candidate rotation within ±(nσ heading + this)
+
+    def __post_init__(self) -> None:
+        for name, lo in (("search_frame_px", 32), ("window_px", 64), ("max_windows", 1), ("min_candidate_inliers", 6),
+                         ("keep_candidates", 1), ("refine_candidates", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ConfigError(f"relocalizer.{name}: expected an integer >= {lo}, got {v!r}")
+        if self.window_px > 8192:
+            raise ConfigError(f"relocalizer.window_px: expected at most 8192 (OrthoMap.crop's limit), got {self.window_px}")
+        for name in ("min_footprint_on_map", "ambiguity_ratio"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+                raise ConfigError(f"relocalizer.{name}: expected a fraction in [0, 1], got {v!r}")
+        for name in ("ambiguity_distance_m", "candidate_sigma_m", "rotation_margin_deg"):
+            positive(getattr(self, name), f"relocalizer.{name}", ConfigError)
+        if positive(self.max_scale_ratio, "relocalizer.max_scale_ratio", ConfigError) <= 1.0:
+            raise ConfigError(f"relocalizer.max_scale_ratio: expected a ratio > 1, got {self.max_scale_ratio}")
+
+
+@dataclass(frozen=True)
+class SearchWindow:
+    """One window of the search grid: centre (N, E m), image-up heading (rad), GSD (m/px),
+    size (width, height px), and the share of its pixels on the map."""
+
+    center_ne: np.ndarray
+    heading: float
+    gsd: float
+    size: tuple[int, int]
+    on_map: float
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A place the search found: the vehicle's north/east if the frame was taken there, the
+    homography inliers (the score) and matches at the search GSD, the window it came from, and
+    the homography's rotation (deg, frame -> window) and scale."""
+
+    position_ne: np.ndarray
+    score: int
+    n_matches: int
+    window: int
+    rotation_deg: float
+    scale: float
+
+
+@dataclass(frozen=True)
+class RelocalizationDetail:
+    """Everything one relocalization learned. `localization` is the `Localization` the
+    Localizer returns (the refine's diagnostics, timings of search and refine, `search` = self);
+    `windows` the scored windows, `n_skipped` the grid cells skipped (off the map or outside the
+    ellipse), `candidates` best first (merged, at most `keep_candidates`), `search_gsd` m/px,
+    `area_m2` the searched area (scored windows' cores)."""
+
+    result: AbsoluteFix | Rejection
+    localization: Localization
+    windows: list[SearchWindow]
+    n_skipped: int
+    candidates: list[Candidate]
+    search_gsd: float
+    area_m2: float
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """The search layout: footprint, GSD, window size (px), core size (m), windows and cores."""
+
+    foot: Footprint
+    gsd: float
+    size: tuple[int, int]
+    core_m: np.ndarray
+    centers_local: np.ndarray  # (K, 2) core centres, (right, forward) m from the prior nadir
+    n_cells: int
+    centre_ground_ne: np.ndarray  # where the frame centre's ray meets the ground under the prior
+    footprint_m2: float  # ground area of the frame under the prior pose
+
+
+class Relocalizer:
+    """Searches a large prior region for the frame (see the module docstring)."""
+
+    def __init__(self, matcher, config: RelocalizerConfig | None = None, localizer_config: LocalizerConfig | None = None) -> None:
+        if config is not None and not isinstance(config, RelocalizerConfig):
+            raise ConfigError(f"relocalizer.config: expected a RelocalizerConfig, got {type(config).__name__}")
+        if localizer_config is not None and not isinstance(localizer_config, LocalizerConfig):
+            raise ConfigError(f"relocalizer.localizer_config: expected a LocalizerConfig, got {type(localizer_config).__name__}")
+        self.config = config or RelocalizerConfig()
+        # The refine must never search again: its prior is the candidate, a few metres wide.
+        self.localizer = Localizer(matcher, dataclasses.replace(localizer_config or LocalizerConfig(), relocalize=False))
+        self.matcher = self.localizer.matcher
+
+    def relocalize(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> AbsoluteFix | Rejection:
+        """A fix for `frame` anywhere in the prior's ±nσ region, or why there is none."""
+        return self.relocalize_detailed(frame, camera, prior, ortho).result
+
+    def relocalize_detailed(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> RelocalizationDetail:
+        """`relocalize` with the windows, candidates, refine diagnostics and timings."""
+        _check_inputs(frame, camera, prior, ortho)
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        windows: list[SearchWindow] = []
+        candidates: list[Candidate] = []
+        grid = None
+        refine: Localization | None = None
+        try:
+            t = time.perf_counter()
+            grid = self.grid(camera, prior, ortho)
+            crops, windows = self._cut_windows(grid, ortho)
+            timings["search_windows"] = time.perf_counter() - t
+            t = time.perf_counter()
+            scored = self._score(frame, grid, crops, windows, prior)
+            timings["search_match"] = time.perf_counter() - t
+            candidates = _merge(scored, self.config.ambiguity_distance_m)
+            self._check_candidates(candidates)
+            t = time.perf_counter()
+            refine = self._refine(frame, camera, prior, ortho, candidates, grid)
+            timings["refine"] = time.perf_counter() - t
+        except _Reject as rej:
+            result = None
+            reason, detail = rej.reason, rej.detail
+        else:
+            result = refine.result
+        timings["total"] = time.perf_counter() - t0
+        if refine is not None:
+            timings.update({f"refine_{k}": v for k, v in refine.timings.items()})
+        if result is None or isinstance(result, Rejection):
+            if result is not None:
+                reason, detail = result.reason, f"refining the best candidate: {result.detail}"
+            n_m = candidates[0].n_matches if candidates else 0
+            n_i = candidates[0].score if candidates else 0
+            result = Rejection(frame.t, reason, detail, n_m, n_i, dict(timings))
+        search_gsd = grid.gsd if grid is not None else float("nan")
+        area = len(windows) * float(np.prod(grid.core_m)) if grid is not None else 0.0
+        keep = candidates[: self.config.keep_candidates]
+        n_skipped = grid.n_cells - len(windows) if grid is not None else 0
+        base = refine if refine is not None else Localization(result, dict(timings))
+        # The Localization the Localizer hands out: the refine's diagnostics, all timings, the search.
+        detail_obj = RelocalizationDetail(result, base, windows, n_skipped, keep, search_gsd, area, dict(timings))
+        loc = dataclasses.replace(base, result=result, timings=dict(timings), search=detail_obj)
+        return dataclasses.replace(detail_obj, localization=loc)
+
+    def plan(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> tuple[list[SearchWindow], int]:
+        """The windows a search would score and how many grid cells it skips (no matching).
+        Raises OrthonavError on bad arguments; a prior that cannot be searched (off the map,
+        degenerate geometry, too many windows) gives no windows."""
+        _check_prior_inputs(camera, prior, ortho)
+        try:
+            grid = self.grid(camera, prior, ortho)
+            _, windows = self._cut_windows(grid, ortho)
+        except _Reject:
+            return [], 0
+        return windows, grid.n_cells - len(windows)
+
+    # -- steps ------------------------------------------------------------------------------
+    def grid(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> _Grid:
+        """The window grid over the prior's ±nσ ellipse (before the map is consulted)."""
+        cfg, lcfg = self.config, self.localizer.config
+        down = ground_down_near(prior, ortho)
+        foot = self.localizer.footprint(camera, prior, down)
+        extent = foot.hi - foot.lo + 2 * lcfg.crop_margin_m  # (right, forward) m
+        long_m = max(camera.width, camera.height) * foot.frame_gsd
+        gsd = max(ortho.gsd, foot.frame_gsd, long_m / cfg.search_frame_px)
+        window_m = np.maximum(cfg.window_px * gsd, 2.0 * extent)
+        size = (int(math.ceil(window_m[0] / gsd)), int(math.ceil(window_m[1] / gsd)))
+        if max(size) > 8192:
+            raise ConfigError(f"relocalizer.window_px: the footprint needs {max(size)} px windows (max 8192); "
+                              f"raise search_frame_px or lower the camera resolution")
+        window_m = np.array(size, float) * gsd
+        core = window_m - extent
+        right, fwd = foot.axes
+        rot = np.array([right, fwd])  # NE -> (right, forward)
+        cov = rot @ prior.cov_position[:2, :2] @ rot.T
+        k = lcfg.search_sigma
+        half = k * np.sqrt(np.maximum(np.diag(cov), 0.0))
+        n = np.ceil(np.maximum(half - core / 2, 0.0) / core).astype(int)
+        ii, jj = np.meshgrid(np.arange(-n[0], n[0] + 1), np.arange(-n[1], n[1] + 1), indexing="ij")
+        centers = np.c_[ii.ravel(), jj.ravel()] * core
+        keep = np.array([_box_meets_ellipse(c, core / 2, cov, k) for c in centers])
+        pose = camera_pose(camera, prior.position_ned, prior.attitude)
+        w, h = camera.width, camera.height
+        ground = image_to_ground(camera, pose, np.array([[w / 2, h / 2], [0, 0], [w, 0], [w, h], [0, h]], float), down)
+        x, y = ground[1:, 0], ground[1:, 1]
+        area = 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
+        return _Grid(foot, gsd, size, core, centers[keep], len(centers), ground[0], area)
+
+    def _cut_windows(self, grid: _Grid, ortho: OrthoMap) -> tuple[list, list[SearchWindow]]:
+        cfg = self.config
+        foot = grid.foot
+        offset = (foot.lo + foot.hi) / 2  # footprint centre relative to the nadir
+        if len(grid.centers_local) > cfg.max_windows:
+            raise _Reject(RejectReason.SEARCH_TOO_LARGE,
+                          f"the prior's region needs {len(grid.centers_local)} search windows (max_windows {cfg.max_windows})")
+        crops, windows = [], []
+        for c in grid.centers_local:
+            center = foot.to_ne(c + offset)
+            crop = ortho.crop(center, foot.heading, grid.gsd, grid.size)
+            on_map = float(crop.valid.mean())
+            if on_map * float(np.prod(grid.size)) * grid.gsd**2 < cfg.min_footprint_on_map * grid.footprint_m2:
+                continue
+            crops.append(crop)
+            windows.append(SearchWindow(center, foot.heading, grid.gsd, grid.size, on_map))
+        if not windows:
+            n0, n1, e0, e1 = ortho.bounds_ne
+            raise _Reject(RejectReason.OFF_MAP, f"the prior's ±{self.localizer.config.search_sigma:g}σ region does not "
+                                                f"reach the map {ortho.name!r} (N {n0:.0f}..{n1:.0f}, E {e0:.0f}..{e1:.0f} m)")
+        return crops, windows
+
+    def _score(self, frame: CameraFrame, grid: _Grid, crops, windows: list[SearchWindow], prior: NavPrior) -> list[Candidate]:
+        """One candidate per window whose homography is plausible, best first."""
+        cfg, loc = self.config, self.localizer
+        scale = min(1.0, grid.foot.frame_gsd / grid.gsd)
+        small = _resample(frame.gray, scale)
+        h, w = frame.gray.shape
+        centre_small = np.array([w / 2.0, h / 2.0]) * scale
+        centre_prior = grid.centre_ground_ne
+        max_rot = math.degrees(loc.config.search_sigma * prior.heading_sigma_rad) + cfg.rotation_margin_deg
+        out, errors = [], []
+        for i, (crop, win) in enumerate(zip(crops, windows)):
+            try:
+                matches = self.matcher.match(small, crop.image)
+            except Exception as exc:  # one failing window must not end the search
+                errors.append(f"{loc.matcher_name}: {type(exc).__name__}: {exc}")
+                continue
+            pts_frame, pts_crop = _usable_matches(matches, small.shape, scale, frame.valid, crop.valid)
+            if len(pts_frame) < loc.config.min_matches:
+                continue
+            try:
+                hom, inliers = loc._homography_inliers(pts_frame * scale, pts_crop, _Trace(n_matches=len(pts_frame)))
+            except _Reject:
+                continue
+            a = hom[:2, :2] / hom[2, 2]
+            rot = math.degrees(math.atan2(a[1, 0] - a[0, 1], a[0, 0] + a[1, 1]))
+            s = math.sqrt(abs(np.linalg.det(a)))
+            if abs(rot) > max_rot or not 1.0 / cfg.max_scale_ratio <= s <= cfg.max_scale_ratio:
+                continue
+            p = hom @ np.r_[centre_small, 1.0]
+            centre_ne = crop.pixel_to_ne[:2, :2] @ (p[:2] / p[2]) + crop.pixel_to_ne[:2, 2]
+            position = prior.position_ned[:2] + centre_ne - centre_prior
+            out.append(Candidate(position, int(inliers.sum()), len(pts_frame), i, rot, s))
+        if errors and len(errors) == len(windows):
+            raise _Reject(RejectReason.MATCHER_ERROR, f"every search window failed: {errors[0]}")
+        return sorted(out, key=lambda c: (-c.score, -c.n_matches, c.window))
+
+    def _check_candidates(self, candidates: list[Candidate]) -> None:
+        cfg = self.config
+        if not candidates or candidates[0].score < cfg.min_candidate_inliers:
+            best = f"best {candidates[0].score} inliers" if candidates else "no plausible homography in any window"
+            raise _Reject(RejectReason.NO_CANDIDATE, f"no search window matched confidently ({best}; need {cfg.min_candidate_inliers})")
+        if len(candidates) > 1 and candidates[1].score >= cfg.ambiguity_ratio * candidates[0].score:
+            a, b = candidates[0], candidates[1]
+            d = float(np.linalg.norm(a.position_ne - b.position_ne))
+            raise _Reject(RejectReason.AMBIGUOUS,
+                          f"two places {d:.0f} m apart score alike: {a.score} inliers at N {a.position_ne[0]:.0f} E "
+                          f"{a.position_ne[1]:.0f} m and {b.score} at N {b.position_ne[0]:.0f} E {b.position_ne[1]:.0f} m "
+                          f"(ambiguity_ratio {cfg.ambiguity_ratio})")
+
+    def _refine(self, frame, camera, prior: NavPrior, ortho, candidates: list[Candidate], grid: _Grid) -> Localization:
+        """The normal localize path on a tight prior at each candidate, best first; the first fix
+        that also passes the gate against the original prior wins."""
+        cfg, lcfg = self.config, self.localizer.config
+        sigma = max(cfg.candidate_sigma_m, 3.0 * grid.gsd)
+        first = None
+        for cand in candidates[: cfg.refine_candidates]:
+            if cand.score < cfg.min_candidate_inliers:
+                break
+            cov = np.diag([sigma**2, sigma**2, prior.cov_position[2, 2]])
+            tight = NavPrior(np.r_[cand.position_ne, prior.position_ned[2]], prior.attitude, cov, prior.heading_sigma_rad,
+                             prior.ground_down)
+            loc = self.localizer.localize_detailed(frame, camera, tight, ortho)
+            if isinstance(loc.result, AbsoluteFix):
+                m = self._mahalanobis(loc.result, camera, prior)
+                if m <= lcfg.gate_sigma:
+                    return loc
+                loc = dataclasses.replace(loc, result=Rejection(
+                    frame.t, RejectReason.IMPLAUSIBLE, f"fix is {m:.1f} σ from the prior (gate {lcfg.gate_sigma} σ)",
+                    loc.result.n_matches, loc.result.n_inliers, loc.timings))
+            first = first or loc
+        return first
+
+    def _mahalanobis(self, fix: AbsoluteFix, camera: PinholeCamera, prior: NavPrior) -> float:
+        d = fix.position_ned - camera_pose(camera, prior.position_ned, prior.attitude).position_ned
+        s = prior.cov_position + fix.cov_position
+        return math.sqrt(float(d @ np.linalg.solve(s, d)))
+
+
+
+def _merge(candidates: list[Candidate], distance_m: float) -> list[Candidate]:
+    """Non-maximum suppression: a candidate near a better one is the same place."""
+    kept: list[Candidate] = []
+    for c in candidates:
+        if all(np.linalg.norm(c.position_ne - k.position_ne) >= distance_m for k in kept):
+            kept.append(c)
+    return kept
+
+
+def _box_meets_ellipse(center: np.ndarray, half: np.ndarray, cov: np.ndarray, k: float) -> bool:
+    """Does the axis-aligned box (centre, half sizes) meet the ellipse xᵀ cov⁻¹ x ≤ k² (centre 0)?
+    Exact: in whitened coordinates the box is a parallelogram and the ellipse the disc of
+    radius k; they meet iff the origin is inside the parallelogram or an edge is within k."""
+    corners = center + half * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
+    if np.all(np.abs(center) <= half):
+        return True
+    w, v = np.linalg.eigh(cov)
+    if w.min() <= 1e-12 * max(w.max(), 1e-300):  # degenerate prior: a segment; sample it
+        t = np.linspace(-k, k, 201)[:, None] * np.sqrt(max(w.max(), 0.0)) * v[:, -1]
+        return bool(np.any(np.all(np.abs(t - center) <= half, axis=1)))
+    whiten = (v / np.sqrt(w)).T
+    p = corners @ whiten.T
+    for a, b in zip(p, np.roll(p, -1, axis=0)):
+        ab = b - a
+        t = np.clip(-(a @ ab) / max(ab @ ab, 1e-300), 0.0, 1.0)
+        if np.linalg.norm(a + t * ab) <= k:
+            return True
+    return False

@@ -1,0 +1,233 @@
+"""Relocalization from far-off priors: the search grid, ambiguity, the 400 m case with SIFT."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import matcher
+from matcher import Localizer, LocalizerConfig, NavPrior, Rejection
+from matcher.localizer import RejectReason
+from matcher.relocalize import Relocalizer, RelocalizerConfig, _box_meets_ellipse
+from nav.camera import PinholeCamera, camera_pose, image_to_ground
+from nav.errors import ConfigError, MatcherError
+from nav.messages import AbsoluteFix, CameraFrame
+from nav.rotation import quat_from_euler
+from sim.camera import CameraConfig, CameraRenderer
+from sim.effects import EffectsConfig, Jpeg, Photometric, SensorNoise
+
+CAMERA = PinholeCamera(640, 480, 60.0)
+EFFECTS = EffectsConfig(
+    photometric=Photometric(brightness=0.05, contrast=0.85), noise=SensorNoise(read_sigma=2.0), jpeg=Jpeg(quality=85)
+)
+AGL = 150.0
+SIGMA_400 = 400.0 / 2.5  # a prior 400 m off that claims 3σ = 480 m
+
+
+@pytest.fixture(scope="module")
+def sift() -> matcher.Matcher:
+    return matcher.load("sift")
+
+
+def _render(ortho, ne, rpy, seed=7):
+    renderer = CameraRenderer(ortho, CAMERA, CameraConfig(effects=EFFECTS), seed=seed)
+    down = float(ortho.ground_down(*ne)) - AGL
+    return renderer.render(np.array([ne[0], ne[1], down]), quat_from_euler(*rpy), 1.0)
+
+
+def _far_prior(truth_ned, rpy, offset_ne, sigma_h, dyaw=0.04, dz=4.0):
+    pos = np.r_[np.asarray(truth_ned[:2]) + offset_ne, truth_ned[2] + dz]
+    att = quat_from_euler(rpy[0], rpy[1], rpy[2] + dyaw)
+    return NavPrior(pos, att, np.diag([sigma_h**2, sigma_h**2, 5.0**2]), math.radians(5.0))
+
+
+def _offset(distance, bearing_deg):
+    a = math.radians(bearing_deg)
+    return distance * np.array([math.cos(a), math.sin(a)])
+
+
+# -- the search grid ----------------------------------------------------------------------------
+def test_windows_cover_the_uncertainty_region_and_skip_off_map(autzen, sift):
+    """Every camera position inside the prior's 3σ ellipse whose footprint is on the map has its
+    whole footprint inside one scored window; windows off the map are skipped, not errors."""
+    reloc = Relocalizer(sift)
+    n0, n1, e0, e1 = autzen.bounds_ne
+    rpy = (0.03, -0.02, 0.7)
+    # Prior near the south-west corner, elongated north-south: much of the ellipse is off the map.
+    prior = NavPrior([n0 + 100.0, e0 + 80.0, -AGL], quat_from_euler(*rpy), np.diag([200.0**2, 90.0**2, 25.0]))
+    windows, skipped = reloc.plan(CAMERA, prior, autzen)
+    assert windows and skipped > 0
+    area = np.prod(windows[0].size) * windows[0].gsd**2
+    assert all(w.on_map * area >= reloc.config.min_footprint_on_map * grid_footprint(autzen, prior) for w in windows)
+    grid = reloc.grid(CAMERA, prior, autzen)
+    assert len(windows) + skipped == grid.n_cells
+
+    rng = np.random.default_rng(1)
+    u = rng.uniform(-1, 1, (3000, 2))
+    u = u[np.linalg.norm(u, axis=1) <= 1.0] * 3.0  # inside the 3σ disc, then through the covariance
+    positions = prior.position_ned[:2] + u @ np.linalg.cholesky(prior.cov_position[:2, :2]).T
+    checked = 0
+    for ne in positions:
+        pose = camera_pose(CAMERA, np.r_[ne, prior.position_ned[2]], prior.attitude)
+        corners = image_to_ground(CAMERA, pose, np.array([[0, 0], [640, 0], [640, 480], [0, 480]], float), 0.0)
+        if not np.all(autzen.contains(corners[:, 0], corners[:, 1])):
+            continue
+        checked += 1
+        assert any(_inside_window(w, corners, autzen) for w in windows), ne
+    assert checked > 200
+
+
+def grid_footprint(ortho, prior):
+    return Relocalizer(matcher.load("orb")).grid(CAMERA, prior, ortho).footprint_m2
+
+
+def _inside_window(window, corners_ne, ortho):
+    m = np.linalg.inv(ortho.crop_transform(window.center_ne, window.heading, window.gsd, window.size))
+    px = corners_ne @ m[:2, :2].T + m[:2, 2]
+    return bool(np.all((px >= 0) & (px <= window.size)))
+
+
+def test_window_count_grows_with_the_searched_area(autzen, sift):
+    reloc = Relocalizer(sift)
+    rpy = (0.0, 0.0, 0.3)
+    counts = []
+    for sigma in (50.0, 100.0, 200.0):
+        prior = NavPrior([0.0, 0.0, -AGL], quat_from_euler(*rpy), np.diag([sigma**2, sigma**2, 25.0]))
+        counts.append(len(reloc.plan(CAMERA, prior, autzen)[0]))
+    assert counts[0] < counts[1] < counts[2]
+    # ~ area / core area until the map edge caps it: 4x the area gives well over 2x the windows
+    assert counts[1] >= 2 * counts[0]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_box_meets_ellipse_matches_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    for _ in range(60):
+        a = rng.normal(size=(2, 2))
+        cov = a @ a.T + 0.05 * np.eye(2)
+        center, half = rng.uniform(-4, 4, 2), rng.uniform(0.1, 1.5, 2)
+        g = np.stack(np.meshgrid(np.linspace(-1, 1, 81), np.linspace(-1, 1, 81)), -1).reshape(-1, 2) * half + center
+        d2 = np.einsum("ij,jk,ik->i", g, np.linalg.inv(cov), g)
+        brute = bool(np.any(d2 <= 9.0))
+        exact = _box_meets_ellipse(center, half, cov, 3.0)
+        if brute:  # the sampled box meets the ellipse, so the exact test must say so
+            assert exact
+        elif exact:  # exact says yes, grid says no: only possible by a hair
+            assert d2.min() <= 9.0 * 1.2
+
+
+# -- relocalization ---------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("ne", "rpy", "bearing"),
+    [((-300.0, 150.0), (0.04, -0.03, 2.2), 20.0), ((-520.0, -200.0), (-0.05, 0.02, -0.9), 200.0)],
+)
+def test_400m_prior_is_relocalized_within_5m_with_sift(autzen, sift, ne, rpy, bearing):
+    """Through the Localizer: a 400 m-off prior (3σ 480 m) dispatches to the search. The second
+    case puts the prior 400 m south-south-west of a frame near the south edge: off the map."""
+    rendered = _render(autzen, ne, rpy)
+    truth = rendered.pose.position_ned
+    prior = _far_prior(truth, rpy, _offset(400.0, bearing), SIGMA_400)
+    loc = Localizer(sift, LocalizerConfig(latency_s=0.25))
+    assert loc.needs_search(CAMERA, prior, autzen)
+    out = loc.localize_detailed(rendered.frame, CAMERA, prior, autzen)
+    fix = out.result
+    assert isinstance(fix, AbsoluteFix), fix
+    err = fix.position_ned - truth
+    assert np.linalg.norm(err[:2]) < 5.0 and abs(err[2]) < 5.0, err
+    sigma = np.sqrt(np.diag(fix.cov_position))
+    assert np.all(np.abs(err) < 4.0 * sigma + 0.5), (err, sigma)
+    assert fix.t_arrival == pytest.approx(1.25)
+    search = out.search
+    assert search is not None and len(search.windows) >= 2 and search.candidates
+    best = search.candidates[0]
+    assert np.linalg.norm(best.position_ne - truth[:2]) < 3.0 * search.search_gsd + 5.0
+    assert {"search_windows", "search_match", "refine", "total"} <= set(out.timings)
+    if bearing == 200.0:
+        assert not autzen.contains(*prior.position_ned[:2]) and search.n_skipped > 0
+
+
+def test_relocalizer_is_deterministic(autzen, sift):
+    ne, rpy = (250.0, -120.0), (0.02, 0.03, -2.5)
+    rendered = _render(autzen, ne, rpy)
+    prior = _far_prior(rendered.pose.position_ned, rpy, _offset(200.0, 120.0), 90.0)
+    reloc = Relocalizer(sift)
+    a, b = reloc.relocalize(rendered.frame, CAMERA, prior, autzen), reloc.relocalize(rendered.frame, CAMERA, prior, autzen)
+    assert isinstance(a, AbsoluteFix), a
+    np.testing.assert_array_equal(a.position_ned, b.position_ned)
+    assert np.linalg.norm(a.position_ned[:2] - rendered.pose.position_ned[:2]) < 5.0
+
+
+def test_repeated_texture_is_ambiguous(autzen, sift):
+    """The west half of Autzen copied onto the east half: the frame is found twice, 473 m apart."""
+    rgb = autzen.rgb.copy()
+    half = rgb.shape[1] // 2
+    rgb[:, half : 2 * half] = rgb[:, :half]
+    twin = autzen.with_image(rgb)
+    shift_e = float(np.linalg.norm(twin.px_to_ne([[half, 0]])[0] - twin.px_to_ne([[0, 0]])[0]))
+    ne, rpy = (100.0, -250.0), (0.02, -0.02, 0.4)
+    rendered = _render(twin, ne, rpy)
+    truth = rendered.pose.position_ned
+    # Prior midway between the two copies, 3σ 420 m: both are in the region.
+    prior = _far_prior(truth, rpy, np.array([0.0, shift_e / 2]), 140.0)
+    result = Relocalizer(sift).relocalize_detailed(rendered.frame, CAMERA, prior, twin)
+    rej = result.result
+    assert isinstance(rej, Rejection) and rej.reason == RejectReason.AMBIGUOUS, rej
+    assert "score alike" in rej.detail
+    a, b = result.candidates[:2]
+    assert abs(abs(a.position_ne[1] - b.position_ne[1]) - shift_e) < 10.0
+    # The same frame and prior on the real map is not ambiguous.
+    fix = Relocalizer(sift).relocalize(rendered.frame, CAMERA, prior, autzen)
+    assert isinstance(fix, AbsoluteFix) and np.linalg.norm(fix.position_ned[:2] - truth[:2]) < 5.0
+
+
+def test_blank_frame_has_no_candidate(autzen, sift):
+    frame = CameraFrame(3.0, np.full((480, 640), 128, np.uint8))
+    prior = NavPrior([0.0, 0.0, -AGL], quat_from_euler(0, 0, 0), np.diag([100.0**2, 100.0**2, 25.0]))
+    result = Localizer(sift).localize(frame, CAMERA, prior, autzen)
+    assert isinstance(result, Rejection) and result.reason == RejectReason.NO_CANDIDATE, result
+    assert "no search window matched" in result.detail and result.t == 3.0 and "total" in result.timings
+
+
+def test_region_off_the_map_and_too_large_regions_are_rejected(autzen, sift):
+    frame = CameraFrame(0.0, np.full((480, 640), 128, np.uint8))
+    far = NavPrior([5000.0, 0.0, -AGL], quat_from_euler(0, 0, 0), np.diag([300.0**2, 300.0**2, 25.0]))
+    result = Relocalizer(sift).relocalize(frame, CAMERA, far, autzen)
+    assert isinstance(result, Rejection) and result.reason == RejectReason.OFF_MAP and "does not reach the map" in result.detail
+    big = NavPrior([0.0, 0.0, -AGL], quat_from_euler(0, 0, 0), np.diag([300.0**2, 300.0**2, 25.0]))
+    result = Relocalizer(sift, RelocalizerConfig(max_windows=3)).relocalize(frame, CAMERA, big, autzen)
+    assert isinstance(result, Rejection) and result.reason == RejectReason.SEARCH_TOO_LARGE and "max_windows 3" in result.detail
+
+
+def test_dispatch_only_when_the_region_outgrows_a_crop(autzen, sift):
+    att = quat_from_euler(0, 0, 0)
+    small = NavPrior([0.0, 0.0, -AGL], att, np.diag([20.0**2, 20.0**2, 25.0]))
+    big = NavPrior([0.0, 0.0, -AGL], att, np.diag([150.0**2, 150.0**2, 25.0]))
+    loc = Localizer(sift)
+    assert not loc.needs_search(CAMERA, small, autzen) and loc.needs_search(CAMERA, big, autzen)
+    # With relocalize off the one crop is coarsened as before (no search report).
+    frame = CameraFrame(0.0, np.full((480, 640), 128, np.uint8))
+    out = Localizer(sift, LocalizerConfig(relocalize=False)).localize_detailed(frame, CAMERA, big, autzen)
+    assert out.search is None and isinstance(out.result, Rejection)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("window_px", 10), ("search_frame_px", 16.5), ("ambiguity_ratio", 1.5), ("ambiguity_distance_m", 0.0),
+     ("max_scale_ratio", 0.9), ("refine_candidates", 0), ("min_footprint_on_map", -0.1)],
+)
+def test_bad_relocalizer_config_names_the_field(field, value):
+    with pytest.raises(ConfigError, match=rf"relocalizer\.{field}"):
+        RelocalizerConfig(**{field: value})
+
+
+def test_bad_arguments_raise(autzen, sift):
+    with pytest.raises(ConfigError, match=r"relocalizer\.config"):
+        Relocalizer(sift, {"window_px": 512})
+    with pytest.raises(ConfigError, match=r"localizer\.matcher"):
+        Relocalizer("sift")
+    with pytest.raises(MatcherError, match=r"localize\.prior"):
+        Relocalizer(sift).relocalize(CameraFrame(0.0, np.zeros((480, 640), np.uint8)), CAMERA, None, autzen)
+    with pytest.raises(ConfigError, match=r"localizer\.relocalize"):
+        LocalizerConfig(relocalize="yes")
