@@ -10,28 +10,99 @@ from nav.errors import OrthonavError
 
 app = typer.Typer(help="orthonav: closed-loop GPS-denied UAV navigation over real orthophotos.", no_args_is_help=True)
 
+# Exit codes of `run` and `demo`: the run finished (0), ended early with a status such as
+# off_map or solver_failed (3: a result, with everything written), failed unexpectedly (1),
+# or the input was bad (2).
+EXIT_ENDED_EARLY, EXIT_ERROR, EXIT_BAD_INPUT = 3, 1, 2
+
 
 def _fail(exc: Exception) -> None:
     typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code=2)
+    raise typer.Exit(code=EXIT_BAD_INPUT)
+
+
+def _run_scenario(scenario, out: Path) -> dict:
+    """Run with a rich progress bar, write every output, print the headline figures."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from scenarios.report import write_outputs
+    from scenarios.runner import run
+
+    console = Console(stderr=True)
+    columns = (TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} s"),
+               TimeElapsedColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console, transient=False) as bar:
+        task = bar.add_task(f"{scenario.name}: set-up", total=scenario.duration_s)
+
+        def progress(t: float, total: float) -> None:
+            bar.update(task, completed=t, description=scenario.name)
+
+        try:
+            result = run(scenario, out, progress=progress)
+        except OrthonavError as exc:  # the scenario's components could not be built (maps, weights)
+            _fail(exc)
+    if result.traceback:
+        typer.secho(result.traceback, fg=typer.colors.RED, err=True)
+    metrics = write_outputs(result, out)
+    _summary(metrics, out)
+    return metrics
+
+
+def _summary(m: dict, out: Path) -> None:
+    def f(v, unit="m"):
+        return "–" if v is None else f"{v:.2f} {unit}".strip()
+
+    dr = m["dead_reckoning"]
+    color = typer.colors.GREEN if m["status"] == "completed" else typer.colors.YELLOW
+    typer.secho(f"{m['scenario']}: {m['status']}" + (f" ({m['reason']})" if m["reason"] else ""), fg=color, bold=True)
+    typer.echo(f"  flew {m['duration_s']:.0f} s at {m['realtime_factor']:.2f}x real time; scored over {m['scored_over']}")
+    typer.echo(f"  horizontal RMSE {f(m['rmse_h_m'])} (dead reckoning {f(dr['rmse_h_m'])}), CEP95 {f(m['cep95_m'])}, "
+               f"final {f(m['final_err_h_m'])}, NEES {f(m['nees_pos_mean'], '')}")
+    typer.echo(f"  fixes accepted {m['fixes_accepted']}/{m['frames']} frames, within 30 m: {f(m['hit_rate_30m'], '')}")
+    typer.echo(f"  report: {out / 'report.md'}")
+
+
+def _exit_code(metrics: dict) -> int:
+    if metrics["status"] == "completed":
+        return 0
+    return EXIT_ERROR if metrics["status"] == "error" else EXIT_ENDED_EARLY
+
+
+@app.command()
+def run(
+    scenario: str = typer.Argument(..., help="scenario TOML file, or the name of a shipped one (e.g. demo)"),
+    out: Path = typer.Option(..., "--out", help="output folder (metrics.json, report.md, plots, flight.mcap, flight.rrd)"),
+    set_: list[str] = typer.Option([], "--set", help="override a scenario value: key.path=value (repeatable)"),
+) -> None:
+    """Fly a scenario closed loop and write its metrics, report, plots and recordings.
+
+    Exit code 0: completed; 3: ended early (off_map, lost, solver_failed, ...), outputs
+    written; 1: unexpected error; 2: bad input."""
+    from scenarios.loader import load_scenario
+
+    try:
+        sc = load_scenario(scenario, set_)
+    except OrthonavError as exc:
+        _fail(exc)
+    raise typer.Exit(code=_exit_code(_run_scenario(sc, out)))
 
 
 @app.command()
 def demo(
     out: Path = typer.Option(Path("runs/demo"), help="output folder"),
-    duration: float = typer.Option(60.0, help="simulated seconds"),
-    seed: int = typer.Option(0, help="scenario seed"),
+    duration: float = typer.Option(None, help="simulated seconds (default: the scenario's)"),
+    seed: int = typer.Option(None, help="scenario seed (default: the scenario's)"),
 ) -> None:
-    """Fly the demo route (J3Cub racetrack over Autzen) and write truth, sensor streams and frames."""
-    from scenarios.demo import run_demo
+    """Run the shipped demo scenario (scenarios/demo.toml) and say where the report is."""
+    from scenarios.loader import load_scenario
 
+    overrides = [f"{k}={v}" for k, v in (("duration_s", duration), ("seed", seed)) if v is not None]
     try:
-        r = run_demo(out, duration_s=duration, seed=seed)
+        sc = load_scenario("demo", overrides)
     except OrthonavError as exc:
         _fail(exc)
-    typer.echo(f"flew {r.duration_s:.0f} s in {r.wall_s:.1f} s wall ({r.duration_s / r.wall_s:.0f}x real time)")
-    typer.echo(f"cross-track error after capture: RMS {r.cross_track_rms_m:.1f} m, max {r.cross_track_max_m:.1f} m")
-    typer.echo("wrote " + ", ".join(f"{k}: {v}" for k, v in r.counts.items()) + f" -> {r.out_dir}")
+    raise typer.Exit(code=_exit_code(_run_scenario(sc, out)))
 
 
 @app.command()

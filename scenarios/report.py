@@ -79,7 +79,7 @@ def compute_metrics(r: RunResult) -> dict:
     matcher_s = [f.localize_s for f in r.frames if f.reason not in ("no_prior", "no_frame")]
     loop = max(r.wall_s, 1e-12)
     out = {
-        "scenario": s.name, "seed": s.seed, "status": r.status, "reason": r.reason.splitlines()[0] if r.reason else "",
+        "scenario": s.name, "seed": s.seed, "status": r.status, "reason": r.reason,
         "duration_s": r.t_end, "scenario_duration_s": s.duration_s, "scored_over": scored,
         "n_epochs": int(mask.sum()), "fix_source": s.fix_source.kind,
         "matcher": s.matcher.registry_name if s.fix_source.kind == "matcher" else None,
@@ -284,6 +284,8 @@ def report_markdown(r: RunResult, metrics: dict, plots: dict[str, str]) -> str:
         "Heights are metres above the WGS84 ellipsoid (no geoid model). Errors are unaligned, in the local NED "
         "frame; NEES uses the estimator's own position covariance.",
     ]
+    if r.traceback:
+        lines += ["", "## Traceback", "", "```", r.traceback.rstrip(), "```"]
     return "\n".join(lines) + "\n"
 
 

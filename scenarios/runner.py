@@ -114,6 +114,7 @@ class RunResult:
     scenario: Scenario
     status: str
     reason: str
+    traceback: str
     t_end: float
     wall_s: float
     setup_s: float
@@ -220,7 +221,7 @@ class _Loop:
 
     # -- the loop ---------------------------------------------------------------------------
     def execute(self, setup_s: float) -> RunResult:
-        status, reason = "completed", ""
+        status, reason, trace = "completed", "", ""
         s = self.s
         t_start = time.perf_counter()
         try:
@@ -239,17 +240,18 @@ class _Loop:
         except (SimError, MapError) as exc:
             status, reason = "sim_error", f"{type(exc).__name__}: {exc}"
         except Exception as exc:  # noqa: BLE001 - a run that fails keeps what it recorded and says why
-            status, reason = "error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+            status, reason, trace = "error", f"{type(exc).__name__}: {exc}", traceback.format_exc(limit=8)
         finally:
             self._close_recorder(status, reason)
         wall = time.perf_counter() - t_start
+        reason = " ".join(reason.split())  # one line (GTSAM's messages span several)
         self._settle_fixes()
         if status == "completed" and self.progress is not None:
             self.progress(self.sim.t, s.duration_s)
         main_pos, main_cov = self.main_track.arrays()
         dr_pos, dr_cov = self.dr_track.arrays()
         return RunResult(
-            scenario=s, status=status, reason=reason, t_end=self.sim.t, wall_s=wall, setup_s=setup_s,
+            scenario=s, status=status, reason=reason, traceback=trace, t_end=self.sim.t, wall_s=wall, setup_s=setup_s,
             denial=self.world.denial, on_estimate_from=self.on_estimate_from, t=np.array(self.times),
             truth=np.array(self.truth).reshape(-1, 3), estimate=main_pos, estimate_cov=main_cov,
             estimate_status=self.main_track.status, dead_reckoning=dr_pos, dead_reckoning_cov=dr_cov,
@@ -407,7 +409,7 @@ class _Loop:
         if self.recorder is None:
             return
         try:
-            self._event(self.sim.t, "run_end", {"status": status, "reason": reason.splitlines()[0] if reason else ""})
+            self._event(self.sim.t, "run_end", {"status": status, "reason": " ".join(reason.split())})
         finally:
             self.recorder.close()
 
