@@ -105,6 +105,17 @@ def demo(
     raise typer.Exit(code=_exit_code(_run_scenario(sc, out)))
 
 
+def _register_matcher_commands() -> None:
+    """train-matcher, export-matcher, eval-matcher (scenarios.cli_matcher)."""
+    from scenarios import cli_matcher
+
+    for name in ("train_matcher", "export_matcher", "eval_matcher"):
+        app.command(name.replace("_", "-"))(getattr(cli_matcher, name))
+
+
+_register_matcher_commands()
+
+
 @app.command()
 def version() -> None:
     """Print the orthonav version."""
