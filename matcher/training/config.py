@@ -121,6 +121,7 @@ class TrainConfig(_Strict):
     device: Literal["auto", "cpu", "cuda"] = "auto"
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 where the hardware has it
     threads: int = Field(0, ge=0)  # torch intra-op threads; 0 = torch's default
+    data_workers: int = Field(0, ge=0, le=64)  # pair-generating processes (0: in the training process)
     out_dir: str = "checkpoints/litesam"
     init: str = "random"  # "random" or a weights/checkpoint path to fine-tune from
     log_every: int = Field(1, ge=1)

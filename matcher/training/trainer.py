@@ -249,6 +249,24 @@ def _same_run(stored: dict, cfg: TrainingConfig, path: Path) -> None:
                           "use a new --out folder for a new experiment")
 
 
+class StepBatches(torch.utils.data.Dataset):
+    """Batch of step k = pairs from stream "litesam.train/k" of the seed, plus the seed of the
+    torch Generator the model's ground-truth padding draws from at that step. Indexable by step,
+    so DataLoader workers can build future steps in any order with identical results."""
+
+    def __init__(self, sampler: PairSampler, seed: int, batch_size: int) -> None:
+        self.sampler, self.seed, self.batch_size = sampler, seed, batch_size
+
+    def __len__(self) -> int:  # steps are unbounded; the sampler passed to DataLoader picks them
+        return 2**62
+
+    def __getitem__(self, step: int) -> tuple[dict, int]:
+        rng = rng_for(self.seed, f"litesam.train/{int(step)}")
+        data_seed, torch_seed = (int(s) for s in rng.integers(0, 2**63, size=2))
+        pairs = self.sampler.batch(np.random.default_rng(data_seed), self.batch_size)
+        return pairs_to_batch(pairs), torch_seed
+
+
 # -- the trainer --------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RunSummary:
@@ -281,6 +299,7 @@ class Trainer:
         self.log = log or (lambda msg: None)
         maps = load_maps(cfg.data.maps)
         self.train_data = PairSampler(maps, cfg.data, "train")
+        self._steps = StepBatches(self.train_data, cfg.train.seed, cfg.optim.batch_size)
         self.maps = maps
         self._val_pairs: list[EvalPair] | None = None
 
@@ -297,6 +316,9 @@ class Trainer:
         self.best: dict | None = None
         if resume:
             self._resume()
+        elif (self.out_dir / "last.pt").is_file():
+            raise ConfigError(f"{self.out_dir / 'last.pt'} exists: pass --resume to continue that run, or choose "
+                              "another --out (starting over would overwrite it)")
 
     def _init_model(self) -> LiteSAM:
         init = self.cfg.train.init
@@ -355,10 +377,21 @@ class Trainer:
 
     # -- data ----------------------------------------------------------------------------------
     def batch_for_step(self, step: int) -> tuple[dict, torch.Generator]:
-        rng = rng_for(self.cfg.train.seed, f"litesam.train/{step}")
-        data_seed, torch_seed = (int(s) for s in rng.integers(0, 2**63, size=2))
-        pairs = self.train_data.batch(np.random.default_rng(data_seed), self.cfg.optim.batch_size)
-        return pairs_to_batch(pairs), torch.Generator().manual_seed(torch_seed)
+        batch, torch_seed = self._steps[step]
+        return batch, torch.Generator().manual_seed(torch_seed)
+
+    def _batches(self, start: int, end: int):
+        """(step, batch, generator) for steps start..end-1, generated in `train.data_workers`
+        processes ahead of the loop (the same batches as in-process: each depends on its step only)."""
+        workers = self.cfg.train.data_workers
+        if workers == 0:
+            for step in range(start, end):
+                yield (step, *self.batch_for_step(step))
+            return
+        loader = torch.utils.data.DataLoader(self._steps, batch_size=None, sampler=range(start, end),
+                                             num_workers=workers, prefetch_factor=4, persistent_workers=False)
+        for step, (batch, torch_seed) in zip(range(start, end), loader):
+            yield step, batch, torch.Generator().manual_seed(torch_seed)
 
     @property
     def val_pairs(self) -> list[EvalPair]:
@@ -367,10 +400,12 @@ class Trainer:
         return self._val_pairs
 
     # -- loop ----------------------------------------------------------------------------------
-    def train_step(self) -> tuple[LossParts, float]:
-        """One optimizer step; returns the loss parts and the seconds spent generating data."""
+    def train_step(self, batch: dict | None = None, gen: torch.Generator | None = None) -> tuple[LossParts, float]:
+        """One optimizer step (on the step's own batch unless given); returns the loss parts and
+        the seconds spent waiting for data."""
         t0 = time.perf_counter()
-        batch, gen = self.batch_for_step(self.step)
+        if batch is None:
+            batch, gen = self.batch_for_step(self.step)
         t_data = time.perf_counter() - t0
         self.model.train()
         res = forward_with_targets(self.model, batch, self.cfg.loss, gen, self.device, self.precision)
@@ -419,10 +454,15 @@ class Trainer:
         start_step, last_loss, val = self.step, {}, None
         log_path = self.out_dir / "log.jsonl"
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        batches = self._batches(self.step, end)
         try:
             while self.step < end and stop["why"] is None:
                 t0 = time.perf_counter()
-                loss, t_data = self.train_step()
+                step, batch, gen = next(batches)
+                t_data = time.perf_counter() - t0
+                if step != self.step:  # pragma: no cover - the iterator and the loop share one counter
+                    raise RuntimeError(f"data for step {step} arrived at step {self.step}")
+                loss, _ = self.train_step(batch, gen)
                 dt = time.perf_counter() - t0
                 self.wall_s += dt
                 last_loss = loss.scalars()
@@ -444,6 +484,7 @@ class Trainer:
                 if max_seconds is not None and time.perf_counter() - t_start > max_seconds:
                     stop["why"] = "max_time"
         finally:
+            batches.close()
             for sig, h in handlers.items():
                 signal.signal(sig, h)
             session.update(end_step=self.step, wall_s=time.perf_counter() - t_start)

@@ -63,6 +63,16 @@ def test_resume_is_bit_identical(tmp_path):
     assert len(load_checkpoint(tmp_path / "b" / "last.pt")["sessions"]) == 2
 
 
+def test_data_workers_build_the_same_batches(tmp_path):
+    trainer = Trainer(_cfg(data_workers=2), tmp_path)
+    got = list(trainer._batches(3, 6))
+    assert [g[0] for g in got] == [3, 4, 5]
+    for step, batch, gen in got:
+        ref, ref_gen = trainer.batch_for_step(step)
+        assert all(torch.equal(batch[k], ref[k]) for k in ref)
+        assert torch.equal(gen.get_state(), ref_gen.get_state())
+
+
 def test_resume_refuses_another_experiment(one_step, tmp_path):
     out = one_step[0]
     d = _cfg().to_dict()
@@ -71,6 +81,8 @@ def test_resume_refuses_another_experiment(one_step, tmp_path):
         Trainer(config_from_dict(d), out, resume=True)
     with pytest.raises(ConfigError, match="no checkpoint"):
         Trainer(_cfg(), tmp_path / "empty", resume=True)
+    with pytest.raises(ConfigError, match="--resume"):
+        Trainer(_cfg(), out)  # would overwrite the run
 
 
 def test_schedule_warmup_then_cosine():
@@ -92,12 +104,12 @@ def test_ema_tracks_the_weights():
     assert not ema.model.weight.requires_grad
 
 
-def test_loss_decreases_on_a_repeated_batch():
+def test_loss_decreases_on_a_repeated_batch(tmp_path):
     """Overfitting one 64 px pair for 15 steps lowers the loss (the gradients are right)."""
     d = _cfg().to_dict()
     d["data"]["size"] = 64
     d["optim"].update(lr=2e-3, warmup_steps=1)
-    trainer = Trainer(config_from_dict(d), None)
+    trainer = Trainer(config_from_dict(d), tmp_path)
     batch, _ = trainer.batch_for_step(0)
     losses, coarse, fine = [], [], []
     for _ in range(15):
@@ -112,9 +124,9 @@ def test_loss_decreases_on_a_repeated_batch():
     assert coarse[-1] < 0.1 * coarse[0] and fine[-1] < 0.9 * fine[0], (coarse, fine)
 
 
-def test_coarse_log_prob_is_the_log_of_the_models_dual_softmax():
+def test_coarse_log_prob_is_the_log_of_the_models_dual_softmax(tmp_path):
     """The loss's stable log P equals log(conf_matrix) of the model wherever P is representable."""
-    trainer = Trainer(_cfg(), None)
+    trainer = Trainer(_cfg(), tmp_path)
     batch, gen = trainer.batch_for_step(0)
     res = forward_with_targets(trainer.model, batch, trainer.cfg.loss, gen, trainer.device)
     c = res.coarse
