@@ -541,7 +541,8 @@ def export_weights(checkpoint: str | Path, out_path: str | Path, *, use_ema: boo
         "file": out_path.name, "sha256": file_sha256(out_path), "dtype": "fp16" if use_fp16 else "fp32",
         "source_checkpoint": str(ckpt_path), "weights": "ema" if use_ema else "model",
         "step": state["step"], "pairs_seen": state["pairs_seen"], "wall_s": state["wall_s"],
-        "wall_h": state["wall_s"] / 3600.0, "sessions": state["sessions"],
+        "wall_h": state["wall_s"] / 3600.0,  # optimizer steps only; sessions add validation and checkpoints
+        "sessions_wall_h": sum(x.get("wall_s", 0.0) for x in state["sessions"]) / 3600.0, "sessions": state["sessions"],
         "val_last": state["history"][-1] if state["history"] else None, "val_best": state.get("best"),
         "fp16_check": {"pairs": check_pairs, "fp32": ref, "fp16": half, "max_drop": drop, "accepted": use_fp16},
         "training_config": state["config"], "model_config": state["model_config"],
