@@ -40,16 +40,20 @@ def _finite_rows(a: np.ndarray) -> np.ndarray:
 
 def _errors(est: np.ndarray, cov: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> dict:
     """The error figures of one estimate over `mask` (None when there is nothing to score)."""
-    keys = ("rmse_h_m", "rmse_3d_m", "cep50_m", "cep95_m", "max_err_h_m", "final_err_h_m", "nees_pos_mean")
+    keys = ("rmse_h_m", "rmse_3d_m", "cep50_m", "cep95_m", "max_err_h_m", "final_err_h_m")
+    nees_keys = {"nees_pos_mean": slice(0, 3), "nees_h_mean": slice(0, 2), "nees_v_mean": slice(2, 3)}
     m = mask & _finite_rows(est) & _finite_rows(cov)
     if not m.any():
-        return dict.fromkeys(keys)
+        return dict.fromkeys((*keys, *nees_keys))
     s = error_stats(est[m], truth[m])
-    try:
-        n = float(np.mean(nees(est[m] - truth[m], cov[m])))
-    except MetricsError:  # a covariance that is not positive definite: no consistency figure
-        n = None
-    return dict(zip(keys, (s.rmse_h, s.rmse_3d, s.cep50, s.cep95, s.max_h, s.final_h, n)))
+    out = dict(zip(keys, (s.rmse_h, s.rmse_3d, s.cep50, s.cep95, s.max_h, s.final_h)))
+    e = est[m] - truth[m]
+    for key, axes in nees_keys.items():  # 3-D, horizontal (2 dof) and vertical (1 dof) consistency
+        try:
+            out[key] = float(np.mean(nees(e[:, axes], cov[m][:, axes, axes])))
+        except MetricsError:  # a covariance that is not positive definite: no consistency figure
+            out[key] = None
+    return out
 
 
 def scored_mask(r: RunResult) -> tuple[np.ndarray, str]:
@@ -252,7 +256,8 @@ def report_markdown(r: RunResult, metrics: dict, plots: dict[str, str]) -> str:
     s, d = r.scenario, metrics["dead_reckoning"]
     rows = [("horizontal RMSE (m)", "rmse_h_m"), ("3-D RMSE (m)", "rmse_3d_m"), ("CEP50 (m)", "cep50_m"),
             ("CEP95 (m)", "cep95_m"), ("max horizontal (m)", "max_err_h_m"), ("final horizontal (m)", "final_err_h_m"),
-            ("position NEES mean (3 = consistent)", "nees_pos_mean")]
+            ("position NEES mean (3 = consistent)", "nees_pos_mean"),
+            ("horizontal NEES mean (2 = consistent)", "nees_h_mean"), ("vertical NEES mean (1 = consistent)", "nees_v_mean")]
     lines = [
         f"# {s.name}: {metrics['status']}", "",
         *([s.description, ""] if s.description else []),

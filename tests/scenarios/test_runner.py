@@ -157,3 +157,19 @@ def test_leaving_the_map_is_a_status(tmp_path):
     assert compute_metrics(r)["status"] == "off_map"
     lost = run(make_scenario(*biased, "termination.lost_error_m=100", "record.enabled=false"))
     assert lost.status == "lost" and lost.t_end < r.t_end
+
+
+def test_world_applies_appearance_shift_and_clouds():
+    """The camera renders from a shifted copy of the map (same georeferencing); the localizer
+    keeps matching against the original; clouds are a per-frame camera effect."""
+    s = make_scenario("map.name=vienna", "vehicle.aircraft=F450", "route.length_m=200", "route.turn_radius_m=60",
+                      "route.height_agl_m=80", "faults.appearance_shift={preset='off', color={season=1.0}}",
+                      "faults.clouds=0.3", "fix_source.kind=matcher")
+    w = build_world(s)
+    assert w.render_map is not w.nav_map and np.array_equal(w.render_map.pixel_to_ne, w.nav_map.pixel_to_ne)
+    diff = np.abs(w.render_map.rgb.astype(int) - w.nav_map.rgb.astype(int)).mean()
+    assert diff > 2.0 and w.camera_config.effects.clouds.coverage == 0.3
+    assert w.fix_source().map is w.nav_map and w.renderer().map is w.render_map
+    plain = build_world(make_scenario("map.name=vienna", "vehicle.aircraft=F450", "route.length_m=200",
+                                      "route.turn_radius_m=60", "route.height_agl_m=80"))
+    assert plain.render_map is plain.nav_map and not plain.camera_config.effects.active

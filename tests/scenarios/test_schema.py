@@ -10,6 +10,7 @@ import pytest
 
 from scenarios.loader import LIBRARY, ScenarioError, apply_overrides, library, load_scenario, parse_override, scenario_from_dict
 from scenarios.schema import Scenario, effects_config
+from scenarios.world import build_world
 from sim.effects import EFFECT_PRESETS
 
 BASE = """
@@ -150,11 +151,15 @@ def test_recorded_form_reads_back(tmp_path):
     assert again.model_copy(update={"gps_denial": s.gps_denial}) == s
 
 
-def test_shipped_library_loads():
+def test_shipped_library_loads_and_flies():
+    """Every shipped scenario validates, and its route fits its map and vehicle (the flight
+    is built: turn radius against wind, margins to the map's edge)."""
     names = library()
-    assert "demo" in names
+    assert {"demo", "fixedwing_denied_10min", "multirotor_denied", "appearance_shift", "outliers"} <= set(names)
     for name in names:
         s = load_scenario(name)
         assert s.name == name, f"{LIBRARY / name}.toml: name should match the file"
         with open(LIBRARY / f"{name}.toml", "rb") as f:
             assert tomllib.load(f)["duration_s"] == s.duration_s
+        world = build_world(s.model_copy(update={"faults": s.faults.model_copy(update={"appearance_shift": None})}))
+        assert world.flight().aircraft.spec.name == s.vehicle.aircraft
