@@ -73,7 +73,7 @@ class RelocalizerConfig:
     window_px: int = 768  # search window side (grown to twice the footprint if smaller)
     min_footprint_on_map: float = 0.25  # skip windows with less map than this share of a footprint
     max_windows: int = 400  # more -> SEARCH_TOO_LARGE (bounds the cost of a huge prior)
-    min_candidate_inliers: int = 20  # best window's homography inliers below this -> NO_CANDIDATE
+    min_candidate_inliers: int = 12  # best window's homography inliers below this -> NO_CANDIDATE
     ambiguity_ratio: float = 0.8  # second place scoring ≥ this fraction of the best -> AMBIGUOUS
     ambiguity_distance_m: float = 30.0  # candidates closer than this are the same place
     keep_candidates: int = 5  # candidates kept in the report (best first)

@@ -1,0 +1,88 @@
+"""`orthonav avl-bench` (registered in scenarios.cli): the paper-style absolute-visual-localization
+benchmark (scenarios.avl_bench) over a shipped map or any georeferenced orthophoto.
+
+    orthonav avl-bench --map autzen --matchers sift,orb --frames 50 --json runs/avl/autzen.json
+    orthonav avl-bench --map my_area.tif --frames-dir my_flight/ --matchers sift
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from nav.errors import OrthonavError
+
+
+def _fail(exc: Exception) -> None:
+    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=2)
+
+
+def avl_bench(
+    map_name: str = typer.Option("autzen", "--map", help="shipped map name (autzen, vienna) or a path to a GeoTIFF"),
+    matchers: str = typer.Option("litesam,litesam-opt,aliked-lightglue,sift,orb", "--matchers", help="comma-separated names"),
+    json_path: Path | None = typer.Option(None, "--json", help="write the table, rows and per-frame results here"),
+    plot_path: Path | None = typer.Option(None, "--plot", help="PNG plot (default: beside --json, same name)"),
+    frames: int = typer.Option(50, "--frames", min=1, help="frames per band (the same frames in every band)"),
+    bands: str = typer.Option("near,easy,moderate,hard", "--bands", help="prior offset bands: near (0-50 m), easy (0-150), "
+                              "moderate (150-300), hard (300-600)"),
+    agl: float = typer.Option(75.0, "--agl", help="frame height above the terrain, m (the footprint must fit the held-out strip)"),
+    effects: str = typer.Option("random", "--effects", help="camera effects: 'random' (per frame) or a preset (off, mild, harsh)"),
+    frames_dir: Path | None = typer.Option(None, "--frames-dir", help="real frames: folder with camera.toml and frames.csv"),
+    heading_sigma: float = typer.Option(5.0, "--heading-sigma-deg", help="prior heading error σ (drawn and claimed)"),
+    altitude_sigma: float = typer.Option(5.0, "--altitude-sigma-m", help="prior altitude error σ (drawn and claimed)"),
+    max_tilt: float = typer.Option(3.0, "--max-tilt-deg", help="frame roll/pitch drawn uniform in ±this"),
+    seed: int = typer.Option(0, "--seed", min=0),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="torch threads for the learned matchers"),
+    litesam_weights: str | None = typer.Option(None, "--litesam-weights", help="LiteSAM weights path, or 'random' (plumbing only)"),
+    max_crop_px: int = typer.Option(1600, "--max-crop-px", help="localizer crop limit: larger priors are searched"),
+    search_frame_px: int = typer.Option(192, "--search-frame-px", help="frame long side at the search GSD"),
+    window_px: int = typer.Option(768, "--window-px", help="search window side, px"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
+) -> None:
+    """Hit rate within 5/10/30 m, RMSE@30, matches and time per frame per prior-offset band (paper Table 4 form)."""
+    from matcher import LocalizerConfig
+    from matcher.relocalize import RelocalizerConfig
+    from scenarios.avl_bench import AvlConfig, run_avl_bench
+
+    names = [n.strip() for n in matchers.split(",") if n.strip()]
+    try:
+        cfg = AvlConfig(frames=frames, bands=tuple(b.strip() for b in bands.split(",") if b.strip()), agl_m=agl,
+                        max_tilt_deg=max_tilt, effects=effects, heading_sigma_deg=heading_sigma,
+                        altitude_sigma_m=altitude_sigma, seed=seed, localizer=LocalizerConfig(max_crop_px=max_crop_px),
+                        relocalizer=RelocalizerConfig(search_frame_px=search_frame_px, window_px=window_px))
+        if plot_path is None and json_path is not None:
+            plot_path = json_path.with_suffix(".png")
+        report = run_avl_bench(map_name, names, cfg, frames_dir=frames_dir, litesam_weights=litesam_weights,
+                               threads=threads, json_path=None, plot_path=plot_path, progress=progress,
+                               log=lambda m: typer.echo(m, err=True))
+    except OrthonavError as exc:
+        _fail(exc)
+    report["machine"] = machine(threads)
+    typer.echo(report["table"])
+    if json_path is not None:
+        from scenarios.avl_bench import write_json
+
+        write_json(report, json_path)
+        typer.echo(f"wrote {json_path}" + (f" and {plot_path}" if plot_path else ""), err=True)
+    elif plot_path is not None:
+        typer.echo(f"wrote {plot_path}", err=True)
+
+
+def machine(threads: int | None) -> dict:
+    """The machine record (benchmarks.machine when run from a checkout, else the basics)."""
+    import os
+    import platform
+    import sys
+
+    try:
+        from benchmarks.machine import machine_info
+    except ImportError:
+        info = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "python": platform.python_version()}
+    else:
+        info = machine_info()
+    if "torch" in sys.modules:
+        info["torch_threads"] = sys.modules["torch"].get_num_threads()
+    info["threads_requested"] = threads
+    return info

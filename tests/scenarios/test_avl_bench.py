@@ -1,0 +1,144 @@
+"""The AVL benchmark on a tiny set: frames over the held-out strip, priors per band, the table,
+JSON and plot, unavailable matchers as rows, real-frame folders, the CLI command."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from matcher.training.data import holdout_split_north
+from nav.camera import camera_pose, image_to_ground
+from nav.errors import ConfigError
+from nav.maps import load_map
+from nav.rotation import euler_from_quat
+from scenarios.avl_bench import BANDS, AvlConfig, draw_priors, load_frame_folder, render_frames, run_avl_bench
+from scenarios.cli_avl import avl_bench
+
+
+@pytest.fixture(scope="module")
+def vienna():
+    return load_map("vienna")
+
+
+def test_frames_lie_in_the_held_out_strip_and_priors_in_their_band(vienna):
+    cfg = AvlConfig(frames=4, bands=("easy", "hard"), seed=3)
+    frames = render_frames(vienna, cfg)
+    split = holdout_split_north(vienna, 0.25)
+    box = np.array([[0, 0], [640, 0], [640, 480], [0, 480]], float)
+    for f in frames:
+        ground = float(vienna.ground_down(*f.vehicle_ned[:2]))
+        assert f.vehicle_ned[2] == pytest.approx(ground - 75.0)
+        corners = image_to_ground(cfg.camera, camera_pose(cfg.camera, f.vehicle_ned, f.attitude), box, ground)
+        assert np.all(corners[:, 0] < split) and np.all(vienna.contains(corners[:, 0], corners[:, 1]))
+    priors = draw_priors(frames, cfg)
+    assert len(priors) == 8
+    for p in priors:
+        lo, hi = BANDS[p.band]
+        truth = frames[p.frame].vehicle_ned
+        assert lo <= p.offset_m <= hi
+        assert np.linalg.norm(p.prior.position_ned[:2] - truth[:2]) == pytest.approx(p.offset_m)
+        assert 3.0 * math.sqrt(p.prior.cov_position[0, 0]) == pytest.approx(hi)
+    # Same seed, same frames and priors; another seed, others.
+    again = render_frames(vienna, cfg)
+    np.testing.assert_array_equal(again[2].frame.image, frames[2].frame.image)
+    np.testing.assert_array_equal(draw_priors(again, cfg)[5].prior.position_ned, priors[5].prior.position_ned)
+    other = render_frames(vienna, AvlConfig(frames=1, seed=4))
+    assert not np.allclose(other[0].vehicle_ned, frames[0].vehicle_ned)
+
+
+def test_tiny_bench_writes_table_json_and_plot(tmp_path, vienna):
+    out = tmp_path / "avl.json"
+    report = run_avl_bench("vienna", ["sift", "orb", "litesam"], AvlConfig(frames=2, bands=("near", "hard")),
+                           litesam_weights=str(tmp_path / "missing.safetensors"), json_path=out,
+                           plot_path=tmp_path / "avl.png", log=lambda m: None)
+    data = json.loads(out.read_text())
+    assert data["table"] == report["table"] and data["settings"]["map"] == "vienna"
+    rows = {(r["matcher"], r.get("band")): r for r in data["rows"]}
+    assert set(rows) == {("sift", "near"), ("sift", "hard"), ("orb", "near"), ("orb", "hard"), ("litesam", None)}
+    assert "missing.safetensors" in rows[("litesam", None)]["error"]
+    for (name, band), r in rows.items():
+        if band is None:
+            continue
+        assert r["frames"] == 2 and 0.0 <= r["hit5"] <= r["hit10"] <= r["hit30"] <= 1.0
+        assert r["t_median_s"] > 0 and r["t_p95_s"] >= r["t_median_s"]
+    # A 50 m prior fits one crop; a 600 m prior on this 500 m map is searched.
+    assert rows[("sift", "near")]["searched"] == 0.0 and rows[("sift", "hard")]["searched"] == 1.0
+    assert rows[("sift", "hard")]["median_windows"] >= 2
+    assert rows[("sift", "hard")]["hit30"] > 0 and rows[("sift", "hard")]["rmse30_m"] < 5.0
+    # Every matcher saw the same priors.
+    recs = data["frames"]
+    assert len(recs) == 8
+    by = {(r["matcher"], r["band"], r["frame"]): r["offset_m"] for r in recs}
+    assert all(by[("sift", b, i)] == by[("orb", b, i)] for b in ("near", "hard") for i in range(2))
+    for r in recs:
+        assert (r["error_h_m"] is None) == bool(r["reason"])
+    table = report["table"]
+    assert "hit@30" in table and "RMSE@30" in table and "litesam          unavailable" in table
+    assert "against search radius" in table
+    assert (tmp_path / "avl.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_real_frame_folder(tmp_path, vienna):
+    frames = render_frames(vienna, AvlConfig(frames=2, seed=1))
+    folder = tmp_path / "flight"
+    folder.mkdir()
+    (folder / "camera.toml").write_text("width = 640\nheight = 480\nhfov_deg = 60.0\n")
+    with (folder / "frames.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["image", "north_m", "east_m", "down_m", "lat_deg", "lon_deg", "height_m", "roll_deg", "pitch_deg", "yaw_deg"])
+        for fr in frames:
+            name = f"f{fr.index}.png"
+            cv2.imwrite(str(folder / name), fr.frame.gray)
+            rpy = np.degrees(euler_from_quat(fr.attitude))
+            if fr.index == 0:  # NED row
+                w.writerow([name, *fr.vehicle_ned, "", "", "", *rpy])
+            else:  # geodetic row
+                lat, lon, h = vienna.frame.ned_to_geodetic(fr.vehicle_ned)
+                w.writerow([name, "", "", "", repr(float(lat)), repr(float(lon)), repr(float(h)), *rpy])
+    cam, loaded = load_frame_folder(folder, vienna)
+    assert (cam.width, cam.height, cam.hfov_deg) == (640, 480, 60.0)
+    for a, b in zip(loaded, frames):
+        np.testing.assert_allclose(a.vehicle_ned, b.vehicle_ned, atol=1e-3)
+        np.testing.assert_allclose(a.camera_ned, b.camera_ned, atol=1e-3)
+    report = run_avl_bench("vienna", ["orb"], AvlConfig(frames=2, bands=("near",)), frames_dir=folder, log=lambda m: None)
+    assert report["settings"]["frames_dir"] == str(folder) and report["rows"][0]["frames"] == 2
+    (folder / "frames.csv").write_text("image,roll_deg\nf0.png,0\n")
+    with pytest.raises(ConfigError, match=r"frames\.csv row 2"):
+        load_frame_folder(folder, vienna)
+
+
+def test_cli_avl_bench(tmp_path):
+    app = typer.Typer()
+    app.command("avl-bench")(avl_bench)
+    app.command("noop")(lambda: None)  # two commands: the name is needed, as under `orthonav`
+    out = tmp_path / "cli.json"
+    args = ["avl-bench", "--map", "vienna", "--matchers", "orb", "--frames", "1", "--bands", "near", "--json", str(out),
+            "--no-progress"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    data = json.loads(out.read_text())
+    assert "machine" in data and data["rows"][0]["matcher"] == "orb" and out.with_suffix(".png").is_file()
+    assert "hit@30" in result.output
+    bad = CliRunner().invoke(app, ["avl-bench", "--map", "vienna", "--bands", "extreme", "--no-progress"])
+    assert bad.exit_code == 2 and "avl.bands" in bad.output
+
+
+def test_bad_settings_name_the_field(vienna):
+    with pytest.raises(ConfigError, match=r"avl\.bands"):
+        AvlConfig(bands=("extreme",))
+    with pytest.raises(ConfigError, match=r"avl\.effects"):
+        AvlConfig(effects="fog")
+    with pytest.raises(ConfigError, match=r"avl\.frames"):
+        AvlConfig(frames=0)
+    with pytest.raises(ConfigError, match=r"avl\.matchers: unknown matcher 'surf'"):
+        run_avl_bench("vienna", ["surf"], AvlConfig(frames=1), log=lambda m: None)
+    # 250 m AGL: a 290 m wide footprint cannot fit Vienna's 125 m held-out strip.
+    with pytest.raises(ConfigError, match=r"avl\.agl_m: only 0 of 2 frames fit"):
+        render_frames(vienna, AvlConfig(frames=2, agl_m=250.0), max_draws_per_frame=10)
