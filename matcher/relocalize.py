@@ -40,6 +40,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from matcher.localizer import (
@@ -54,6 +55,7 @@ from matcher.localizer import (
     _check_prior_inputs,
     _Reject,
     _resample,
+    _timed,
     _Trace,
     _usable_matches,
     ground_down_near,
@@ -129,7 +131,8 @@ class Candidate:
 @dataclass(frozen=True)
 class RelocalizationDetail:
     """Everything one relocalization learned. `localization` is the `Localization` the
-    Localizer returns (the refine's diagnostics, timings of search and refine, `search` = self);
+    Localizer returns (the refine's diagnostics, timings of search and refine, and in `search`
+    this detail without that back-reference);
     `windows` the scored windows, `n_skipped` the grid cells skipped (off the map or outside the
     ellipse), `candidates` best first (merged, at most `keep_candidates`), `search_gsd` m/px,
     `area_m2` the searched area (scored windows' cores)."""
@@ -180,46 +183,34 @@ class Relocalizer:
         _check_inputs(frame, camera, prior, ortho)
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
-        windows: list[SearchWindow] = []
-        candidates: list[Candidate] = []
-        grid = None
-        refine: Localization | None = None
+        grid, windows, candidates, refine = None, [], [], None
         try:
-            t = time.perf_counter()
-            grid = self.grid(camera, prior, ortho)
-            crops, windows = self._cut_windows(grid, ortho)
-            timings["search_windows"] = time.perf_counter() - t
-            t = time.perf_counter()
-            scored = self._score(frame, grid, crops, windows, prior)
-            timings["search_match"] = time.perf_counter() - t
-            candidates = _merge(scored, self.config.ambiguity_distance_m)
+            with _timed(timings, "search_windows"):
+                grid = self.grid(camera, prior, ortho)
+                windows = self._windows(grid, ortho)
+            with _timed(timings, "search_match"):
+                candidates = _merge(self._score(frame, grid, windows, prior, ortho), self.config.ambiguity_distance_m)
             self._check_candidates(candidates)
-            t = time.perf_counter()
-            refine = self._refine(frame, camera, prior, ortho, candidates, grid)
-            timings["refine"] = time.perf_counter() - t
-        except _Reject as rej:
-            result = None
-            reason, detail = rej.reason, rej.detail
-        else:
+            with _timed(timings, "refine"):
+                refine = self._refine(frame, camera, prior, ortho, candidates, grid)
             result = refine.result
+            if isinstance(result, Rejection):
+                raise _Reject(result.reason, f"refining the best candidate: {result.detail}")
+        except _Reject as rej:
+            best = candidates[0] if candidates else None
+            result = Rejection(frame.t, rej.reason, rej.detail, best.n_matches if best else 0, best.score if best else 0)
         timings["total"] = time.perf_counter() - t0
         if refine is not None:
             timings.update({f"refine_{k}": v for k, v in refine.timings.items()})
-        if result is None or isinstance(result, Rejection):
-            if result is not None:
-                reason, detail = result.reason, f"refining the best candidate: {result.detail}"
-            n_m = candidates[0].n_matches if candidates else 0
-            n_i = candidates[0].score if candidates else 0
-            result = Rejection(frame.t, reason, detail, n_m, n_i, dict(timings))
-        search_gsd = grid.gsd if grid is not None else float("nan")
-        area = len(windows) * float(np.prod(grid.core_m)) if grid is not None else 0.0
-        keep = candidates[: self.config.keep_candidates]
-        n_skipped = grid.n_cells - len(windows) if grid is not None else 0
-        base = refine if refine is not None else Localization(result, dict(timings))
+        if isinstance(result, Rejection):
+            result = dataclasses.replace(result, timings=dict(timings))
+        detail = RelocalizationDetail(
+            result, Localization(result, dict(timings)), windows, grid.n_cells - len(windows) if grid else 0,
+            candidates[: self.config.keep_candidates], grid.gsd if grid else math.nan,
+            len(windows) * float(np.prod(grid.core_m)) if grid else 0.0, dict(timings))
         # The Localization the Localizer hands out: the refine's diagnostics, all timings, the search.
-        detail_obj = RelocalizationDetail(result, base, windows, n_skipped, keep, search_gsd, area, dict(timings))
-        loc = dataclasses.replace(base, result=result, timings=dict(timings), search=detail_obj)
-        return dataclasses.replace(detail_obj, localization=loc)
+        base = refine if refine is not None else detail.localization
+        return dataclasses.replace(detail, localization=dataclasses.replace(base, result=result, timings=dict(timings), search=detail))
 
     def plan(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> tuple[list[SearchWindow], int]:
         """The windows a search would score and how many grid cells it skips (no matching).
@@ -228,7 +219,7 @@ class Relocalizer:
         _check_prior_inputs(camera, prior, ortho)
         try:
             grid = self.grid(camera, prior, ortho)
-            _, windows = self._cut_windows(grid, ortho)
+            windows = self._windows(grid, ortho)
         except _Reject:
             return [], 0
         return windows, grid.n_cells - len(windows)
@@ -255,6 +246,9 @@ class Relocalizer:
         k = lcfg.search_sigma
         half = k * np.sqrt(np.maximum(np.diag(cov), 0.0))
         n = np.ceil(np.maximum(half - core / 2, 0.0) / core).astype(int)
+        if np.prod(2 * n + 1) > 50 * cfg.max_windows:
+            raise _Reject(RejectReason.SEARCH_TOO_LARGE, f"the prior's ±{k:g}σ region ({2 * half[0]:.0f} x {2 * half[1]:.0f} m) "
+                                                         f"spans {int(np.prod(2 * n + 1))} grid cells (max_windows {cfg.max_windows})")
         ii, jj = np.meshgrid(np.arange(-n[0], n[0] + 1), np.arange(-n[1], n[1] + 1), indexing="ij")
         centers = np.c_[ii.ravel(), jj.ravel()] * core
         keep = np.array([_box_meets_ellipse(c, core / 2, cov, k) for c in centers])
@@ -265,39 +259,48 @@ class Relocalizer:
         area = 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
         return _Grid(foot, gsd, size, core, centers[keep], len(centers), ground[0], area)
 
-    def _cut_windows(self, grid: _Grid, ortho: OrthoMap) -> tuple[list, list[SearchWindow]]:
+    def _windows(self, grid: _Grid, ortho: OrthoMap) -> list[SearchWindow]:
+        """The grid's windows with enough map in them. The on-map share is the exact overlap of
+        the window's rectangle with the map's (convex polygons in map pixels), so nothing is
+        cut from the map until a window is scored."""
         cfg = self.config
         foot = grid.foot
         offset = (foot.lo + foot.hi) / 2  # footprint centre relative to the nadir
-        if len(grid.centers_local) > cfg.max_windows:
-            raise _Reject(RejectReason.SEARCH_TOO_LARGE,
-                          f"the prior's region needs {len(grid.centers_local)} search windows (max_windows {cfg.max_windows})")
-        crops, windows = [], []
+        w, h = grid.size
+        box = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
+        map_poly = np.array([[0, 0], [ortho.width_px, 0], [ortho.width_px, ortho.height_px], [0, ortho.height_px]], np.float32)
+        need_m2 = cfg.min_footprint_on_map * grid.footprint_m2
+        windows = []
         for c in grid.centers_local:
             center = foot.to_ne(c + offset)
-            crop = ortho.crop(center, foot.heading, grid.gsd, grid.size)
-            on_map = float(crop.valid.mean())
-            if on_map * float(np.prod(grid.size)) * grid.gsd**2 < cfg.min_footprint_on_map * grid.footprint_m2:
-                continue
-            crops.append(crop)
-            windows.append(SearchWindow(center, foot.heading, grid.gsd, grid.size, on_map))
+            to_map = ortho.ne_to_pixel @ ortho.crop_transform(center, foot.heading, grid.gsd, grid.size)
+            poly = (box @ to_map[:2, :2].T + to_map[:2, 2]).astype(np.float32)
+            overlap_px, _ = cv2.intersectConvexConvex(poly, map_poly)
+            on_map = float(overlap_px) / max(abs(float(np.linalg.det(to_map[:2, :2]))) * w * h, 1e-12)
+            if on_map * w * h * grid.gsd**2 >= need_m2:
+                windows.append(SearchWindow(center, foot.heading, grid.gsd, grid.size, min(on_map, 1.0)))
         if not windows:
             n0, n1, e0, e1 = ortho.bounds_ne
             raise _Reject(RejectReason.OFF_MAP, f"the prior's ±{self.localizer.config.search_sigma:g}σ region does not "
                                                 f"reach the map {ortho.name!r} (N {n0:.0f}..{n1:.0f}, E {e0:.0f}..{e1:.0f} m)")
-        return crops, windows
+        if len(windows) > cfg.max_windows:
+            raise _Reject(RejectReason.SEARCH_TOO_LARGE,
+                          f"the prior's region needs {len(windows)} search windows on the map (max_windows {cfg.max_windows})")
+        return windows
 
-    def _score(self, frame: CameraFrame, grid: _Grid, crops, windows: list[SearchWindow], prior: NavPrior) -> list[Candidate]:
-        """One candidate per window whose homography is plausible, best first."""
+    def _score(self, frame: CameraFrame, grid: _Grid, windows: list[SearchWindow], prior: NavPrior,
+               ortho: OrthoMap) -> list[Candidate]:
+        """One candidate per window whose homography is plausible, best first (each window is
+        cut from the map just before it is matched: one crop in memory at a time)."""
         cfg, loc = self.config, self.localizer
         scale = min(1.0, grid.foot.frame_gsd / grid.gsd)
         small = _resample(frame.gray, scale)
         h, w = frame.gray.shape
         centre_small = np.array([w / 2.0, h / 2.0]) * scale
-        centre_prior = grid.centre_ground_ne
         max_rot = math.degrees(loc.config.search_sigma * prior.heading_sigma_rad) + cfg.rotation_margin_deg
         out, errors = [], []
-        for i, (crop, win) in enumerate(zip(crops, windows)):
+        for i, win in enumerate(windows):
+            crop = ortho.crop(win.center_ne, win.heading, win.gsd, win.size)
             try:
                 matches = self.matcher.match(small, crop.image)
             except Exception as exc:  # one failing window must not end the search
@@ -317,7 +320,7 @@ class Relocalizer:
                 continue
             p = hom @ np.r_[centre_small, 1.0]
             centre_ne = crop.pixel_to_ne[:2, :2] @ (p[:2] / p[2]) + crop.pixel_to_ne[:2, 2]
-            position = prior.position_ned[:2] + centre_ne - centre_prior
+            position = prior.position_ned[:2] + centre_ne - grid.centre_ground_ne
             out.append(Candidate(position, int(inliers.sum()), len(pts_frame), i, rot, s))
         if errors and len(errors) == len(windows):
             raise _Reject(RejectReason.MATCHER_ERROR, f"every search window failed: {errors[0]}")
