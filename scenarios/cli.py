@@ -105,6 +105,33 @@ def demo(
     raise typer.Exit(code=_exit_code(_run_scenario(sc, out)))
 
 
+@app.command()
+def sweep(
+    sweep_file: Path = typer.Argument(..., help="sweep TOML: scenario, seeds, common overrides, [grid]"),
+    out: Path = typer.Option(..., "--out", help="output folder (results.parquet/.csv, summary.md, runs/)"),
+    ray: bool = typer.Option(False, "--ray", help="run on Ray (a local Ray on loopback unless --ray-address)"),
+    ray_address: str = typer.Option(None, "--ray-address", help="address of a running Ray cluster (implies --ray)"),
+    workers: int = typer.Option(None, min=1, help="parallel runs (default: the CPU count)"),
+) -> None:
+    """Run a grid of scenario overrides x seeds; one isolated process per run."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from scenarios.sweep import run_sweep
+
+    with Progress(TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=Console(stderr=True)) as bar:
+        task = bar.add_task("runs", total=None)
+        try:
+            rows, summary = run_sweep(sweep_file, out, ray=ray or ray_address is not None, address=ray_address,
+                                      workers=workers, progress=lambda i, n: bar.update(task, completed=i, total=n))
+        except OrthonavError as exc:
+            _fail(exc)
+    done = sum(r["status"] == "completed" for r in rows)
+    typer.echo(f"{done}/{len(rows)} runs completed; summary: {summary}")
+    raise typer.Exit(code=0 if done == len(rows) else EXIT_ENDED_EARLY)
+
+
 def _register_matcher_commands() -> None:
     """train-matcher, export-matcher, eval-matcher (scenarios.cli_matcher)."""
     from scenarios import cli_matcher

@@ -1,0 +1,358 @@
+"""Monte-Carlo sweeps: a grid of scenario overrides x seeds, on a local process pool or on Ray.
+
+A sweep file (TOML) names a scenario, the seeds, common overrides and the grid:
+
+    name = "sigma"
+    scenario = "demo"                  # a shipped scenario or a path relative to this file
+    seeds = [0, 1, 2]
+    set = ["duration_s=120", "fix_source.kind=oracle"]
+    [grid]
+    "fix_source.oracle.sigma_horizontal_m" = [1.0, 3.0]
+    "estimator.name" = ["gtsam", "ekf"]
+
+Every (configuration, seed) is one run in a process of its own (a fresh worker per run on
+the local pool; a Ray task otherwise), so runs never share JSBSim, GTSAM or torch state, and
+the same seed gives the same per-run metrics on either backend. A run that fails is a row
+with its error. Results: results.parquet and results.csv (one row per run: configuration,
+seed, status, error, the metrics flattened), summary.md (per-configuration mean and std)
+with a plot, and each run's own outputs under runs/<config>/seed_<n>/.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import re
+import time
+import tomllib
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, ValidationError, model_validator
+
+from nav.errors import ConfigError, OrthonavError
+from scenarios.loader import ScenarioError, scenario_path
+from scenarios.schema import Section
+
+SUMMARY_FIGURES = ("rmse_h_m", "cep95_m", "max_err_h_m", "final_err_h_m", "nees_pos_mean", "fix_accept_rate",
+                   "dead_reckoning.rmse_h_m", "realtime_factor")
+
+
+class SweepFile(Section):
+    """The sweep schema (see the module docstring)."""
+
+    name: str
+    description: str = ""
+    scenario: str
+    seeds: list[int] = Field(min_length=1)
+    set: list[str] = []
+    grid: dict[str, list[Any]] = {}
+
+    @model_validator(mode="after")
+    def _check(self):
+        if any(s < 0 for s in self.seeds) or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds: expected distinct non-negative integers, got {self.seeds}")
+        for key, values in self.grid.items():
+            if not values:
+                raise ValueError(f"grid.{key}: expected at least one value")
+            if key == "seed":
+                raise ValueError("grid.seed: give seeds in `seeds`, not in the grid")
+        return self
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: its configuration label, the overrides that make it, and the seed."""
+
+    config: str
+    overrides: tuple[str, ...]
+    seed: int
+    scenario: str
+    out_dir: str
+
+    @property
+    def all_overrides(self) -> list[str]:
+        return [*self.overrides, f"seed={self.seed}"]
+
+
+@dataclass
+class Sweep:
+    name: str
+    description: str
+    scenario: str
+    seeds: list[int]
+    common: list[str]
+    grid: dict[str, list[Any]]
+    source: Path
+    configs: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)
+
+    def runs(self, out_dir: Path) -> list[RunSpec]:
+        return [RunSpec(label, (*self.common, *sets), seed, self.scenario, str(out_dir / "runs" / _slug(label) / f"seed_{seed}"))
+                for label, sets in self.configs for seed in self.seeds]
+
+
+def _toml_value(v: Any) -> str:
+    """A grid value as the TOML text of an override (strings quoted)."""
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float) and math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    return repr(v)
+
+
+def _slug(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.=-]+", "_", label).strip("_") or "base"
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and validate a sweep file; its scenario is resolved relative to the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ScenarioError(str(p), ["no such sweep file"])
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(str(p), [f"TOML syntax error: {exc}"]) from None
+    try:
+        spec = SweepFile.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(str(p), [_sweep_error(e) for e in exc.errors()]) from None
+    candidate = p.parent / spec.scenario
+    scenario = str(candidate.resolve()) if candidate.is_file() else str(scenario_path(spec.scenario))
+    keys = list(spec.grid)
+    configs = []
+    for values in itertools.product(*(spec.grid[k] for k in keys)):
+        sets = tuple(f"{k}={_toml_value(v)}" for k, v in zip(keys, values))
+        configs.append((", ".join(sets) if sets else "base", sets))
+    return Sweep(spec.name, spec.description, scenario, spec.seeds, spec.set, spec.grid, p, configs)
+
+
+def _sweep_error(error: dict) -> str:
+    loc = ".".join(str(x) for x in error["loc"]) or "(top level)"
+    if error["type"] == "extra_forbidden":
+        return f"{loc}: unknown key (expected one of: {', '.join(sorted(SweepFile.model_fields))})"
+    return f"{loc}: {error['msg'].removeprefix('Value error, ')}"
+
+
+def check_runs(sweep: Sweep) -> None:
+    """Validate every configuration before anything runs (a typo in the grid fails at once)."""
+    from scenarios.loader import load_scenario
+
+    problems = []
+    for label, sets in sweep.configs:
+        try:
+            load_scenario(sweep.scenario, [*sweep.common, *sets, f"seed={sweep.seeds[0]}"])
+        except ScenarioError as exc:
+            problems += [f"configuration [{label}]: {p}" for p in exc.problems]
+    if problems:
+        raise ScenarioError(str(sweep.source), problems)
+
+
+# -- one run (in a worker) -------------------------------------------------------------------------
+def run_one(spec: RunSpec) -> dict:
+    """Load, run and report one sweep run; never raises (a failure is a row with its error)."""
+    row: dict[str, Any] = {"config": spec.config, "seed": spec.seed, "status": "error", "error": ""}
+    t0 = time.perf_counter()
+    try:
+        from scenarios.loader import load_scenario
+        from scenarios.report import write_outputs
+        from scenarios.runner import run
+
+        scenario = load_scenario(spec.scenario, spec.all_overrides)
+        result = run(scenario, spec.out_dir)
+        metrics = write_outputs(result, spec.out_dir)
+        row.update(_flatten(metrics))
+        row["error"] = metrics["reason"] if metrics["status"] != "completed" else ""
+    except (OrthonavError, Exception) as exc:  # noqa: BLE001 - the sweep goes on; the row says why
+        row["error"] = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+    row["run_wall_s"] = time.perf_counter() - t0
+    row["pid"] = os.getpid()
+    return row
+
+
+_FLAT_SKIP = ("estimator_log", "counts", "stage_seconds", "frame_outcomes", "fix_outcomes", "faults_injected")
+
+
+def _flatten(metrics: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in metrics.items():
+        if k in _FLAT_SKIP:
+            continue
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+# -- backends --------------------------------------------------------------------------------------
+Progress = Callable[[int, int], None]
+
+
+def run_local(specs: Sequence[RunSpec], workers: int, progress: Progress | None = None) -> list[dict]:
+    """Each run in a fresh spawned process (max_tasks_per_child=1): full isolation."""
+    ctx = multiprocessing.get_context("spawn")
+    rows = []
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, max_tasks_per_child=1) as pool:
+        futures = [pool.submit(run_one, s) for s in specs]
+        for i, f in enumerate(as_completed(futures), 1):
+            rows.append(f.result())
+            if progress is not None:
+                progress(i, len(specs))
+    return rows
+
+
+def run_ray(specs: Sequence[RunSpec], address: str | None, workers: int, progress: Progress | None = None) -> list[dict]:
+    """The same runs as Ray tasks: on a local Ray bound to loopback (address None) or on the
+    cluster at `address`. Each task runs in a fresh worker process (max_calls=1)."""
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # bind a local Ray to 127.0.0.1 only
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError as exc:
+        raise ConfigError("--ray: ray is not installed (pip install 'orthonav[ray]')") from exc
+    # Workers import orthonav from the same environment (a cluster needs it installed on every node).
+    if address is None:
+        ray.init(address="local", num_cpus=workers, include_dashboard=False, object_store_memory=512 * 2**20,
+                 log_to_driver=False)
+    else:
+        ray.init(address=address, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1, max_calls=1)(run_one)
+        pending = {task.remote(s): s for s in specs}
+        rows = []
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                spec = pending.pop(ref)
+                try:
+                    rows.append(ray.get(ref))
+                except Exception as exc:  # noqa: BLE001 - a lost worker is a failed run, not a failed sweep
+                    rows.append({"config": spec.config, "seed": spec.seed, "status": "error",
+                                 "error": f"ray: {type(exc).__name__}: {exc}"})
+                if progress is not None:
+                    progress(len(rows), len(specs))
+        return rows
+    finally:
+        ray.shutdown()
+
+
+# -- results ---------------------------------------------------------------------------------------
+def _ordered(rows: list[dict], specs: Sequence[RunSpec]) -> list[dict]:
+    order = {(s.config, s.seed): i for i, s in enumerate(specs)}
+    return sorted(rows, key=lambda r: order[(r["config"], r["seed"])])
+
+
+def write_results(sweep: Sweep, rows: list[dict], out_dir: Path, backend: str) -> Path:
+    """results.parquet/.csv, summary.md and summary.png; returns the summary path."""
+    import polars as pl
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    columns: list[str] = []
+    for r in rows:
+        columns += [k for k in r if k not in columns]
+    table = pl.DataFrame([{k: r.get(k) for k in columns} for r in rows], infer_schema_length=None)
+    table.write_parquet(out_dir / "results.parquet")
+    table.write_csv(out_dir / "results.csv")
+    stats = summarize(table)
+    text = _summary_markdown(sweep, table, stats, backend)
+    if _plot_summary(stats, out_dir / "summary.png"):
+        text += "\n![per-configuration horizontal RMSE](summary.png)\n"
+    path = out_dir / "summary.md"
+    path.write_text(text)
+    return path
+
+
+def summarize(table) -> list[dict]:
+    """Per configuration: runs, completed runs, and mean/std of the summary figures over the
+    completed runs."""
+    import polars as pl
+
+    out = []
+    for config in table["config"].unique(maintain_order=True).to_list():
+        sub = table.filter(pl.col("config") == config)
+        ok = sub.filter(pl.col("status") == "completed")
+        row = {"config": config, "runs": sub.height, "completed": ok.height}
+        for k in SUMMARY_FIGURES:
+            vals = ok[k].drop_nulls().cast(pl.Float64) if k in ok.columns else pl.Series([], dtype=pl.Float64)
+            row[f"{k}.mean"] = float(vals.mean()) if len(vals) else None
+            row[f"{k}.std"] = float(vals.std(ddof=1)) if len(vals) > 1 else None
+        out.append(row)
+    return out
+
+
+def _fmt(mean, std) -> str:
+    if mean is None:
+        return "–"
+    return f"{mean:.2f}" + (f" ± {std:.2f}" if std is not None else "")
+
+
+def _summary_markdown(sweep: Sweep, table, stats: list[dict], backend: str) -> str:
+    lines = [f"# Sweep {sweep.name}", "", *([sweep.description, ""] if sweep.description else []),
+             f"- scenario: `{sweep.scenario}`; seeds {sweep.seeds}; common overrides {sweep.common or 'none'}",
+             f"- {table.height} runs on {backend}; completed {int((table['status'] == 'completed').sum())}", "",
+             "Mean ± standard deviation over the completed runs of each configuration.", "",
+             "| configuration | runs | completed | " + " | ".join(SUMMARY_FIGURES) + " |",
+             "|---|---|---|" + "---|" * len(SUMMARY_FIGURES)]
+    for s in stats:
+        lines.append(f"| {s['config']} | {s['runs']} | {s['completed']} | "
+                     + " | ".join(_fmt(s[f"{k}.mean"], s[f"{k}.std"]) for k in SUMMARY_FIGURES) + " |")
+    failed = [r for r in table.iter_rows(named=True) if r["status"] != "completed"]
+    if failed:
+        lines += ["", "## Runs that did not complete", "", "| configuration | seed | status | error |", "|---|---|---|---|"]
+        lines += [f"| {r['config']} | {r['seed']} | {r['status']} | {r['error']} |" for r in failed]
+    return "\n".join(lines) + "\n"
+
+
+def _plot_summary(stats: list[dict], path: Path) -> bool:
+    keys = [("rmse_h_m", "estimate"), ("dead_reckoning.rmse_h_m", "dead reckoning")]
+    if not any(s[f"{k}.mean"] is not None for s in stats for k, _ in keys):
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(stats)), 4))
+    width = 0.38
+    for j, (k, label) in enumerate(keys):
+        xs = [i + (j - 0.5) * width for i in range(len(stats))]
+        means = [s[f"{k}.mean"] or 0.0 for s in stats]
+        errs = [s[f"{k}.std"] or 0.0 for s in stats]
+        ax.bar(xs, means, width, yerr=errs, capsize=3, label=label)
+    ax.set_xticks(range(len(stats)))
+    ax.set_xticklabels([s["config"] for s in stats], rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel("horizontal RMSE (m)")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both", axis="y")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def run_sweep(path: str | Path, out_dir: str | Path, *, ray: bool = False, address: str | None = None,
+              workers: int | None = None, progress: Progress | None = None) -> tuple[list[dict], Path]:
+    """Validate, run every (configuration, seed) and write the results; (rows, summary path)."""
+    sweep = load_sweep(path)
+    check_runs(sweep)
+    out = Path(out_dir)
+    specs = sweep.runs(out)
+    n = workers or max(1, min(len(specs), os.cpu_count() or 1))
+    rows = run_ray(specs, address, n, progress) if ray else run_local(specs, n, progress)
+    rows = _ordered(rows, specs)
+    backend = f"Ray ({address or 'local, loopback'})" if ray else f"a local pool of {n} processes"
+    return rows, write_results(sweep, rows, out, backend)

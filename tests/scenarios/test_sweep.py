@@ -1,0 +1,96 @@
+"""Sweeps: grid x seeds, one isolated process per run, identical per-run metrics on the local
+pool and on a local Ray, failed runs as rows with their error."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import polars as pl
+import pytest
+
+from scenarios.loader import ScenarioError
+from scenarios.sweep import RunSpec, check_runs, load_sweep, run_one, run_sweep
+
+sys.path.insert(0, str(Path(__file__).parent))
+from small_scenarios import BASE  # noqa: E402
+
+SCENARIO = "\n".join([
+    f'name = "{BASE["name"]}"', "duration_s = 6.0", "[map]", 'name = "autzen"', "[route]", 'kind = "racetrack"',
+    "length_m = 500.0", "turn_radius_m = 180.0", "height_agl_m = 150.0", "[gps_denial]", "windows = [[3.0, inf]]",
+    "[fix_source]", 'kind = "oracle"', "[sensors.imu]", 'preset = "tactical"', "[record]", "rerun = false",
+]) + "\n"
+SWEEP = """
+name = "factorization"
+scenario = "s.toml"
+seeds = [0, 1]
+set = ["record.enabled=false"]
+[grid]
+"estimator.gtsam.factorization" = ["QR", "CHOLESKY"]
+"""
+TIMING = ("realtime_factor", "wall_s", "setup_s", "run_wall_s", "pid", "matcher_ms_median")
+
+
+@pytest.fixture
+def sweep_file(tmp_path):
+    (tmp_path / "s.toml").write_text(SCENARIO)
+    p = tmp_path / "sweep.toml"
+    p.write_text(SWEEP)
+    return p
+
+
+def test_sweep_file_expands_the_grid(sweep_file, tmp_path):
+    sw = load_sweep(sweep_file)
+    assert [c for c, _ in sw.configs] == ['estimator.gtsam.factorization="QR"', 'estimator.gtsam.factorization="CHOLESKY"']
+    runs = sw.runs(tmp_path / "out")
+    assert [(r.config.split("=")[1], r.seed) for r in runs] == [('"QR"', 0), ('"QR"', 1), ('"CHOLESKY"', 0), ('"CHOLESKY"', 1)]
+    assert runs[0].all_overrides == ["record.enabled=false", 'estimator.gtsam.factorization="QR"', "seed=0"]
+
+
+def test_sweep_errors_name_the_file_and_the_configuration(tmp_path, sweep_file):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SWEEP.replace("seeds", "seed_list"))
+    with pytest.raises(ScenarioError, match="seed_list: unknown key"):
+        load_sweep(bad)
+    bad.write_text(SWEEP.replace('"QR", "CHOLESKY"', '"QR", "LU"'))
+    with pytest.raises(ScenarioError) as info:
+        check_runs(load_sweep(bad))
+    assert str(bad) in str(info.value) and 'configuration [estimator.gtsam.factorization="LU"]' in str(info.value)
+    assert "estimator.gtsam.factorization" in str(info.value)
+
+
+def test_a_run_that_cannot_start_is_a_row_with_its_error(tmp_path):
+    (tmp_path / "s.toml").write_text(SCENARIO)
+    (tmp_path / "not_a_raster.tif").write_text("no pixels here")
+    row = run_one(RunSpec("broken", (f"map.render='{tmp_path / 'not_a_raster.tif'}'",), 0, str(tmp_path / "s.toml"),
+                          str(tmp_path / "out")))
+    assert row["status"] == "error" and "MapError" in row["error"] and "not_a_raster.tif" in row["error"]
+
+
+def test_local_pool_and_ray_give_the_same_per_run_metrics(sweep_file, tmp_path):
+    pytest.importorskip("ray")
+    local, summary = run_sweep(sweep_file, tmp_path / "local", workers=2)
+    on_ray, _ = run_sweep(sweep_file, tmp_path / "ray", ray=True, workers=2)
+    assert [r["status"] for r in local] == ["completed", "completed", "solver_failed", "solver_failed"]
+    assert "Indeterminate linear system" in local[2]["error"]
+    assert len({r["pid"] for r in local}) == 4  # every run in a fresh process
+
+    def same(rows):
+        return [{k: v for k, v in r.items() if k not in TIMING and not k.startswith("stage_share")} for r in rows]
+
+    assert same(local) == same(on_ray)
+    assert local[0]["rmse_h_m"] != local[1]["rmse_h_m"]  # the seeds differ
+    table = pl.read_parquet(tmp_path / "local" / "results.parquet")
+    assert table.height == 4 and table["status"].to_list() == [r["status"] for r in local]
+    assert pl.read_csv(tmp_path / "local" / "results.csv").height == 4
+    text = summary.read_text()
+    assert '| estimator.gtsam.factorization="QR" | 2 | 2 |' in text and "Runs that did not complete" in text
+    assert (tmp_path / "local" / "summary.png").is_file()
+    assert (tmp_path / "local" / "runs" / 'estimator.gtsam.factorization=_QR' / "seed_0" / "metrics.json").is_file()
+
+
+def test_shipped_sweeps_validate():
+    files = sorted((Path(__file__).resolve().parents[2] / "scenarios" / "sweeps").glob("*.toml"))
+    assert files
+    for f in files:
+        check_runs(load_sweep(f))
