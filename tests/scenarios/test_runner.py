@@ -8,7 +8,7 @@ import pytest
 
 from logs.reader import read_flight
 from matcher.litesam.inference import DEFAULT_WEIGHTS
-from nav.messages import EstimatorStatus, NavEstimate
+from nav.messages import AbsoluteFix, EstimatorStatus, NavEstimate
 from scenarios.fix_source import FaultInjector, FixAttempt, MatcherFixSource
 from scenarios.report import compute_metrics, deterministic
 from scenarios.runner import run
@@ -59,20 +59,24 @@ def test_same_seed_same_metrics_and_faults_use_their_own_streams():
     assert c["rmse_h_m"] != a["rmse_h_m"]
 
 
+def test_matcher_runs_repeat_exactly():
+    """Rendering effects (clouds, noise: seeded streams), SIFT and MAGSAC repeat for a seed."""
+    sets = ("duration_s=12", "gps_denial.windows=[[5, inf]]", "fix_source.kind=matcher", "camera.effects=harsh",
+            "record.enabled=false")
+    a, b = (deterministic(compute_metrics(run(make_scenario(*sets)))) for _ in range(2))
+    assert a == b and a["fixes_made"] >= 5
+
+
 def test_fault_streams_are_independent():
     """Turning outliers on does not move which fixes drop out (each fault has its stream)."""
-    s = make_scenario("faults.dropout_probability=0.3")
-    s_out = make_scenario("faults.dropout_probability=0.3", "faults.outlier_rate=0.5")
-    fix = run(make_scenario("duration_s=3", "gps_denial.windows=[]")).fixes[0]
+    fix = AbsoluteFix(1.0, np.zeros(3), np.eye(3), 1.2)
 
-    def dropped(scenario):
-        inj = FaultInjector(scenario.faults, scenario.seed, scenario.duration_s, scenario.dropout_windows())
-        from nav.messages import AbsoluteFix
+    def dropped(*sets):
+        s = make_scenario("faults.dropout_probability=0.3", *sets)
+        inj = FaultInjector(s.faults, s.seed, s.duration_s, s.dropout_windows())
+        return [inj.apply(FixAttempt(1.0, fix)).fix is None for _ in range(200)]
 
-        f = AbsoluteFix(1.0, fix.position, fix.cov, 1.2)
-        return [inj.apply(FixAttempt(1.0, f)).fix is None for _ in range(200)]
-
-    assert dropped(s) == dropped(s_out) and 30 < sum(dropped(s)) < 90
+    assert dropped() == dropped("faults.outlier_rate=0.5") and 30 < sum(dropped()) < 90
 
 
 def test_matcher_fix_source_needs_an_estimate_not_the_truth():
@@ -90,17 +94,17 @@ def test_matcher_fix_source_needs_an_estimate_not_the_truth():
 
 def test_sift_in_the_loop(tmp_path):
     """SIFT fixes against the orthophoto keep the estimate within metres while the autopilot
-    flies on it (GPS lost at 10 s of 40 s, mild camera effects)."""
-    s = make_scenario("duration_s=40", "fix_source.kind=matcher", "matcher.name=sift", "camera.effects=mild")
+    flies on it (GPS lost at 10 s of 30 s, mild camera effects)."""
+    s = make_scenario("duration_s=30", "fix_source.kind=matcher", "matcher.name=sift", "camera.effects=mild")
     r = run(s, tmp_path)
     m = compute_metrics(r)
     assert m["status"] == "completed" and m["matcher"] == "sift"
-    assert m["fixes_accepted"] >= 25 and m["fix_accept_rate"] > 0.8
+    assert m["fixes_accepted"] >= 17 and m["fix_accept_rate"] > 0.8
     assert m["hit_rate_30m"] == 1.0 and m["rmse_at_30m"] < 3.0
     assert m["rmse_h_m"] < 3.0 and m["dead_reckoning"]["rmse_h_m"] > m["rmse_h_m"]
     assert m["stage_seconds"]["matcher"] > 0 and m["stage_seconds"]["render"] > 0
     flight = read_flight(tmp_path / "flight.mcap")
-    assert len(flight.camera) == 8  # every 5th of 40 frames
+    assert len(flight.camera) == 6  # every 5th of 30 frames
     assert {f.source for f in flight.fixes} == {"matcher:sift"}
 
 
