@@ -330,7 +330,8 @@ class Localizer:
         """The fix, the camera-derived vehicle attitude and position; raises _Reject."""
         cfg = self.config
         with _timed(trace.timings, "crop"):
-            ground_down = _ground_below_prior(prior, ortho)
+            # A prior just off the map edge may still have its window on the map.
+            ground_down = ground_down_near(prior, ortho)
             window = self._search_window(camera, prior, ortho, ground_down)
             crop = ortho.crop(window.center_ne, window.heading, window.gsd, window.size)
             trace.crop, trace.frame_scale = crop, window.frame_scale
@@ -338,7 +339,8 @@ class Localizer:
             if valid_fraction < cfg.min_valid_fraction:
                 raise _Reject(
                     RejectReason.OFF_MAP,
-                    f"only {valid_fraction:.0%} of the search window is on the map (need {cfg.min_valid_fraction:.0%})",
+                    f"only {valid_fraction:.0%} of the search window is on the map (need {cfg.min_valid_fraction:.0%})"
+                    + _off_map_note(prior, ortho),
                 )
             small = _resample(frame.gray, window.frame_scale)
 
@@ -515,15 +517,11 @@ def _check_prior_inputs(camera, prior, ortho) -> None:
         raise MatcherError(f"localize.map: expected a nav.orthomap.OrthoMap, got {type(ortho).__name__}")
 
 
-def _ground_below_prior(prior: NavPrior, ortho: OrthoMap) -> float:
-    if prior.ground_down is not None:
-        return prior.ground_down
+def _off_map_note(prior: NavPrior, ortho: OrthoMap) -> str:
     n, e = prior.position_ned[:2]
-    if not ortho.contains(n, e):
-        raise _Reject(
-            RejectReason.OFF_MAP, f"prior position (N {n:.1f}, E {e:.1f}) m is outside the map {ortho.name!r} {_fmt_bounds(ortho)}"
-        )
-    return float(ortho.ground_down(n, e))
+    if ortho.contains(n, e):
+        return ""
+    return f"; the prior position (N {n:.1f}, E {e:.1f}) m is outside the map {ortho.name!r} {_fmt_bounds(ortho)}"
 
 
 def horizontal_sigma(prior: NavPrior) -> float:

@@ -231,3 +231,18 @@ def test_bad_arguments_raise(autzen, sift):
         Relocalizer(sift).relocalize(CameraFrame(0.0, np.zeros((480, 640), np.uint8)), CAMERA, None, autzen)
     with pytest.raises(ConfigError, match=r"localizer\.relocalize"):
         LocalizerConfig(relocalize="yes")
+
+
+def test_prior_just_off_the_map_still_gets_a_fix_from_one_crop(autzen, sift):
+    """A prior 50 m beyond the south edge whose crop is still mostly on the map: no search, and
+    no off-map rejection (the terrain under the nearest map point is used)."""
+    n0 = autzen.bounds_ne[0]
+    rpy = (0.02, 0.01, 0.3)
+    rendered = _render(autzen, (n0 + 60.0, 100.0), rpy)
+    prior = _far_prior(rendered.pose.position_ned, rpy, np.array([-110.0, 0.0]), 40.0)
+    assert not autzen.contains(*prior.position_ned[:2])
+    loc = Localizer(sift)
+    assert not loc.needs_search(CAMERA, prior, autzen)
+    out = loc.localize_detailed(rendered.frame, CAMERA, prior, autzen)
+    assert out.search is None and isinstance(out.result, AbsoluteFix), out.result
+    assert np.linalg.norm(out.result.position_ned[:2] - rendered.pose.position_ned[:2]) < 2.0
