@@ -7,7 +7,8 @@ Frames. Rendered by `sim.camera` over the map's held-out strip — the southern
 `holdout_fraction` (25 %) of the map by north coordinate, the definition training uses
 (`matcher.training.data.holdout_split_north`), so a learned matcher never saw that ground —
 at `agl_m` above the terrain, roll/pitch uniform in ±`max_tilt_deg`, heading uniform; a draw
-is kept only if the frame's whole ground footprint lies in the strip (and on the map). The
+is kept only if the frame's whole ground footprint, grown by the resampling support of the
+pyramid level it is rendered from, lies in the strip (and on the map). The
 default 75 m AGL gives an 87 m x 65 m footprint (108 m diagonal) for the 640x480, 60° camera:
 it fits Vienna's 125 m strip (500 m x 125 m) at any heading. Camera effects: a `sim.effects`
 preset, or "random" (seeded `random_effects` per frame, the eval-matcher convention). Or real
@@ -46,7 +47,7 @@ import numpy as np
 import matcher
 from matcher import Localizer, LocalizerConfig, NavPrior
 from matcher.relocalize import RelocalizerConfig
-from matcher.training.data import holdout_split_north
+from matcher.training.data import SUPPORT_PX, holdout_split_north
 from nav.camera import PinholeCamera, camera_pose, image_to_ground
 from nav.errors import ConfigError, OrthonavError
 from nav.messages import AbsoluteFix, CameraFrame
@@ -158,7 +159,8 @@ def render_frames(ortho: OrthoMap, cfg: AvlConfig, max_draws_per_frame: int = 20
     _, _, e0, e1 = ortho.bounds_ne
     box = np.array([[0.0, 0.0], [cam.width, 0.0], [cam.width, cam.height], [0.0, cam.height]])
     tilt = math.radians(cfg.max_tilt_deg)
-    margin = 2.0 * ortho.gsd
+    # As for training pairs: the footprint grown by the resampling support of the level it is read from.
+    margin = SUPPORT_PX * ortho.level_gsd(ortho.level_for_gsd(max(cam.gsd_at(cfg.agl_m), ortho.gsd)))
     # One renderer without effects (its DEM set-up costs a second); each frame's effects are
     # applied after, with the frame's own seeded stream, before off-map pixels are blanked.
     renderer = CameraRenderer(ortho, cam, CameraConfig())
