@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test bench golden clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -23,6 +23,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_sim.py --json runs/bench/bench_sim.json
+
+# Re-record logs/flights/ (golden flights + metrics) after an intended estimator change.
+golden: $(STAMP)
+	$(BIN)/python -m scenarios.record_golden
 
 clean:
 	rm -rf runs .pytest_cache

@@ -142,6 +142,9 @@ def _register_matcher_commands() -> None:
 
 _register_matcher_commands()
 
+from scenarios import cli_logs  # noqa: E402 - replay and mavlink (recorded flights)
+app.command()(cli_logs.replay), app.command()(cli_logs.mavlink)
+
 
 @app.command()
 def version() -> None:

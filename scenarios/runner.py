@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from logs.recorder import Recorder, file_checksum, provenance
+from logs.schemas import to_record
 from nav.camera import camera_pose
 from nav.errors import MapError, SimError
 from nav.estimators import Estimator
@@ -151,18 +152,22 @@ class _Stop(Exception):
 
 
 Progress = Callable[[float, float], None]
+SampleHook = Callable[[TruthState, NavEstimate], None]
 
 
 def run(scenario: Scenario, out_dir: str | Path | None = None, *, progress: Progress | None = None,
-        world: World | None = None) -> RunResult:
+        world: World | None = None, on_sample: SampleHook | None = None) -> RunResult:
     """Fly `scenario` closed loop; record `out_dir/flight.mcap` when `out_dir` is given and
-    recording is on. `progress(t, duration)` is called about once per simulated second."""
+    recording is on. `progress(t, duration)` is called about once per simulated second;
+    `on_sample(truth, estimate)` at every record-rate sample once the estimator is
+    initialized (the MAVLink streamer)."""
     t0 = time.perf_counter()
     world = world if world is not None else build_world(scenario)
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     loop = _Loop(world, out, progress)
+    loop.on_sample = on_sample
     setup = time.perf_counter() - t0
     return loop.execute(setup)
 
@@ -202,6 +207,7 @@ class _Loop:
         self.truth: list[np.ndarray] = []
         self.main_track, self.dr_track = Track(), Track()
         self.recorder: Recorder | None = None
+        self.on_sample: SampleHook | None = None
         self._last_status: str | None = None
         self._rejections_seen = 0
         self._edges = sorted({t for w in world.denial for t in w if t <= s.duration_s})
@@ -334,8 +340,7 @@ class _Loop:
         self.timers["recording"] += time.perf_counter() - b
         self.counts["fixes_delivered"] += 1
         if not ok:
-            rej = self.est.log.recent_rejections[-1] if self.est.log.recent_rejections else None
-            self.fixes[index].outcome = f"rejected:{rej.code if rej is not None else 'unknown'}"
+            self.fixes[index].outcome = refused_outcome(self.est)
 
     def _denial_edge(self, t_edge: float) -> None:
         starting = any(abs(t0 - t_edge) < 1e-9 for t0, _ in self.world.denial)
@@ -358,6 +363,8 @@ class _Loop:
         self.truth.append(truth.position_ned)
         self.main_track.add(est, self.est.initialized)
         self.dr_track.add(dr, self.dr.initialized)
+        if self.on_sample is not None and self.est.initialized:
+            self.on_sample(truth, est)
         if self.recorder is not None:
             self.recorder.write(truth)
             if self.est.initialized:
@@ -378,21 +385,7 @@ class _Loop:
                                     f"{self.s.termination.lost_error_m} m at t={truth.t:.1f} s")
 
     def _settle_fixes(self) -> None:
-        """Which delivered fixes the estimator fused (its NIS records carry their capture
-        times), rejected later at its fused horizon (gate), or never reached."""
-        nis = {r.t: r.nis for r in self.est.log.nis if r.kind == "fix"}
-        horizon = self.est.horizon
-        rejected = {r.t: r.code for r in self.est.log.recent_rejections if r.kind == "fix"}
-        for f in self.fixes:
-            if f.outcome != "pending":
-                continue
-            if f.t in nis:
-                f.outcome, f.nis = "accepted", float(nis[f.t])
-            elif f.t in rejected:
-                f.outcome = f"rejected:{rejected[f.t]}"
-            elif f.t_arrival <= self.sim.t and f.t <= horizon:
-                f.outcome = "rejected:gate"
-        self.counts["fixes_accepted"] = sum(f.outcome == "accepted" for f in self.fixes)
+        self.counts["fixes_accepted"] = settle_fixes(self.fixes, self.est, self.sim.t)
 
     # -- recording --------------------------------------------------------------------------
     def _open_recorder(self) -> None:
@@ -409,7 +402,10 @@ class _Loop:
         if self.recorder is None:
             return
         try:
-            self._event(self.sim.t, "run_end", {"status": status, "reason": " ".join(reason.split())})
+            # pending_fixes: made, but the run ended before they arrived (a replay scores them too)
+            pending = [to_record(fix) for _, _, fix, _ in sorted(self.queue)]
+            self._event(self.sim.t, "run_end", {"status": status, "reason": " ".join(reason.split()),
+                                                "pending_fixes": pending})
         finally:
             self.recorder.close()
 
@@ -458,6 +454,31 @@ class _Loop:
     def _event(self, t: float, kind: str, detail: dict) -> None:
         if self.recorder is not None:
             self.recorder.write_event(t, kind, detail)
+
+
+def refused_outcome(est: Estimator) -> str:
+    """The outcome of a fix `est.push` just refused (its newest rejection's code)."""
+    rej = est.log.recent_rejections[-1] if est.log.recent_rejections else None
+    return f"rejected:{rej.code if rej is not None else 'unknown'}"
+
+
+def settle_fixes(fixes: list[FixRecord], est: Estimator, t_end: float) -> int:
+    """Which delivered fixes the estimator fused (its NIS records carry their capture
+    times), rejected later at its fused horizon (gate), or never reached; returns how many
+    it accepted. Shared by the live loop and `scenarios.replay`."""
+    nis = {r.t: r.nis for r in est.log.nis if r.kind == "fix"}
+    horizon = est.horizon
+    rejected = {r.t: r.code for r in est.log.recent_rejections if r.kind == "fix"}
+    for f in fixes:
+        if f.outcome != "pending":
+            continue
+        if f.t in nis:
+            f.outcome, f.nis = "accepted", float(nis[f.t])
+        elif f.t in rejected:
+            f.outcome = f"rejected:{rejected[f.t]}"
+        elif f.t_arrival <= t_end and f.t <= horizon:
+            f.outcome = "rejected:gate"
+    return sum(f.outcome == "accepted" for f in fixes)
 
 
 def _map_checksums(s: Scenario) -> dict:

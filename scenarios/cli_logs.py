@@ -1,0 +1,194 @@
+"""`orthonav replay` and `orthonav mavlink`: work on recorded flights (registered in scenarios.cli).
+
+Exit codes as `orthonav run`: 0 completed, 3 ended early (as recorded), 1 unexpected error,
+2 bad input (a missing, corrupt or foreign file, a bad --set); a truncated recording replays
+its readable prefix with a warning.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+import warnings
+from pathlib import Path
+
+import typer
+
+from nav.errors import ConfigError, OrthonavError
+
+
+def _fail(exc: Exception) -> None:
+    from scenarios.cli import _fail as fail
+
+    fail(exc)
+
+
+def _load(flight: Path):
+    """Read a recording for replay; a truncated one warns on stderr and yields its prefix."""
+    from logs.reader import TruncatedLogWarning
+    from scenarios.replay import load_recording
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", TruncatedLogWarning)
+        try:
+            f = load_recording(flight)
+        except OrthonavError as exc:
+            _fail(exc)
+    for w in caught:
+        if issubclass(w.category, TruncatedLogWarning):
+            typer.secho(f"warning: {w.message}; replaying its readable prefix", fg=typer.colors.YELLOW, err=True)
+    return f
+
+
+def parse_sweep(specs: list[str]) -> list[tuple[str, tuple[str, ...]]]:
+    """`key=v1,v2` (repeatable) -> the grid's configurations as (label, overrides); values are
+    TOML text as for --set (a value holding a comma needs its own --sweep per setting)."""
+    axes = []
+    for spec in specs:
+        if "=" not in spec:
+            raise ConfigError(f"--sweep {spec!r}: expected key.path=v1,v2,...")
+        key, raw = (part.strip() for part in spec.split("=", 1))
+        values = [v.strip() for v in raw.split(",") if v.strip()]
+        if not key or not values:
+            raise ConfigError(f"--sweep {spec!r}: expected key.path=v1,v2,... with at least one value")
+        axes.append([f"{key}={v}" for v in values])
+    return [(",".join(combo), combo) for combo in itertools.product(*axes)]
+
+
+def replay(
+    flight: Path = typer.Argument(..., help="a flight.mcap recorded by `orthonav run`"),
+    out: Path = typer.Option(..., "--out", help="output folder (metrics.json, report.md, plots)"),
+    estimator: str = typer.Option(None, "--estimator", help="replay with this estimator (gtsam, ekf)"),
+    set_: list[str] = typer.Option([], "--set", help="override an estimator value: estimator.key=value (repeatable)"),
+    rematch: bool = typer.Option(False, "--rematch", help="re-run the fix source on the recorded camera frames"),
+    sweep: list[str] = typer.Option([], "--sweep", help="replay once per value: key=v1,v2,... (repeatable: a grid); "
+                                                        "writes results.csv/parquet and summary.md"),
+) -> None:
+    """Re-run the estimator on a recorded flight; same metrics.json/report as a live run.
+
+    With unchanged code and settings the metrics repeat the recorded run's exactly."""
+    from scenarios.cli import _exit_code, _summary
+    from scenarios.report import write_outputs
+    from scenarios.replay import replay as run_replay
+
+    f = _load(flight)
+    overrides = [*(["estimator.name=" + estimator] if estimator else []), *set_]
+    try:
+        configs = parse_sweep(sweep) if sweep else [("", ())]
+        if sweep:
+            from scenarios.replay import replay_scenario
+
+            for _, extra in configs:  # every setting checked before the first replay
+                replay_scenario(f, [*overrides, *extra], rematch=rematch)
+        results = []
+        for label, extra in configs:
+            target = out / "runs" / _slug(label) if sweep else out
+            result = run_replay(f, [*overrides, *extra], rematch=rematch)
+            results.append((label, write_outputs(result, target)))
+    except OrthonavError as exc:
+        _fail(exc)
+    if not sweep:
+        _summary(results[0][1], out)
+        raise typer.Exit(code=_exit_code(results[0][1]))
+    summary = _write_sweep(f, overrides, results, out)
+    for label, m in results:
+        typer.echo(f"{label}: {m['status']}, horizontal RMSE {m['rmse_h_m']}")
+    typer.echo(f"summary: {summary}")
+    raise typer.Exit(code=0 if all(m["status"] == "completed" for _, m in results) else 3)
+
+
+def _slug(label: str) -> str:
+    from scenarios.sweep import _slug as slug
+
+    return slug(label)
+
+
+def _write_sweep(flight, overrides: list[str], results: list[tuple[str, dict]], out: Path) -> Path:
+    """One row per setting through the sweep's own results writer (CSV, Parquet, summary.md)."""
+    from scenarios.sweep import Sweep, _flatten, write_results
+
+    sc = flight.run["scenario"]
+    rows = [{"config": label, "seed": m["seed"], "status": m["status"],
+             "error": m["reason"] if m["status"] != "completed" else "", **_flatten(m)} for label, m in results]
+    sweep = Sweep(name=f"replay of {flight.path.name}", description=f"Replays of `{flight.path}` (scenario "
+                  f"{sc.get('name')!r}); the flight and its measurements are the same in every row.",
+                  scenario=str(flight.path), seeds=[int(sc.get("seed", 0))], common=list(overrides), grid={},
+                  source=flight.path)
+    return write_results(sweep, rows, out, "in-process replays")
+
+
+def mavlink(
+    out: str = typer.Option("udpout:127.0.0.1:14550", "--out", help="MAVLink URL (udpout:, udpin:, tcp:); loopback "
+                                                                     "unless --allow-remote"),
+    replay_file: Path = typer.Option(None, "--replay", help="stream the estimate of a replay of this flight.mcap"),
+    scenario: str = typer.Option(None, "--scenario", help="stream the estimate of a live run of this scenario"),
+    rate_hz: float = typer.Option(10.0, "--rate-hz", help="GPS_INPUT/ODOMETRY rate in estimate time"),
+    speed: float = typer.Option(1.0, "--speed", help="estimate time per wall second (0: as fast as possible)"),
+    set_: list[str] = typer.Option([], "--set", help="override (estimator.* for a replay; any key for a scenario)"),
+    run_out: Path = typer.Option(None, "--run-out", help="with --scenario: folder for the run's outputs"),
+    allow_remote: bool = typer.Option(False, "--allow-remote", help="allow a non-loopback address"),
+) -> None:
+    """Stream the estimate of a replay or a run as MAVLink GPS_INPUT and ODOMETRY.
+
+    GPS_INPUT is ArduPilot's external-GPS path, ODOMETRY PX4's external-vision path; the
+    stream is paced to the wall clock by --speed."""
+    from logs.mavlink_bridge import MavlinkBridge
+
+    if (replay_file is None) == (scenario is None):
+        _fail(ConfigError("mavlink: give exactly one of --replay FLIGHT.mcap or --scenario SCENARIO"))
+    if speed < 0:
+        _fail(ConfigError(f"--speed: expected >= 0 (0: no pacing), got {speed}"))
+    try:
+        if replay_file is not None:
+            flight = _load(replay_file)
+            frame, source = flight.frame, lambda hook: _replay_with(flight, set_, hook)
+        else:
+            from scenarios.loader import load_scenario
+            from scenarios.world import build_world
+
+            sc = load_scenario(scenario, set_)
+            world = build_world(sc)
+            frame, source = world.nav_map.frame, lambda hook: _run_with(sc, world, run_out, hook)
+        with MavlinkBridge(frame, out, rate_hz, allow_remote=allow_remote) as bridge:
+            bridge.send_origin()
+            pace = _Pacer(speed)
+
+            def hook(truth, est) -> None:
+                if bridge.send(est):
+                    pace.wait(est.t)
+
+            result = source(hook)
+    except OrthonavError as exc:
+        _fail(exc)
+    typer.echo(f"{result.status}: sent {bridge.sent['GPS_INPUT']} GPS_INPUT, {bridge.sent['ODOMETRY']} ODOMETRY, "
+               f"{bridge.sent['HEARTBEAT']} HEARTBEAT to {bridge.url} over {result.t_end:.1f} s")
+
+
+def _replay_with(flight, overrides, hook):
+    from scenarios.replay import replay as run_replay
+
+    return run_replay(flight, overrides, sample_hook=hook)
+
+
+def _run_with(sc, world, out, hook):
+    from scenarios.runner import run
+
+    return run(sc, out, world=world, on_sample=hook)
+
+
+class _Pacer:
+    """Sleeps so that estimate time advances `speed` times as fast as the wall clock."""
+
+    def __init__(self, speed: float) -> None:
+        self.speed, self.start, self.t0 = speed, None, 0.0
+
+    def wait(self, t: float) -> None:
+        if self.speed == 0:
+            return
+        now = time.monotonic()
+        if self.start is None:
+            self.start, self.t0 = now, t
+            return
+        delay = self.start + (t - self.t0) / self.speed - now
+        if delay > 0:
+            time.sleep(delay)

@@ -1,0 +1,157 @@
+"""Replay of a recorded run: exact reproduction, overrides, sweeps, bad files, MAVLink streaming."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from logs.mavlink_bridge import mavutil
+from logs.reader import read_flight
+from nav.errors import ConfigError
+from scenarios.cli import app
+from scenarios.loader import load_scenario
+from scenarios.replay import replay, replay_scenario
+from scenarios.report import compute_metrics, deterministic, write_outputs
+from scenarios.runner import run
+
+# A short GPS-denied multirotor run with oracle fixes: fast to fly and to replay.
+OVERRIDES = ["duration_s=22", "gps_denial.windows=[[12.0, inf]]", 'fix_source.kind="oracle"',
+             "record.camera_every_n=0", "record.rerun=false"]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("live")
+    result = run(load_scenario("multirotor_denied", OVERRIDES), out)
+    metrics = write_outputs(result, out)
+    assert metrics["status"] == "completed"
+    return out / "flight.mcap", json.loads((out / "metrics.json").read_text())
+
+
+def test_replay_reproduces_the_live_metrics_bit_for_bit(recorded, tmp_path):
+    mcap, live = recorded
+    result = CliRunner().invoke(app, ["replay", str(mcap), "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    replayed = json.loads((tmp_path / "metrics.json").read_text())
+    # The JSON text of every figure, wall-clock ones aside: identical floats, not close ones.
+    assert json.dumps(deterministic(replayed), sort_keys=True) == json.dumps(deterministic(live), sort_keys=True)
+    assert live["fixes_accepted"] > 5 and live["rmse_h_m"] is not None
+    assert (tmp_path / "report.md").is_file() and (tmp_path / "error.png").is_file()
+
+
+def test_estimator_override_changes_the_replay(recorded):
+    mcap, live = recorded
+    m = compute_metrics(replay(mcap, ["estimator.name=ekf"]))
+    assert m["estimator"] == "ekf" and live["estimator"] == "gtsam"
+    assert m["n_epochs"] == live["n_epochs"] and m["rmse_h_m"] != live["rmse_h_m"]
+    assert m["fixes_made"] == live["fixes_made"]  # the same recorded fixes, fused by another filter
+
+
+def test_only_estimator_keys_may_change_in_a_replay(recorded):
+    f = read_flight(recorded[0])
+    with pytest.raises(ConfigError, match="seed=3.*estimator"):
+        replay_scenario(f, ["seed=3"])
+    with pytest.raises(ConfigError, match="--rematch"):
+        replay_scenario(f, ["matcher.name=orb"])
+    assert replay_scenario(f, ["matcher.name=orb"], rematch=True).matcher.name == "orb"
+
+
+def test_sweep_over_one_recording_writes_one_row_per_setting(recorded, tmp_path):
+    mcap, _ = recorded
+    result = CliRunner().invoke(app, ["replay", str(mcap), "--out", str(tmp_path),
+                                      "--sweep", "estimator.gate.kernel_k=0.5,3.0"])
+    assert result.exit_code == 0, result.output
+    import polars as pl
+
+    table = pl.read_csv(tmp_path / "results.csv")
+    assert table["config"].to_list() == ["estimator.gate.kernel_k=0.5", "estimator.gate.kernel_k=3.0"]
+    assert table["status"].to_list() == ["completed", "completed"]
+    assert table["rmse_h_m"][0] != table["rmse_h_m"][1]
+    assert (tmp_path / "summary.md").is_file()
+    for label in table["config"]:
+        assert (tmp_path / "runs" / label / "metrics.json").is_file()
+
+
+def test_missing_or_corrupt_recording_exits_2_naming_the_file(tmp_path):
+    missing = tmp_path / "nope.mcap"
+    r = CliRunner().invoke(app, ["replay", str(missing), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "nope.mcap" in r.output and "no such recording" in r.output
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"this is not an mcap file at all")
+    r = CliRunner().invoke(app, ["replay", str(bad), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "bad.mcap" in r.output and "not an MCAP file" in r.output
+    r = CliRunner().invoke(app, ["mavlink", "--replay", str(bad)])
+    assert r.exit_code == 2 and "bad.mcap" in r.output
+
+
+def test_truncated_recording_replays_its_prefix_with_a_warning(recorded, tmp_path):
+    mcap, live = recorded
+    data = mcap.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    r = CliRunner().invoke(app, ["replay", str(cut), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 3, r.output
+    assert "warning:" in r.output and "cut.mcap" in r.output and "readable prefix" in r.output
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["status"] == "truncated" and 0 < m["duration_s"] < live["duration_s"]
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_mavlink_streams_a_replay_to_a_pymavlink_peer(recorded):
+    mcap, _ = recorded
+    flight = read_flight(mcap)
+    port = _free_port()
+    rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+    got: dict[str, list] = {"GPS_INPUT": [], "ODOMETRY": []}
+    done = threading.Event()
+
+    def listen() -> None:
+        while True:
+            msg = rx.recv_match(type=list(got), blocking=True, timeout=1.0)
+            if msg is None:
+                return
+            got[msg.get_type()].append(msg)
+
+    listener = threading.Thread(target=listen, daemon=True)
+    listener.start()
+    try:
+        r = CliRunner().invoke(app, ["mavlink", "--out", f"udpout:127.0.0.1:{port}", "--replay", str(mcap),
+                                     "--rate-hz", "2", "--speed", "0"])
+        assert r.exit_code == 0, r.output
+        done.set()
+        listener.join(timeout=10)
+    finally:
+        rx.close()
+    sent_gps = int(r.output.split("sent ")[1].split(" GPS_INPUT")[0])
+    # 2 Hz in estimate time over the initialized part of the ~22 s flight
+    assert 30 <= sent_gps <= 46 and len(got["GPS_INPUT"]) == sent_gps and len(got["ODOMETRY"]) == sent_gps
+    # The replayed estimate equals the recorded one, so each decoded message matches it.
+    recorded_est = {round(e.t * 1e6): e for e in flight.estimates}
+    checked = 0
+    for g, o in zip(got["GPS_INPUT"], got["ODOMETRY"]):
+        assert g.time_usec == o.time_usec
+        est = recorded_est[g.time_usec]
+        lat, lon, _ = flight.frame.ned_to_geodetic(est.position_ned)
+        assert abs(g.lat - lat * 1e7) <= 1 and abs(g.lon - lon * 1e7) <= 1
+        assert math.isclose(g.horiz_accuracy, math.sqrt(np.linalg.eigvalsh(est.covariance[:2, :2])[-1]), rel_tol=1e-5)
+        assert np.allclose([o.x, o.y, o.z], est.position_ned, atol=1e-3)
+        assert np.allclose(o.q, est.attitude, atol=1e-6)
+        checked += 1
+    assert checked == sent_gps
+
+
+def test_mavlink_needs_exactly_one_source():
+    r = CliRunner().invoke(app, ["mavlink"])
+    assert r.exit_code == 2 and "exactly one of --replay" in r.output
