@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from logs.mavlink_bridge import mavutil
 from logs.reader import read_flight
-from nav.errors import ConfigError
+from nav.errors import ConfigError, LogError
 from scenarios.cli import app
 from scenarios.loader import load_scenario
 from scenarios.replay import replay, replay_scenario
@@ -109,13 +109,11 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-def test_mavlink_streams_a_replay_to_a_pymavlink_peer(recorded):
-    mcap, _ = recorded
-    flight = read_flight(mcap)
+def _stream(args: list[str]) -> tuple[object, dict[str, list]]:
+    """Run `orthonav mavlink ARGS` towards a pymavlink peer on loopback; what the peer decoded."""
     port = _free_port()
     rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
     got: dict[str, list] = {"GPS_INPUT": [], "ODOMETRY": []}
-    done = threading.Event()
 
     def listen() -> None:
         while True:
@@ -127,13 +125,18 @@ def test_mavlink_streams_a_replay_to_a_pymavlink_peer(recorded):
     listener = threading.Thread(target=listen, daemon=True)
     listener.start()
     try:
-        r = CliRunner().invoke(app, ["mavlink", "--out", f"udpout:127.0.0.1:{port}", "--replay", str(mcap),
-                                     "--rate-hz", "2", "--speed", "0"])
-        assert r.exit_code == 0, r.output
-        done.set()
+        r = CliRunner().invoke(app, ["mavlink", "--out", f"udpout:127.0.0.1:{port}", *args])
         listener.join(timeout=10)
     finally:
         rx.close()
+    return r, got
+
+
+def test_mavlink_streams_a_replay_to_a_pymavlink_peer(recorded):
+    mcap, _ = recorded
+    flight = read_flight(mcap)
+    r, got = _stream(["--replay", str(mcap), "--rate-hz", "2", "--speed", "0"])
+    assert r.exit_code == 0, r.output
     sent_gps = int(r.output.split("sent ")[1].split(" GPS_INPUT")[0])
     # 2 Hz in estimate time over the initialized part of the ~22 s flight
     assert 30 <= sent_gps <= 46 and len(got["GPS_INPUT"]) == sent_gps and len(got["ODOMETRY"]) == sent_gps
@@ -155,3 +158,31 @@ def test_mavlink_streams_a_replay_to_a_pymavlink_peer(recorded):
 def test_mavlink_needs_exactly_one_source():
     r = CliRunner().invoke(app, ["mavlink"])
     assert r.exit_code == 2 and "exactly one of --replay" in r.output
+
+
+def test_rematch_relocalizes_the_recorded_frames_as_live(tmp_path):
+    """A SIFT run with every frame recorded (png): re-matching the frames around the replayed
+    estimate makes the same fixes, so the metrics repeat exactly."""
+    overrides = ["duration_s=16", "gps_denial.windows=[[10.0, inf]]", "record.camera_every_n=1", "record.rerun=false"]
+    live = compute_metrics(run(load_scenario("multirotor_denied", overrides), tmp_path))
+    assert live["fix_source"] == "matcher" and live["fixes_accepted"] >= 3
+    again = compute_metrics(replay(tmp_path / "flight.mcap", rematch=True))
+    assert json.dumps(deterministic(again), sort_keys=True) == json.dumps(deterministic(live), sort_keys=True)
+
+
+def test_rematch_needs_recorded_frames(recorded):
+    with pytest.raises(LogError, match="camera_every_n"):
+        replay(recorded[0], rematch=True)
+
+
+def test_mavlink_streams_a_live_run():
+    r, got = _stream(["--scenario", "multirotor_denied", "--rate-hz", "5", "--speed", "0", "--set", "duration_s=8",
+                      "--set", 'fix_source.kind="oracle"', "--set", "record.enabled=false",
+                      "--set", "gps_denial.windows=[[5.0, inf]]"])
+    assert r.exit_code == 0, r.output
+    assert r.output.startswith("completed: sent ")
+    n = len(got["GPS_INPUT"])
+    assert n == len(got["ODOMETRY"]) and n == int(r.output.split("sent ")[1].split(" ")[0]) and n >= 20
+    assert all(g.fix_type == 3 for g in got["GPS_INPUT"])
+    times = [g.time_usec for g in got["GPS_INPUT"]]
+    assert times == sorted(times) and min(np.diff(times)) >= 199_000  # 5 Hz in estimate time
