@@ -8,7 +8,10 @@ stored in the recording (`scenarios.world`), optionally re-runs a matcher
 What is fed, in the order it was written (`Flight.timeline`, the order the live loop pushed
 it): IMU, GPS, baro and heading to the estimator and to the dead-reckoning twin, the recorded
 absolute fixes to the estimator at their arrival, and at every recorded truth sample the
-estimates are sampled for scoring, exactly as the live loop does. With unchanged code and
+estimates are sampled for scoring, exactly as the live loop does. It also asks the estimator
+for its state at the other instants the live loop did (each autopilot update once it flew on
+the estimate, each camera trigger's prior): the estimator caches its IMU-rate head
+prediction, whose covariance depends in the last bits on when it was asked. With unchanged code and
 settings the metrics therefore repeat the live run's bit for bit (wall-clock figures aside).
 
 `rematch=True` ignores the recorded fixes and frame rejections and re-localizes every
@@ -17,6 +20,10 @@ the replayed estimate, through the fault injector and the latency queue, as live
 the frames in the recording (`record.camera_every_n = 1`, png for identical pixels).
 
 A truncated recording replays its readable prefix with status "truncated" (exit code 3).
+
+A fix is scored against the camera centre at its capture time, computed from the recorded
+truth sample of that time (interpolated when the record rate is not a multiple of the camera
+rate: then the fix figures are close to, not equal to, the live run's).
 
 Limits: the truth and the flown trajectory are the recorded ones (the autopilot does not
 fly on the replayed estimate), so overrides change the scoring of the estimate, not the
@@ -116,6 +123,7 @@ class _Replay:
         config = world.estimator_config(truth0)
         self.est, self.dr = world.estimator(config), world.estimator(config)
         self.truth_at = {tr.t: tr for tr in flight.truth}
+        self._centres: np.ndarray | None = None
         self.fixes: list[FixRecord] = []
         self.frames: list[FrameRecord] = []
         self.counts: dict[str, int] = {}
@@ -128,9 +136,10 @@ class _Replay:
         self._step_t = -math.inf
         self.fix_source = world.fix_source() if rematch else None
         self.faults = world.faults() if rematch else None
-        if rematch and not flight.camera:
-            raise LogError(f"{flight.path}: --rematch needs camera frames, and the recording has none "
-                           "(record them with record.camera_every_n = 1)")
+        if rematch and (not flight.camera or self.s.record.camera_every_n != 1):
+            raise LogError(f"{flight.path}: --rematch needs every camera frame, and the recording has "
+                           f"{len(flight.camera)} (recorded with record.camera_every_n = {self.s.record.camera_every_n}; "
+                           "record with record.camera_every_n = 1)")
 
     def _count(self, key: str) -> None:
         self.counts[key] = self.counts.get(key, 0) + 1
@@ -222,16 +231,22 @@ class _Replay:
             self.fixes[index].outcome = refused_outcome(self.est)
         self._count("fixes_delivered")
 
-    def _truth_centre(self, t: float, where: str) -> np.ndarray:
+    def _truth_centre(self, t: float) -> np.ndarray:
+        """The camera centre at capture time `t`, what live scores a fix against. Exact when a
+        truth sample has that time (record.rate_hz a multiple of camera.rate_hz, the usual
+        case); otherwise interpolated linearly between the recorded samples' centres."""
         tr = self.truth_at.get(t)
-        if tr is None:
-            raise LogError(f"{self.flight.path}: no truth sample at the {where} time t={t!r} "
-                           "(record.rate_hz must be a multiple of camera.rate_hz to score fixes)")
-        return camera_pose(self.world.camera, tr.position_ned, tr.attitude).position_ned
+        if tr is not None:
+            return camera_pose(self.world.camera, tr.position_ned, tr.attitude).position_ned
+        if self._centres is None:
+            self._centres = np.array([camera_pose(self.world.camera, x.position_ned, x.attitude).position_ned
+                                      for x in self.flight.truth])
+        times = [x.t for x in self.flight.truth]
+        return np.array([np.interp(t, times, self._centres[:, i]) for i in range(3)])
 
     def _fix_record(self, fix: AbsoluteFix, fault: str = "") -> None:
         self.fixes.append(FixRecord(fix.t, fix.t_arrival, fix.position_ned, fix.cov_position,
-                                    self._truth_centre(fix.t, "fix capture"), fault))
+                                    self._truth_centre(fix.t), fault))
 
     def _frames_from_records(self) -> None:
         where = f"{self.flight.path}: run_end event's pending_fixes"

@@ -186,3 +186,14 @@ def test_mavlink_streams_a_live_run():
     assert all(g.fix_type == 3 for g in got["GPS_INPUT"])
     times = [g.time_usec for g in got["GPS_INPUT"]]
     assert times == sorted(times) and min(np.diff(times)) >= 199_000  # 5 Hz in estimate time
+
+
+def test_fix_truth_between_samples_is_interpolated(tmp_path):
+    """Truth recorded at 3 Hz, frames at 1 Hz: most capture times fall between samples. The
+    estimate's figures still repeat exactly; fix figures are scored on interpolated truth."""
+    overrides = [*OVERRIDES[1:], "duration_s=16", "record.rate_hz=3"]
+    live = compute_metrics(run(load_scenario("multirotor_denied", overrides), tmp_path))
+    again = compute_metrics(replay(tmp_path / "flight.mcap"))
+    for key in ("rmse_h_m", "nees_pos_mean", "fixes_accepted", "nis_fix_mean", "frames"):
+        assert again[key] == live[key], key
+    assert again["rmse_at_30m"] == pytest.approx(live["rmse_at_30m"], abs=0.05)
