@@ -142,6 +142,8 @@ class Localization:
     crop: Crop | None = None
     frame_scale: float = 1.0
     search: "RelocalizationDetail | None" = None  # set when the frame went through the relocalizer
+    # (frame points in frame pixels, crop points in crop pixels, inlier flags) once matching ran
+    matches: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 @dataclass(frozen=True)
@@ -206,6 +208,7 @@ class _Trace:
     n_matches: int = 0
     n_inliers: int = 0
     quality: FixQuality | None = None
+    matches: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 @contextlib.contextmanager
@@ -301,7 +304,8 @@ class Localizer:
         timings = dict(trace.timings)
         if rejection is not None:
             fix = Rejection(frame.t, rejection.reason, rejection.detail, trace.n_matches, trace.n_inliers, timings)
-        return Localization(fix, timings, trace.quality, attitude, vehicle, trace.crop, trace.frame_scale)
+        return Localization(fix, timings, trace.quality, attitude, vehicle, trace.crop, trace.frame_scale,
+                            matches=trace.matches)
 
     @property
     def relocalizer(self):
@@ -356,10 +360,12 @@ class Localizer:
             if trace.n_matches < cfg.min_matches:
                 raise _Reject(RejectReason.TOO_FEW_MATCHES, f"{trace.n_matches} usable matches (need {cfg.min_matches})")
             _, h_inliers = self._homography_inliers(pts_frame * window.frame_scale, pts_crop, trace)
+            trace.matches = (pts_frame, pts_crop, h_inliers)
             ne = pts_crop @ crop.pixel_to_ne[:2, :2].T + crop.pixel_to_ne[:2, 2]
             down = np.full(len(ne), ground_down) if prior.ground_down is not None else ortho.ground_down(ne[:, 0], ne[:, 1])
             world = np.c_[ne, down]
             pnp = self._solve_pnp(camera, world, pts_frame, h_inliers, trace)
+            trace.matches = (pts_frame, pts_crop, pnp.inliers)
             trace.quality = _quality(pnp, pts_frame, trace.n_matches, camera)
             self._check_fix(pnp, trace.quality, prior, camera, world)
 

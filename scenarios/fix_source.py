@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from matcher.localizer import Localizer, NavPrior, Rejection
+from matcher.overlay import draw_matches
 from nav.camera import PinholeCamera, camera_pose
 from nav.errors import ConfigError
 from nav.messages import AbsoluteFix, CameraFrame, EstimatorStatus, NavEstimate, TruthState
@@ -47,6 +48,7 @@ class FixAttempt:
     n_inliers: int = 0
     timings: dict[str, float] = field(default_factory=dict)
     fault: str = ""
+    overlay: np.ndarray | None = None  # match picture (RGB) when the source was asked for one
 
 
 class FixSource(ABC):
@@ -71,6 +73,7 @@ class MatcherFixSource(FixSource):
             raise ConfigError(f"fix_source.localizer: expected a matcher.Localizer, got {type(localizer).__name__}")
         self.localizer, self.camera, self.map = localizer, camera, nav_map
         self.name = f"matcher:{localizer.matcher_name}"
+        self.make_overlays = False  # the runner turns this on when it records match overlays
 
     def attempt(self, t: float, estimate: NavEstimate, frame: CameraFrame | None, truth: TruthState) -> FixAttempt:
         if frame is None:
@@ -79,9 +82,13 @@ class MatcherFixSource(FixSource):
             return FixAttempt(t, None, "no_prior", f"the estimate cannot serve as a prior: {estimate.reason}")
         result = self.localizer.localize_detailed(frame, self.camera, NavPrior.from_estimate(estimate), self.map)
         out = result.result
+        overlay = None
+        if self.make_overlays and result.matches is not None and result.crop is not None:
+            overlay = draw_matches(frame.gray, result.crop.image, *result.matches)
         if isinstance(out, Rejection):
-            return FixAttempt(t, None, str(out.reason.value), out.detail, out.n_matches, out.n_inliers, result.timings)
-        return FixAttempt(t, out, "", "", out.n_matches, out.n_inliers, result.timings)
+            return FixAttempt(t, None, str(out.reason.value), out.detail, out.n_matches, out.n_inliers, result.timings,
+                              overlay=overlay)
+        return FixAttempt(t, out, "", "", out.n_matches, out.n_inliers, result.timings, overlay=overlay)
 
 
 class OracleFixSource(FixSource):

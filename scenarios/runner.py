@@ -322,6 +322,10 @@ class _Loop:
         self.counts["frames"] += 1
         self.frames.append(FrameRecord(t, attempt.reason, attempt.detail, attempt.n_matches, attempt.n_inliers,
                                        attempt.fault, c - b))
+        if attempt.overlay is not None and self.recorder is not None:
+            d = time.perf_counter()
+            self.recorder.write_overlay(t, attempt.overlay)
+            self.timers["recording"] += time.perf_counter() - d
         if attempt.fix is None:
             self._record_rejection(t, f"fix:{attempt.reason}", attempt)
             return
@@ -397,6 +401,8 @@ class _Loop:
         if s.matcher.name == "litesam" and s.matcher.weights not in (None, "random"):
             meta["weights"] = file_checksum(s.matcher.weights)
         self.recorder = Recorder(self.out / "flight.mcap", w.nav_map.frame, meta, image_format=s.record.image_format)
+        if s.record.overlays and hasattr(self.fix_source, "make_overlays"):
+            self.fix_source.make_overlays = True
 
     def _close_recorder(self, status: str, reason: str) -> None:
         if self.recorder is None:

@@ -494,12 +494,14 @@ class Termination(Section):
 
 class Record(Section):
     """What goes into flight.mcap and flight.rrd. Estimates and truth at `rate_hz`; IMU,
-    GPS, baro, heading and fixes always; every `camera_every_n`-th camera frame."""
+    GPS, baro, heading and fixes always; every `camera_every_n`-th camera frame; with `overlays`
+    a match overlay for every localization attempt that got as far as matching."""
 
     enabled: bool = True
     rate_hz: Pos = 10.0
     camera_every_n: Annotated[int, Field(ge=0)] = 1  # 0: no frames
     image_format: Literal["png", "jpeg"] = "png"
+    overlays: bool = True  # match overlays (frame | crop, inliers green) as CompressedImage
     rerun: bool = True
 
 

@@ -106,6 +106,22 @@ def test_sift_in_the_loop(tmp_path):
     flight = read_flight(tmp_path / "flight.mcap")
     assert len(flight.camera) == 6  # every 5th of 30 frames
     assert {f.source for f in flight.fixes} == {"matcher:sift"}
+    overlays = _overlays(tmp_path / "flight.mcap")
+    matched = [f for f in r.frames if f.n_inliers > 0]  # attempts that got as far as geometry
+    assert len(overlays) == len(matched) and len(matched) >= 0.8 * len(r.frames)
+    assert overlays[0].shape[0] == 360 and overlays[0].shape[2] == 3
+
+
+def _overlays(path):
+    """Decoded match-overlay images (foxglove.CompressedImage on /matcher/overlay)."""
+    import cv2
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    with open(path, "rb") as f:
+        msgs = [m for _, ch, _, m in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+            topics=["/matcher/overlay"])]
+    return [cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_COLOR) for m in msgs]
 
 
 def _litesam_run(tmp_path, weights: str | None):
