@@ -31,6 +31,7 @@ malformed arguments raise.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import enum
 import math
 import time
@@ -304,8 +305,23 @@ class Localizer:
         timings = dict(trace.timings)
         if rejection is not None:
             fix = Rejection(frame.t, rejection.reason, rejection.detail, trace.n_matches, trace.n_inliers, timings)
-        return Localization(fix, timings, trace.quality, attitude, vehicle, trace.crop, trace.frame_scale,
-                            matches=trace.matches)
+        out = Localization(fix, timings, trace.quality, attitude, vehicle, trace.crop, trace.frame_scale,
+                           matches=trace.matches)
+        if self.config.relocalize and rejection is not None and rejection.reason == RejectReason.OFF_MAP:
+            return self._search_on_map_part(frame, camera, prior, ortho, out)
+        return out
+
+    def _search_on_map_part(self, frame, camera, prior, ortho, one_crop: Localization) -> Localization:
+        """The one crop is mostly off the map, but its part on the map may hold the frame (a
+        prior beyond the map edge): search that part; without a fix the off-map rejection stands."""
+        searched = self.relocalizer.relocalize_detailed(frame, camera, prior, ortho)
+        if isinstance(searched.result, AbsoluteFix):
+            return searched.localization
+        rej = one_crop.result
+        detail = f"{rej.detail}; searching its part on the map: {searched.result.reason.value}: {searched.result.detail}"
+        timings = {**one_crop.timings, **{f"search_{k}": v for k, v in searched.timings.items()}}
+        return dataclasses.replace(one_crop, result=dataclasses.replace(rej, detail=detail, timings=timings),
+                                   timings=timings, search=searched)
 
     @property
     def relocalizer(self):

@@ -31,9 +31,9 @@ def sift() -> matcher.Matcher:
     return matcher.load("sift")
 
 
-def _render(ortho, ne, rpy, seed=7):
+def _render(ortho, ne, rpy, seed=7, agl=AGL):
     renderer = CameraRenderer(ortho, CAMERA, CameraConfig(effects=EFFECTS), seed=seed)
-    down = float(ortho.ground_down(*ne)) - AGL
+    down = float(ortho.ground_down(*ne)) - agl
     return renderer.render(np.array([ne[0], ne[1], down]), quat_from_euler(*rpy), 1.0)
 
 
@@ -246,3 +246,20 @@ def test_prior_just_off_the_map_still_gets_a_fix_from_one_crop(autzen, sift):
     out = loc.localize_detailed(rendered.frame, CAMERA, prior, autzen)
     assert out.search is None and isinstance(out.result, AbsoluteFix), out.result
     assert np.linalg.norm(out.result.position_ned[:2] - rendered.pose.position_ned[:2]) < 2.0
+
+
+def test_one_crop_mostly_off_the_map_falls_back_to_searching_its_on_map_part(autzen, sift):
+    """A frame 50 m inside the south edge at 80 m AGL, its 3σ-150 m prior 135 m further south:
+    the one crop is 73 % off the map (rejected off_map without relocalization), but the frame
+    lies in the part on the map, so searching that part finds it."""
+    n0 = autzen.bounds_ne[0]
+    rpy = (0.01, -0.02, 0.0)
+    rendered = _render(autzen, (n0 + 50.0, -150.0), rpy, agl=80.0)
+    prior = _far_prior(rendered.pose.position_ned, rpy, np.array([-135.0, 0.0]), 50.0)
+    loc = Localizer(sift)
+    assert not loc.needs_search(CAMERA, prior, autzen)
+    one_crop = Localizer(sift, LocalizerConfig(relocalize=False)).localize(rendered.frame, CAMERA, prior, autzen)
+    assert isinstance(one_crop, Rejection) and one_crop.reason == RejectReason.OFF_MAP
+    out = loc.localize_detailed(rendered.frame, CAMERA, prior, autzen)
+    assert out.search is not None and isinstance(out.result, AbsoluteFix), out.result
+    assert np.linalg.norm(out.result.position_ned[:2] - rendered.pose.position_ned[:2]) < 5.0
