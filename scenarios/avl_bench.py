@@ -140,7 +140,8 @@ class FrameResult:
     error_v_m: float
     n_matches: int
     n_inliers: int
-    seconds: float
+    seconds: float  # wall time of the localize call
+    cpu_seconds: float  # process CPU time of the call (all threads): robust to other load on the machine
     reason: str  # "" for a fix
     searched: bool
     windows: int
@@ -281,9 +282,9 @@ def localize_all(m, name: str, frames: list[AvlFrame], priors: list[AvlPrior], o
     out = []
     for p in priors:
         fr = by_index[p.frame]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = loc.localize_detailed(fr.frame, camera, p.prior, ortho)
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         r = res.result
         if isinstance(r, AbsoluteFix):
             d = r.position_ned - fr.camera_ned
@@ -292,7 +293,7 @@ def localize_all(m, name: str, frames: list[AvlFrame], priors: list[AvlPrior], o
             err_h = err_v = math.inf
             reason = str(r.reason.value)
         out.append(FrameResult(name, p.band, p.frame, p.offset_m, BANDS[p.band][1], err_h, err_v, r.n_matches,
-                               r.n_inliers, seconds, reason, res.search is not None,
+                               r.n_inliers, seconds, cpu, reason, res.search is not None,
                                len(res.search.windows) if res.search is not None else 0))
         if on_step is not None:
             on_step()
@@ -317,6 +318,7 @@ def summarize(results: list[FrameResult], band: str) -> dict:
         "wrong_fix": float(np.mean(np.isfinite(e) & ~hits)), "fix_rate": float(np.mean(np.isfinite(e))),
         "median_matches": float(np.median([r.n_matches for r in rs])),
         "t_median_s": float(np.median(t)), "t_p95_s": float(np.percentile(t, 95)),
+        "cpu_median_s": float(np.median([r.cpu_seconds for r in rs])),
         "searched": float(np.mean([r.searched for r in rs])),
         "median_windows": float(np.median(wins)) if wins else 0.0, "rejections": reasons,
     }
@@ -426,7 +428,7 @@ def format_table(report: dict) -> str:
                f"held-out strip N {s['holdout_north_m'][0]:.0f}..{s['holdout_north_m'][1]:.0f} m, {s['agl_m']:g} m AGL, "
                f"effects {s['effects']}") + f", seed {s['seed']}")
     cols = f"{'matcher':<17}{'band':<9}{'offset m':>9}{'hit@5':>7}{'hit@10':>7}{'hit@30':>7}{'RMSE@30':>8}{'wrong':>6}" \
-           f"{'matches':>8}{'t med s':>8}{'t p95 s':>8}{'windows':>8}"
+           f"{'matches':>8}{'t med s':>8}{'t p95 s':>8}{'cpu med':>8}{'windows':>8}"
     lines = [head, cols]
     for r in report["rows"]:
         if "error" in r:
@@ -436,6 +438,7 @@ def format_table(report: dict) -> str:
         lines.append(f"{r['matcher']:<17}{r['band']:<9}{r['offset_m'][0]:>4.0f}-{r['offset_m'][1]:<4.0f}"
                      f"{100 * r['hit5']:>7.1f}{100 * r['hit10']:>7.1f}{100 * r['hit30']:>7.1f}{rmse:>8}"
                      f"{100 * r['wrong_fix']:>6.1f}{r['median_matches']:>8.0f}{r['t_median_s']:>8.2f}{r['t_p95_s']:>8.2f}"
+                     f"{r['cpu_median_s']:>8.2f}"
                      f"{r['median_windows']:>8.0f}")
     ok = [r for r in report["rows"] if "error" not in r]
     if ok:
@@ -449,6 +452,7 @@ def format_table(report: dict) -> str:
                 cells.append(f"{r['t_median_s']:.2f} / {r['t_p95_s']:.2f} ({r['median_windows']:.0f})" if r else "-")
             lines.append(f"{radius:>9.0f}" + "".join(f"{c:>22}" for c in cells))
     lines.append("hit@X: share of frames with a fix within X m (no fix = miss); wrong: fixes more than 30 m off; "
+                 "t: wall time per frame; cpu: process CPU time per frame (all threads); "
                  "windows: search windows scored (0 = one crop)")
     return "\n".join(lines)
 

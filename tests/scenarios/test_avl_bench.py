@@ -67,7 +67,7 @@ def test_tiny_bench_writes_table_json_and_plot(tmp_path, vienna):
         if band is None:
             continue
         assert r["frames"] == 2 and 0.0 <= r["hit5"] <= r["hit10"] <= r["hit30"] <= 1.0
-        assert r["t_median_s"] > 0 and r["t_p95_s"] >= r["t_median_s"]
+        assert r["t_median_s"] > 0 and r["t_p95_s"] >= r["t_median_s"] and r["cpu_median_s"] > 0
     # A 50 m prior fits one crop; a 600 m prior on this 500 m map is searched.
     assert rows[("sift", "near")]["searched"] == 0.0 and rows[("sift", "hard")]["searched"] == 1.0
     assert rows[("sift", "hard")]["median_windows"] >= 2
