@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from nav.baro_model import BARO_BIAS_RANDOM_WALK
 from nav.errors import ConfigError, SimError
 from nav.imu_model import ImuNoise, imu_preset
 from nav.messages import BaroSample, GpsFix, HeadingSample, ImuSample, TruthState, trusted
@@ -350,7 +351,7 @@ class BaroConfig:
     sigma_m: float = 0.3
     bias_initial_sigma_m: float = 0.0
     bias_model: str = "random_walk"
-    bias_random_walk: float = 0.01
+    bias_random_walk: float = BARO_BIAS_RANDOM_WALK  # the estimators' default too
     bias_sigma_m: float = 1.0
     bias_tau_s: float = 300.0
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nav.baro_model import BARO_BIAS_RANDOM_WALK
 from nav.errors import EstimatorError
 from nav.imu_model import ImuNoise
 from nav.messages import NavEstimate
@@ -175,7 +176,13 @@ class EstimatorConfig:
     `max_lead_s`: a measurement stamped further ahead of the newest IMU sample is rejected
     ("ahead_of_imu"), so a bad clock cannot park it in the queue for ever.
     `earth_rate_ned`: rotation rate of the nav frame seen by inertial gyros (zero: ignored;
-    see nav.estimators.strapdown)."""
+    see nav.estimators.strapdown).
+    `baro_bias_random_walk` (m/sqrt(s)) / `baro_bias_sigma_m` (m): the barometer bias state
+    (baro height = -down + bias + noise), a random walk from a zero-mean prior of that sigma.
+    Without it thousands of averaged baro samples shrink the vertical sigma far below the
+    drifting bias. The density defaults to the simulator's (nav.baro_model); the prior sigma
+    must be > 0 (a real baro's turn-on offset relative to the initial height is metres; the
+    simulator's default turn-on spread is 0, so the default is a small floor)."""
 
     imu: ImuNoise
     init: PriorInit | GpsInit
@@ -191,6 +198,8 @@ class EstimatorConfig:
     max_specific_force_mps2: float = 500.0
     max_angular_rate_rps: float = 35.0
     min_fix_sigma_m: float = 1e-3
+    baro_bias_random_walk: float = BARO_BIAS_RANDOM_WALK
+    baro_bias_sigma_m: float = 0.05
 
     def __post_init__(self) -> None:
         if not isinstance(self.imu, ImuNoise):
@@ -210,7 +219,7 @@ class EstimatorConfig:
         for name in ("max_latency_s", "max_extrapolation_s", "max_lead_s"):
             non_negative(getattr(self, name), name, EstimatorError)
         for name in ("fix_timeout_s", "max_horizontal_sigma_m", "max_imu_gap_s", "max_specific_force_mps2",
-                     "max_angular_rate_rps", "min_fix_sigma_m"):
+                     "max_angular_rate_rps", "min_fix_sigma_m", "baro_bias_random_walk", "baro_bias_sigma_m"):
             positive(getattr(self, name), name, EstimatorError)
 
     def bias_sigmas(self) -> tuple[float, float]:

@@ -1,4 +1,4 @@
-"""Error-state EKF baseline (15 states, `STATE_ORDER`) on filterpy.
+"""Error-state EKF baseline (15 states, `STATE_ORDER`, plus the barometer bias) on filterpy.
 
 filterpy's `KalmanFilter` holds the error-state covariance and does the covariance
 prediction (`predict(F, Q)`) and the Joseph-form update (`update(z, R, H)`); the error state
@@ -6,6 +6,9 @@ itself is kept at zero between steps: the residual z - h(nominal) is passed as `
 resulting correction is injected into the nominal state (`NominalState.inject`) and reset.
 The nominal state is propagated by the shared strapdown mechanization, so the EKF and the
 GTSAM estimator integrate the IMU the same way and read the same `ImuNoise`.
+
+The barometer bias (a random walk, EstimatorConfig.baro_bias_*) is a 16th error state kept
+inside the filter; `prediction` reports the 15x15 STATE_ORDER block.
 
 Outlier handling matches GTSAM's: the engine's chi-square gate, then the robust kernel as
 an IRLS reweighting of R by the kernel weight at the whitened innovation norm.
@@ -19,10 +22,11 @@ from filterpy.kalman import KalmanFilter
 from nav.estimators.base import EstimatorConfig
 from nav.estimators.fusion import Backend, FusionEstimator
 from nav.estimators.initialization import InitialState
-from nav.estimators.measurements import Checked, Innovation
+from nav.estimators.measurements import BARO_BIAS, Checked, Innovation, innovation
 from nav.estimators.strapdown import Mechanization, NominalState, orthonormalize
 
 _REORTHONORMALIZE_EVERY = 2000
+_N = BARO_BIAS + 1  # error states: STATE_ORDER + the barometer bias
 
 
 class EkfBackend(Backend):
@@ -31,9 +35,12 @@ class EkfBackend(Backend):
         self.mech = mech
         self.t = init.t
         self.s = init.state.copy()
-        self.kf = KalmanFilter(dim_x=15, dim_z=1)
-        self.kf.x = np.zeros((15, 1))
-        self.kf.P = init.cov.copy()
+        self.b = 0.0  # barometer bias (m)
+        self.kf = KalmanFilter(dim_x=_N, dim_z=1)
+        self.kf.x = np.zeros((_N, 1))
+        self.kf.P = np.zeros((_N, _N))
+        self.kf.P[:BARO_BIAS, :BARO_BIAS] = init.cov
+        self.kf.P[BARO_BIAS, BARO_BIAS] = cfg.baro_bias_sigma_m**2
         self.version = 0
         self._steps = 0
 
@@ -41,7 +48,10 @@ class EkfBackend(Backend):
         dt = t_end - self.t
         if dt <= 0:
             return
-        big_f, q = self.mech.transition(self.s, f - self.s.ba, dt, self.cfg.imu)
+        big_f, q = np.eye(_N), np.zeros((_N, _N))
+        big_f[:BARO_BIAS, :BARO_BIAS], q[:BARO_BIAS, :BARO_BIAS] = self.mech.transition(self.s, f - self.s.ba, dt,
+                                                                                      self.cfg.imu)
+        q[BARO_BIAS, BARO_BIAS] = self.cfg.baro_bias_random_walk**2 * dt
         self.mech.step(self.s, f, w, dt)
         self.kf.predict(F=big_f, Q=q)
         self.t = t_end
@@ -50,13 +60,19 @@ class EkfBackend(Backend):
             self.s.c_nb = orthonormalize(self.s.c_nb)
 
     def prediction(self) -> tuple[NominalState, np.ndarray]:
-        return self.s.copy(), self.kf.P.copy()
+        return self.s.copy(), self.kf.P[:BARO_BIAS, :BARO_BIAS].copy()
+
+    def innovation(self, m: Checked) -> Innovation:
+        return innovation(m, self.s, self.kf.P, self.b)
+
+    def baro_bias(self) -> tuple[float, float]:
+        return self.b, float(np.sqrt(self.kf.P[BARO_BIAS, BARO_BIAS]))
 
     def fork(self) -> EkfBackend:
         other = EkfBackend.__new__(EkfBackend)
-        other.cfg, other.mech, other.t, other.s = self.cfg, self.mech, self.t, self.s.copy()
-        other.kf = KalmanFilter(dim_x=15, dim_z=1)
-        other.kf.x = np.zeros((15, 1))
+        other.cfg, other.mech, other.t, other.s, other.b = self.cfg, self.mech, self.t, self.s.copy(), self.b
+        other.kf = KalmanFilter(dim_x=_N, dim_z=1)
+        other.kf.x = np.zeros((_N, 1))
         other.kf.P = self.kf.P.copy()
         other.version, other._steps = self.version, self._steps
         return other
@@ -64,7 +80,9 @@ class EkfBackend(Backend):
     def fuse(self, m: Checked, inn: Innovation) -> None:
         weight = self.cfg.gate.weight(np.sqrt(inn.nis))
         self.kf.update(inn.y.reshape(-1, 1), R=inn.r / weight, H=inn.h)
-        self.s.inject(self.kf.x.ravel())
+        dx = self.kf.x.ravel()
+        self.s.inject(dx[:BARO_BIAS])
+        self.b += float(dx[BARO_BIAS])
         self.kf.x[:] = 0.0
         self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
         self.version += 1

@@ -66,6 +66,16 @@ class Backend(Predictor):
     def keyframes(self) -> int:
         return 0
 
+    def innovation(self, m: Checked) -> Innovation:
+        """Innovation of `m` against the prediction at `self.t` (backends with extra states,
+        e.g. the barometer bias, override this to include them)."""
+        s, p = self.prediction()
+        return innovation(m, s, p)
+
+    def baro_bias(self) -> tuple[float, float]:
+        """Barometer bias estimate and its 1-sigma (m); NaN sigma when not modelled."""
+        return 0.0, math.nan
+
 
 class FusionEstimator(Estimator):
     """Shared engine; subclasses only build their backend."""
@@ -117,6 +127,12 @@ class FusionEstimator(Estimator):
 
     def keyframes(self) -> int:
         return self._backend.keyframes() if self._backend is not None else 0
+
+    @property
+    def baro_bias(self) -> tuple[float, float]:
+        """The barometer bias estimate and 1-sigma (m) at the fused horizon (it is not part of
+        NavEstimate, whose covariance stays 15x15 in STATE_ORDER); (0, NaN) before init."""
+        return self._backend.baro_bias() if self._backend is not None else (0.0, math.nan)
 
     def push(self, measurement) -> bool:
         t = _safe_time(measurement)
@@ -269,8 +285,7 @@ class FusionEstimator(Estimator):
                 self.log.reject(m.t, m.kind, base.NOT_INITIALIZED, f"{m.kind} at t={m.t:.3f} arrived before initialization")
             return
         try:
-            s, p = self._backend.prediction()
-            inn = innovation(m, s, p)
+            inn = self._backend.innovation(m)
         except Rejected as r:
             self.log.reject(m.t, m.kind, r.code, r.message)
             return

@@ -1,6 +1,7 @@
 """The default estimator: a GTSAM factor graph with IMU preintegration.
 
-Keyframes (X pose, V velocity, B bias) are linked by CombinedImuFactor; one is inserted at
+Keyframes (X pose, V velocity, B IMU bias, Z barometer bias) are linked by CombinedImuFactor
+and, for Z, a random-walk BetweenFactor (EstimatorConfig.baro_bias_*); one is inserted at
 the capture time of every accepted absolute fix (GPSFactor on the nav-frame position, its own
 covariance, under the robust kernel; a GpsFix adds a velocity prior) and at least every
 `keyframe_interval_s`. Baro and heading samples are gated one by one against the IMU
@@ -12,11 +13,12 @@ keyframe; the transport error is the prediction error over < 1 s, far below baro
 The solver is iSAM2 with QR factorization (gtsam 4.3's Cholesky path rejects well-posed IMU
 problems with small bias random walks; see shared/reference/packages.md), either on the whole
 graph or inside an IncrementalFixedLagSmoother (bounded cost; the default). Covariances are
-iSAM2 joint marginals of (X, V, B), mapped from GTSAM's body-frame Pose3 tangent to the NED
+iSAM2 joint marginals of (X, V, B, Z), mapped from GTSAM's body-frame Pose3 tangent to the NED
 STATE_ORDER (`gtsam_factors.cov_to_ned`). Between keyframes the state is `pim.predict` from
 the last optimized keyframe and its covariance the keyframe marginal pushed through the
 linearized CombinedImuFactor: P_j = A_j^-1 (A_i P_i A_i' + I) A_j^-T with the factor's
-whitened Jacobians A_i (keyframe) and A_j (predicted state).
+whitened Jacobians A_i (keyframe) and A_j (predicted state); the baro bias is carried along
+(`predict_augmented`) for gating baro samples, and reported by `GtsamEstimator.baro_bias`.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, V, X, Z
 
 from nav.errors import EstimatorError
 from nav.estimators.base import EstimatorConfig
@@ -42,7 +44,7 @@ from nav.estimators.gtsam_factors import (
     robust,
 )
 from nav.estimators.initialization import InitialState
-from nav.estimators.measurements import Checked, Innovation
+from nav.estimators.measurements import BARO_BIAS, Checked, Innovation, innovation
 from nav.estimators.strapdown import NominalState, yaw_of
 from nav.validate import non_negative, positive
 
@@ -102,7 +104,8 @@ class Keyframe:
     pose: gtsam.Pose3
     vel: np.ndarray
     bias: gtsam.imuBias.ConstantBias
-    cov: np.ndarray  # joint marginal of (X, V, B) in GTSAM tangent order
+    cov: np.ndarray  # joint marginal of (X, V, B, Z) in GTSAM tangent order (16x16)
+    baro_bias: float = 0.0
     _values: gtsam.Values | None = None
 
     def prediction_values(self) -> gtsam.Values:
@@ -118,7 +121,17 @@ class Keyframe:
 
 
 def predict(kf: Keyframe, pim: gtsam.PreintegratedCombinedMeasurements) -> tuple[NominalState, np.ndarray]:
-    """State and NED covariance at the end of `pim`, from keyframe `kf`."""
+    """State and 15x15 NED covariance at the end of `pim`, from keyframe `kf`."""
+    s, p = predict_augmented(kf, pim, 0.0)
+    return s, p[:BARO_BIAS, :BARO_BIAS]
+
+
+def predict_augmented(kf: Keyframe, pim: gtsam.PreintegratedCombinedMeasurements,
+                      baro_random_walk: float) -> tuple[NominalState, np.ndarray]:
+    """State and 16x16 NED covariance (STATE_ORDER + barometer bias) at the end of `pim`. The
+    bias is a random walk, its cross-covariance carried by the IMU factor's linear map
+    Phi = A_j^-1 A_i (the bias itself does not enter the IMU factor)."""
+    n = BARO_BIAS
     if pim.deltaTij() <= 0.0:
         return nominal(kf.pose, kf.vel, kf.bias), cov_to_ned(kf.cov, kf.pose.rotation().matrix())
     nav = pim.predict(gtsam.NavState(kf.pose, kf.vel), kf.bias)
@@ -128,7 +141,11 @@ def predict(kf: Keyframe, pim: gtsam.PreintegratedCombinedMeasurements) -> tuple
     values.insert(V(1), nav.velocity())
     a, _ = factor.linearize(values).jacobian()
     a_i, a_j_inv = a[:, _COLS_I], np.linalg.inv(a[:, _COLS_J])
-    p_j = a_j_inv @ (a_i @ kf.cov @ a_i.T + np.eye(15)) @ a_j_inv.T
+    phi = a_j_inv @ a_i
+    p_j = np.empty((n + 1, n + 1))
+    p_j[:n, :n] = a_j_inv @ (a_i @ kf.cov[:n, :n] @ a_i.T + np.eye(n)) @ a_j_inv.T
+    p_j[:n, n] = p_j[n, :n] = phi @ kf.cov[:n, n]
+    p_j[n, n] = kf.cov[n, n] + baro_random_walk**2 * pim.deltaTij()
     return nominal(nav.pose(), nav.velocity(), kf.bias), cov_to_ned(p_j, nav.pose().rotation().matrix())
 
 
@@ -178,6 +195,9 @@ class GtsamBackend(Backend):
         values.insert(X(0), pose)
         values.insert(V(0), s.v)
         values.insert(B(0), bias)
+        baro_prior = gtsam.noiseModel.Isotropic.Sigma(1, cfg.baro_bias_sigma_m)
+        graph.add(gtsam.PriorFactorVector(Z(0), np.zeros(1), baro_prior))
+        values.insert(Z(0), np.zeros(1))
         self.t = init.t
         self._update(graph, values, 0, init.t)
         self._kf = self._read(0, init.t)
@@ -200,6 +220,13 @@ class GtsamBackend(Backend):
 
     def keyframes(self) -> int:
         return self._kf.index + 1
+
+    def innovation(self, m: Checked) -> Innovation:
+        s, p = predict_augmented(self._kf, self.pim, self.cfg.baro_bias_random_walk)
+        return innovation(m, s, p, self._kf.baro_bias)
+
+    def baro_bias(self) -> tuple[float, float]:
+        return self._kf.baro_bias, float(np.sqrt(self._kf.cov[BARO_BIAS, BARO_BIAS]))
 
     # -- Backend
     def fuse(self, m: Checked, inn: Innovation) -> None:
@@ -233,6 +260,9 @@ class GtsamBackend(Backend):
             values.insert(X(k), nav.pose())
             values.insert(V(k), nav.velocity())
             values.insert(B(k), kf.bias)
+            walk = gtsam.noiseModel.Isotropic.Sigma(1, self.cfg.baro_bias_random_walk * np.sqrt(self.t - kf.t))
+            graph.add(gtsam.BetweenFactorVector(Z(kf.index), Z(k), np.zeros(1), walk))
+            values.insert(Z(k), np.array([kf.baro_bias]))
             pose, vel, t_key = nav.pose(), nav.velocity(), self.t
         else:
             pose, vel, t_key = self._kf.pose, self._kf.vel, self._kf.t
@@ -263,8 +293,8 @@ class GtsamBackend(Backend):
             noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(np.sqrt(1.0 / info))), g.kernel, g.kernel_k)
             if kind == "baro":
                 lead = max(t_key - float(np.sum(ts / r) / info), 0.0)
-                target = float(-pose.translation()[2]) + float(vel[2]) * lead + mean
-                graph.add(altitude_factor(X(k), V(k), target, lead, noise))
+                target = float(-pose.translation()[2]) + float(vel[2]) * lead + self._kf.baro_bias + mean
+                graph.add(altitude_factor(X(k), V(k), Z(k), target, lead, noise))
             else:  # yaw drifts by the gyro-bias error over < 1 s: negligible against compass noise
                 graph.add(heading_factor(X(k), yaw_of(pose.rotation().matrix()) + mean, noise))
             samples.clear()
@@ -273,7 +303,7 @@ class GtsamBackend(Backend):
         if self._fls is not None:
             stamps = gtsam.FixedLagSmootherKeyTimestampMap()
             if k is not None:
-                for key in (X(k), V(k), B(k)):
+                for key in (X(k), V(k), B(k), Z(k)):
                     stamps.insert((key, t))
             self._fls.update(graph, values, stamps)
             for _ in range(self.gcfg.extra_updates):
@@ -288,16 +318,17 @@ class GtsamBackend(Backend):
         pose = solver.calculateEstimatePose3(X(k))
         vel = np.asarray(solver.calculateEstimateVector(V(k)), float)
         bias = solver.calculateEstimateConstantBias(B(k))
+        baro_bias = float(np.asarray(solver.calculateEstimateVector(Z(k)), float)[0])
         isam = self._fls.getISAM2() if self._fls is not None else self._isam
-        keys = [X(k), V(k), B(k)]
+        keys = [X(k), V(k), B(k), Z(k)]
         joint = isam.jointMarginalCovariance(keys)
-        dims = (6, 3, 6)
+        dims = (6, 3, 6, 1)
         offs = np.cumsum((0,) + dims)
-        cov = np.zeros((15, 15))
+        cov = np.zeros((16, 16))
         for a, ka in enumerate(keys):
             for b, kb in enumerate(keys):
                 cov[offs[a]:offs[a + 1], offs[b]:offs[b + 1]] = joint.at(ka, kb)
-        return Keyframe(k, t, pose, vel, bias, 0.5 * (cov + cov.T))
+        return Keyframe(k, t, pose, vel, bias, 0.5 * (cov + cov.T), baro_bias=baro_bias)
 
 
 class GtsamEstimator(FusionEstimator):

@@ -1,5 +1,5 @@
 """GTSAM building blocks: IMU params from `ImuNoise`, the Pose3-tangent <-> NED error-state
-map, and the altitude and heading factors (CustomFactor, analytic Jacobians).
+map, and the altitude (baro, with its bias) and heading factors (CustomFactor, analytic Jacobians).
 
 GTSAM perturbs a Pose3 on the right, in body axes, rotation first: T' = T Exp([d_rot, d_trans]),
 so to first order the NED position error is R d_trans and the NED attitude error (our left
@@ -50,7 +50,9 @@ def tangent_to_ned(r_nb: np.ndarray) -> np.ndarray:
 
 
 def cov_to_ned(p_gtsam: np.ndarray, r_nb: np.ndarray) -> np.ndarray:
-    m = tangent_to_ned(r_nb)
+    """15x15, or 16x16 with the (frame-free) barometer bias appended."""
+    m = np.eye(p_gtsam.shape[0])
+    m[:15, :15] = tangent_to_ned(r_nb)
     return m @ p_gtsam @ m.T
 
 
@@ -72,8 +74,10 @@ def robust(base: gtsam.noiseModel.Base, kernel: str, k: float) -> gtsam.noiseMod
     return base
 
 
-def altitude_factor(key_x: int, key_v: int, target: float, lead_s: float, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
-    """Height (-down) `lead_s` seconds before the keyframe (X, V): -t_z + v_z * lead_s = target.
+def altitude_factor(key_x: int, key_v: int, key_b: int, target: float, lead_s: float,
+                    noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+    """Baro height (-down + bias) `lead_s` seconds before the keyframe (X, V, baro bias b, a
+    1-vector): -t_z + v_z * lead_s + b = target.
 
     Baro samples averaged over a keyframe interval refer to their mean time, not to the
     keyframe; carrying them there with the keyframe's own vertical velocity keeps the
@@ -83,14 +87,16 @@ def altitude_factor(key_x: int, key_v: int, target: float, lead_s: float, noise:
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         pose = values.atPose3(this.keys()[0])
         vel = values.atVector(this.keys()[1])
+        bias = values.atVector(this.keys()[2])
         if jacobians is not None:
             jx = np.zeros((1, 6))
             jx[0, 3:6] = -pose.rotation().matrix()[2, :]
             jacobians[0] = jx
             jacobians[1] = np.array([[0.0, 0.0, lead_s]])
-        return np.array([-pose.translation()[2] + vel[2] * lead_s - target])
+            jacobians[2] = np.ones((1, 1))
+        return np.array([-pose.translation()[2] + vel[2] * lead_s + bias[0] - target])
 
-    return gtsam.CustomFactor(noise, [key_x, key_v], error)
+    return gtsam.CustomFactor(noise, [key_x, key_v, key_b], error)
 
 
 def heading_factor(key: int, yaw_rad: float, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:

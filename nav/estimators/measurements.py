@@ -168,10 +168,16 @@ def predicted_value(kind: str, s: NominalState) -> np.ndarray:
     return np.array([yaw_of(s.c_nb)])
 
 
-def innovation(m: Checked, s: NominalState, p: np.ndarray) -> Innovation:
-    """Residual z - h(s), Jacobian H (dim x 15), R, S = H P H' + R and NIS."""
+BARO_BIAS = 15  # index of the barometer bias in an augmented (16-state) covariance
+
+
+def innovation(m: Checked, s: NominalState, p: np.ndarray, baro_bias: float = 0.0) -> Innovation:
+    """Residual z - h(s), Jacobian H (dim x n), R, S = H P H' + R and NIS.
+
+    `p` is the 15x15 STATE_ORDER covariance, or 16x16 with the barometer bias appended
+    (`BARO_BIAS`); then a baro reads -down + `baro_bias` and H has a 1 in the bias column."""
     dim = m.z.shape[0]
-    h = np.zeros((dim, 15))
+    h = np.zeros((dim, p.shape[0]))
     y = m.z - predicted_value(m.kind, s)
     if m.kind in ("fix", "gps"):
         h[0:3, POS] = np.eye(3)
@@ -179,6 +185,9 @@ def innovation(m: Checked, s: NominalState, p: np.ndarray) -> Innovation:
             h[3:6, VEL] = np.eye(3)
     elif m.kind == "baro":
         h[0, 2] = -1.0
+        if p.shape[0] > BARO_BIAS:
+            h[0, BARO_BIAS] = 1.0
+            y = y - baro_bias
     else:
         if abs(s.c_nb[2, 0]) > np.sin(np.radians(85.0)):
             raise Rejected(GEOMETRY, f"HeadingSample at t={m.t}: heading is undefined at pitch beyond 85 deg")
