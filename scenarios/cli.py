@@ -145,6 +145,9 @@ _register_matcher_commands()
 from scenarios import cli_logs  # noqa: E402 - replay and mavlink (recorded flights)
 app.command()(cli_logs.replay), app.command()(cli_logs.mavlink)
 
+from scenarios import cli_avl  # noqa: E402 - the absolute-visual-localization benchmark
+app.command("avl-bench")(cli_avl.avl_bench)
+
 
 @app.command()
 def version() -> None:
