@@ -17,7 +17,12 @@ navigation prior (the estimator's belief, never the truth) and the georeferenced
 5. Covariance from the PnP Jacobian: σ² (JᵀJ)⁻¹ with σ² the inlier residual variance,
    propagated to the camera centre, multiplied by `cov_inflation` (matches are correlated and
    the map has its own error, which the residual spread does not see) plus a floor
-   `sigma_floor_m` for the map's georeferencing error.
+   `sigma_floor_m` in quadrature. Both default to the matcher's entry in
+   `FIX_COV_CALIBRATION`, measured by benchmarks/calibrate_fix_covariance.py (fix error vs
+   truth on rendered frames: mean NEES ≈ dof, ≤ 10 % beyond the 95 % χ² bound); a matcher
+   not in the table gets the conservative `UNCALIBRATED_FIX_COV`. Frames rendered from the
+   map itself carry no georeferencing error: against a real map with its own error, set
+   `sigma_floor_m` to that error.
 
 When the prior's ±nσ region does not fit one crop at the matching GSD (`needs_search`), the
 localizer hands the frame to `matcher.relocalize.Relocalizer`, which searches the region with
@@ -147,6 +152,19 @@ class Localization:
     matches: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
+# (cov_inflation, sigma_floor_m) per matcher name, from benchmarks/calibrate_fix_covariance.py
+# (its docstring has the table): the most confident values on its grid for which every
+# (map, effects) group of that matcher stays consistent (mean NEES ≤ dof, ≤ 10 % of fixes
+# beyond the 95 % χ² bound, 3-D and horizontal). Measured on the closed-loop default camera
+# (640x480, 60 deg) 100-200 m above Autzen (flat) and Vienna (DEM), `mild` and `harsh` effects.
+FIX_COV_CALIBRATION: dict[str, tuple[float, float]] = {
+    "sift": (1.0, 0.1),
+    "orb": (2.0, 0.1),
+    "aliked-lightglue": (2.0, 0.1),
+}
+UNCALIBRATED_FIX_COV = (4.0, 0.5)  # matchers not measured (LiteSAM): the old, conservative values
+
+
 @dataclass(frozen=True)
 class LocalizerConfig:
     """Localizer settings (units in the names). See the module docstring for the pipeline."""
@@ -162,8 +180,10 @@ class LocalizerConfig:
     min_inlier_spread: float = 0.02  # inlier hull / frame area below which -> degenerate
     homography_threshold_px: float = 4.0  # MAGSAC threshold, crop pixels
     pnp_threshold_px: float = 3.0  # inlier reprojection error, frame pixels
-    cov_inflation: float = 4.0  # variance factor on the PnP covariance (documented above)
-    sigma_floor_m: float = 0.5  # added in quadrature on each axis: map georeferencing error
+    # variance factor on the PnP covariance and σ added in quadrature on each axis (documented
+    # above); None -> the matcher's FIX_COV_CALIBRATION entry
+    cov_inflation: float | None = None
+    sigma_floor_m: float | None = None
     max_sigma_m: float = 50.0  # a fix less certain than this is degenerate
     gate_sigma: float = 5.0  # Mahalanobis gate of fix vs prior (combined covariance)
     max_attitude_error_deg: float = 25.0  # PnP attitude vs prior attitude
@@ -173,10 +193,13 @@ class LocalizerConfig:
     def __post_init__(self) -> None:
         for name in ("latency_s", "crop_margin_m"):
             non_negative(getattr(self, name), f"localizer.{name}", ConfigError)
-        for name in ("search_sigma", "homography_threshold_px", "pnp_threshold_px", "cov_inflation",
+        for name in ("search_sigma", "homography_threshold_px", "pnp_threshold_px",
                      "max_sigma_m", "gate_sigma", "max_attitude_error_deg", "min_height_agl_m"):
             positive(getattr(self, name), f"localizer.{name}", ConfigError)
-        non_negative(self.sigma_floor_m, "localizer.sigma_floor_m", ConfigError)
+        if self.cov_inflation is not None:
+            positive(self.cov_inflation, "localizer.cov_inflation", ConfigError)
+        if self.sigma_floor_m is not None:
+            non_negative(self.sigma_floor_m, "localizer.sigma_floor_m", ConfigError)
         for name in ("min_valid_fraction", "min_inlier_ratio", "min_inlier_spread"):
             v = non_negative(getattr(self, name), f"localizer.{name}", ConfigError)
             if v > 1.0:
@@ -189,6 +212,13 @@ class LocalizerConfig:
             raise ConfigError(f"localizer.max_crop_px: expected at most 8192 (OrthoMap.crop's limit), got {self.max_crop_px}")
         if not isinstance(self.relocalize, bool):
             raise ConfigError(f"localizer.relocalize: expected true or false, got {self.relocalize!r}")
+
+    def fix_cov_terms(self, matcher_name: str) -> tuple[float, float]:
+        """(cov_inflation, sigma_floor_m) for `matcher_name`: the configured values, else the
+        matcher's calibration, else the conservative uncalibrated ones."""
+        k, f = FIX_COV_CALIBRATION.get(matcher_name, UNCALIBRATED_FIX_COV)
+        return (k if self.cov_inflation is None else self.cov_inflation,
+                f if self.sigma_floor_m is None else self.sigma_floor_m)
 
 
 class _Reject(Exception):
@@ -279,6 +309,7 @@ class Localizer:
         self.matcher = matcher
         self.config = config or LocalizerConfig()
         self.matcher_name = str(getattr(matcher, "name", type(matcher).__name__))
+        self.cov_inflation, self.sigma_floor_m = self.config.fix_cov_terms(self.matcher_name)
         self._search_config = search
         self._relocalizer = None
         if search is not None:
@@ -399,7 +430,7 @@ class Localizer:
         return fix, dcm_to_quat(c_nb), pnp.position_ned - c_nb @ camera.lever_arm_body
 
     def _fix_covariance(self, pnp: _Pnp) -> np.ndarray:
-        return self.config.cov_inflation * pnp.cov + np.eye(3) * self.config.sigma_floor_m**2
+        return self.cov_inflation * pnp.cov + np.eye(3) * self.sigma_floor_m**2
 
     def _search_window(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap, ground_down: float) -> _SearchWindow:
         """Where to cut the map: the prior footprint (±n σ of heading and position), image-up
@@ -496,7 +527,7 @@ class Localizer:
                 RejectReason.DEGENERATE_GEOMETRY,
                 f"inliers cover {quality.inlier_spread:.1%} of the frame (need {cfg.min_inlier_spread:.1%})",
             )
-        sig = np.sqrt(np.diag(cfg.cov_inflation * pnp.cov))
+        sig = np.sqrt(np.diag(self.cov_inflation * pnp.cov))
         if sig.max() > cfg.max_sigma_m:
             raise _Reject(
                 RejectReason.DEGENERATE_GEOMETRY, f"fix σ (N, E, D) = {sig.round(1).tolist()} m exceeds {cfg.max_sigma_m} m"

@@ -1,0 +1,84 @@
+"""The localizer's stated fix covariance is honest: on rendered frames (SIFT, the default
+calibration) the fix-vs-truth NEES averages near its degrees of freedom, neither far below
+(a covariance that throws information away, as the old 4x inflation + 0.5 m floor did: mean
+≈ 0.1) nor far above (over-confident). benchmarks/calibrate_fix_covariance.py measures the
+same thing on many more frames and matchers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import matcher
+from matcher import Localizer, LocalizerConfig, NavPrior
+from matcher.localizer import FIX_COV_CALIBRATION, UNCALIBRATED_FIX_COV
+from nav.camera import PinholeCamera
+from nav.errors import ConfigError
+from nav.messages import AbsoluteFix
+from nav.rng import rng_for
+from nav.rotation import quat_from_euler
+from sim.camera import CameraConfig, CameraRenderer
+from sim.effects import effects_preset
+
+CAMERA = PinholeCamera()  # the closed-loop default, 640x480, 60 deg
+FRAMES = 5  # poses per (map, effects)
+# Mean NEES of n ≈ 20 χ²(3) draws: 3 ± 1 (1σ), above by ~2σ is over-confident. The SIFT
+# calibration leans conservative (benchmark: mean 1.6 of 3, 1.3 of 2 horizontally) so the lower
+# edge sits below that, yet far above the old calibration's ≈ 0.09.
+BAND_3D = (0.6, 5.0)
+BAND_H = (0.4, 4.0)
+
+
+def _nees_samples(autzen, vienna) -> tuple[np.ndarray, np.ndarray]:
+    loc = Localizer(matcher.load("sift"))
+    n3, nh = [], []
+    for ortho in (autzen, vienna):
+        n0, n1, e0, e1 = ortho.bounds_ne
+        for fx in ("mild", "harsh"):
+            renderer = CameraRenderer(ortho, CAMERA, CameraConfig(effects=effects_preset(fx)), seed=3)
+            for i in range(FRAMES):
+                rng = rng_for(3, f"test.fixcov/{ortho.name}/{fx}/{i}")
+                agl = rng.uniform(100.0, 200.0)
+                m = 0.6 * agl + 30.0
+                ne = rng.uniform(n0 + m, n1 - m), rng.uniform(e0 + m, e1 - m)
+                pos = np.array([ne[0], ne[1], float(ortho.ground_down(*ne)) - agl])
+                rpy = (rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(-math.pi, math.pi))
+                rendered = renderer.render(pos, quat_from_euler(*rpy), float(i))
+                prior = NavPrior(pos + np.r_[rng.normal(0, 5.0, 2), rng.normal(0, 2.0)],
+                                 quat_from_euler(rpy[0], rpy[1], rpy[2] + rng.normal(0, 0.03)),
+                                 np.diag([64.0, 64.0, 9.0]), math.radians(4.0))
+                fix = loc.localize(rendered.frame, CAMERA, prior, ortho)
+                if not isinstance(fix, AbsoluteFix):
+                    continue
+                d = fix.position_ned - rendered.pose.position_ned
+                n3.append(float(d @ np.linalg.solve(fix.cov_position, d)))
+                nh.append(float(d[:2] @ np.linalg.solve(fix.cov_position[:2, :2], d[:2])))
+    return np.asarray(n3), np.asarray(nh)
+
+
+@pytest.fixture(scope="module")
+def nees(autzen, vienna):
+    return _nees_samples(autzen, vienna)
+
+
+def test_sift_fix_nees_is_consistent(nees):
+    n3, nh = nees
+    assert len(n3) >= 3 * 4 * FRAMES // 4, f"only {len(n3)} fixes of {4 * FRAMES} frames"
+    assert BAND_3D[0] < n3.mean() < BAND_3D[1], (n3.mean(), np.round(n3, 2))
+    assert BAND_H[0] < nh.mean() < BAND_H[1], (nh.mean(), np.round(nh, 2))
+    # tails: no more than a quarter of the fixes beyond the 99 % bound (χ²(3) 11.34)
+    assert (n3 > 11.34).mean() <= 0.25, np.round(n3, 2)
+
+
+def test_calibration_resolves_per_matcher():
+    cfg = LocalizerConfig()
+    assert cfg.fix_cov_terms("sift") == FIX_COV_CALIBRATION["sift"]
+    assert cfg.fix_cov_terms("litesam") == UNCALIBRATED_FIX_COV  # not measured: conservative
+    assert LocalizerConfig(cov_inflation=2.0).fix_cov_terms("sift") == (2.0, FIX_COV_CALIBRATION["sift"][1])
+    assert LocalizerConfig(sigma_floor_m=0.0).fix_cov_terms("orb")[1] == 0.0
+    with pytest.raises(ConfigError, match="cov_inflation"):
+        LocalizerConfig(cov_inflation=0.0)
+    with pytest.raises(ConfigError, match="sigma_floor_m"):
+        LocalizerConfig(sigma_floor_m=-1.0)
