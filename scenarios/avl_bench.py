@@ -428,7 +428,7 @@ def format_table(report: dict) -> str:
                f"held-out strip N {s['holdout_north_m'][0]:.0f}..{s['holdout_north_m'][1]:.0f} m, {s['agl_m']:g} m AGL, "
                f"effects {s['effects']}") + f", seed {s['seed']}")
     cols = f"{'matcher':<17}{'band':<9}{'offset m':>9}{'hit@5':>7}{'hit@10':>7}{'hit@30':>7}{'RMSE@30':>8}{'wrong':>6}" \
-           f"{'matches':>8}{'t med s':>8}{'t p95 s':>8}{'cpu med':>8}{'windows':>8}"
+           f"{'matches':>8}{'t med s':>8}{'t p95 s':>8}{'cpu med':>8}{'search':>7}{'windows':>8}"
     lines = [head, cols]
     for r in report["rows"]:
         if "error" in r:
@@ -438,7 +438,7 @@ def format_table(report: dict) -> str:
         lines.append(f"{r['matcher']:<17}{r['band']:<9}{r['offset_m'][0]:>4.0f}-{r['offset_m'][1]:<4.0f}"
                      f"{100 * r['hit5']:>7.1f}{100 * r['hit10']:>7.1f}{100 * r['hit30']:>7.1f}{rmse:>8}"
                      f"{100 * r['wrong_fix']:>6.1f}{r['median_matches']:>8.0f}{r['t_median_s']:>8.2f}{r['t_p95_s']:>8.2f}"
-                     f"{r['cpu_median_s']:>8.2f}"
+                     f"{r['cpu_median_s']:>8.2f}{100 * r['searched']:>6.0f}%"
                      f"{r['median_windows']:>8.0f}")
     ok = [r for r in report["rows"] if "error" not in r]
     if ok:
@@ -453,7 +453,7 @@ def format_table(report: dict) -> str:
             lines.append(f"{radius:>9.0f}" + "".join(f"{c:>22}" for c in cells))
     lines.append("hit@X: share of frames with a fix within X m (no fix = miss); wrong: fixes more than 30 m off; "
                  "t: wall time per frame; cpu: process CPU time per frame (all threads); "
-                 "windows: search windows scored (0 = one crop)")
+                 "search: share of frames searched (the rest: one crop); windows: median search windows of those")
     return "\n".join(lines)
 
 
