@@ -115,18 +115,25 @@ def _stream(args: list[str]) -> tuple[object, dict[str, list]]:
     rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
     got: dict[str, list] = {"GPS_INPUT": [], "ODOMETRY": []}
 
+    sender_done = threading.Event()
+
     def listen() -> None:
+        # Keep listening until the sender has finished and the socket has gone quiet: a slow
+        # start (a loaded machine) must not end the listener before the first message.
         while True:
-            msg = rx.recv_match(type=list(got), blocking=True, timeout=1.0)
+            msg = rx.recv_match(type=list(got), blocking=True, timeout=0.5)
             if msg is None:
-                return
+                if sender_done.is_set():
+                    return
+                continue
             got[msg.get_type()].append(msg)
 
     listener = threading.Thread(target=listen, daemon=True)
     listener.start()
     try:
         r = CliRunner().invoke(app, ["mavlink", "--out", f"udpout:127.0.0.1:{port}", *args])
-        listener.join(timeout=10)
+        sender_done.set()
+        listener.join(timeout=30)
     finally:
         rx.close()
     return r, got
