@@ -14,7 +14,6 @@ dead_reckoning = the IMU+baro+heading twin, recording = MCAP). Target: >= 1.5x r
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 from pathlib import Path
@@ -24,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import gtsam  # noqa: E402,F401  (imported so the machine record names its version)
 import jsbsim  # noqa: E402,F401
 
-from benchmarks.machine import machine_info  # noqa: E402
+from benchmarks.machine import machine_info, write_json  # noqa: E402
 from scenarios.loader import load_scenario  # noqa: E402
 from scenarios.report import compute_metrics  # noqa: E402
 from scenarios.runner import STAGES, run  # noqa: E402
@@ -85,9 +84,8 @@ def main(argv: list[str] | None = None) -> int:
             verdict = "met" if r["realtime_factor"] >= TARGET_RTF else "MISSED"
             print(f"{r['case']} ({r['matcher']}): {r['realtime_factor']:.2f}x real time, target >= {TARGET_RTF}x: {verdict}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"benchmark": "closed_loop", "machine": info, "target_realtime_factor": TARGET_RTF,
-                                         "results": rows}, indent=2))
+        write_json(args.json, {"benchmark": "closed_loop", "machine": info, "target_realtime_factor": TARGET_RTF,
+                               "results": rows})
     return 0
 
 

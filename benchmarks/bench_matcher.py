@@ -15,7 +15,6 @@ and skips the fine stage, so LiteSAM is also timed with L/4 coarse matches plant
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -29,7 +28,7 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import matcher  # noqa: E402
-from benchmarks.machine import machine_info  # noqa: E402
+from benchmarks.machine import machine_info, write_json  # noqa: E402
 from matcher.litesam.inference import DEFAULT_WEIGHTS, LiteSAMMatcher  # noqa: E402
 from nav.maps import load_map  # noqa: E402
 
@@ -155,9 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\ntarget litesam-opt bf16 384² <= 250 ms and faster than aliked-lightglue: {'met' if ok else 'MISSED'} "
           f"({target['median_ms']:.0f} ms vs aliked {aliked['median_ms'] if aliked else float('nan'):.0f} ms)")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"benchmark": "matcher", "machine": info, "peak_matmul_gflops": peak,
-                                         "results": rows}, indent=2))
+        write_json(args.json, {"benchmark": "matcher", "machine": info, "peak_matmul_gflops": peak, "results": rows})
     return 0
 
 

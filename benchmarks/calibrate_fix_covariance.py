@@ -35,7 +35,6 @@ georeferencing error is in them (a real map's error belongs in `sigma_floor_m`).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -46,7 +45,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.machine import machine_info  # noqa: E402
+from benchmarks.machine import machine_info, write_json  # noqa: E402
 
 CHI2_95 = {2: 5.991, 3: 7.815}
 INFLATIONS = (0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
@@ -218,8 +217,7 @@ def main(argv: list[str] | None = None) -> dict:
     result["table"] = table(rows)
     print(result["table"])
     if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(result, indent=2, default=str) + "\n")
+        write_json(a.json, result)
     return result
 
 

@@ -8,13 +8,12 @@ the localizer's success rate within 5 m on rendered frames. Same code as `orthon
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.machine import machine_info  # noqa: E402
+from benchmarks.machine import machine_info, write_json  # noqa: E402
 from scenarios.matcher_eval import DEFAULT_MATCHERS, run_eval  # noqa: E402
 
 
@@ -40,8 +39,7 @@ def main(argv: list[str] | None = None) -> dict:
     result["machine"] = machine_info()
     print(result["table"])
     if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(result, indent=2, default=str) + "\n")
+        write_json(a.json, result)
     return result
 
 

@@ -43,3 +43,12 @@ def machine_info() -> dict:
         if mod is not None:
             info[name] = getattr(mod, "__version__", "unknown")
     return info
+
+
+def write_json(path, payload: dict) -> None:
+    """Write a benchmark's results (with its machine record) to `path`, creating folders."""
+    import json
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2, default=str) + "\n")
