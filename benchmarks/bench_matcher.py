@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import matcher  # noqa: E402
 from benchmarks.machine import machine_info, write_json  # noqa: E402
-from matcher.litesam.inference import DEFAULT_WEIGHTS, LiteSAMMatcher  # noqa: E402
+from matcher.litesam.inference import DEFAULT_WEIGHTS, LiteSAMMatcher, _bf16_supported  # noqa: E402
 from nav.maps import load_map  # noqa: E402
 
 SIZES = (256, 384, 512)
@@ -110,10 +110,14 @@ def main(argv: list[str] | None = None) -> int:
     cv2.setNumThreads(args.threads)
     weights = DEFAULT_WEIGHTS if DEFAULT_WEIGHTS.is_file() else "random"
 
-    peak = {"fp32": peak_matmul_gflops(torch.float32), "bf16": peak_matmul_gflops(torch.bfloat16)}
+    # bf16 only where the CPU has it (AVX512-BF16/AMX): elsewhere torch emulates it ~100x
+    # slower than fp32, which says nothing about the model (the matcher refuses it there too).
+    bf16 = _bf16_supported(torch.device("cpu"))
+    precisions = ("fp32", "bf16") if bf16 else ("fp32",)
+    peak = {prec: peak_matmul_gflops(getattr(torch, {"fp32": "float32", "bf16": "bfloat16"}[prec])) for prec in precisions}
     rows = []
     litesams = {(mode, prec): LiteSAMMatcher(weights=weights, mode=mode, precision=prec)
-                for mode in ("full", "opt") for prec in ("fp32", "bf16")}
+                for mode in ("full", "opt") for prec in precisions}
     n_params = sum(p.numel() for p in litesams[("full", "fp32")].model.parameters())
     others = {name: matcher.load(name) for name in ("sift", "orb") + (() if args.no_aliked else ("aliked-lightglue",))}
     for size in SIZES:
@@ -140,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
 
     info = machine_info()
     print(f"machine: {info['cpu_model']}, {info['cpus_usable']} usable cores, torch {info['torch']} "
-          f"({info['torch_threads']} threads); peak matmul fp32 {peak['fp32']:.0f} / bf16 {peak['bf16']:.0f} GFLOP/s")
+          f"({info['torch_threads']} threads); peak matmul " + " / ".join(f"{k} {v:.0f}" for k, v in peak.items())
+          + " GFLOP/s" + ("" if bf16 else "; bf16: not supported by this CPU (no AVX512-BF16/AMX), fp32 only"))
     print(f"litesam weights: {weights if weights == 'random' else weights.name}; params {n_params:,}")
     print(f"{'matcher':<17} {'prec':<5} {'size':>4} {'median ms':>10} {'match() ms':>11} {'GFLOP':>7} {'floor ms':>9} {'x floor':>8}")
     for r in rows:
@@ -148,13 +153,18 @@ def main(argv: list[str] | None = None) -> int:
         fl = f"{r['floor_ms']:.1f}" if r["floor_ms"] else "-"
         x = f"{r['latency_over_floor']:.1f}" if r["latency_over_floor"] else "-"
         print(f"{r['matcher']:<17} {r['precision']:<5} {r['size']:>4} {r['median_ms']:>10.1f} {r['median_ms_match_call']:>11.1f} {g:>7} {fl:>9} {x:>8}")
-    target = next(r for r in rows if r["matcher"] == "litesam-opt" and r["precision"] == "bf16" and r["size"] == 384)
+    best = "bf16" if bf16 else "fp32"
+    target = next(r for r in rows if r["matcher"] == "litesam-opt" and r["precision"] == best and r["size"] == 384)
     aliked = next((r for r in rows if r["matcher"] == "aliked-lightglue" and r["size"] == 384), None)
     ok = target["median_ms"] <= 250 and (aliked is None or target["median_ms"] < aliked["median_ms"])
-    print(f"\ntarget litesam-opt bf16 384² <= 250 ms and faster than aliked-lightglue: {'met' if ok else 'MISSED'} "
+    print(f"\ntarget litesam-opt bf16 384² <= 250 ms and faster than aliked-lightglue"
+          f"{'' if bf16 else ' (this CPU has no bf16: measured in fp32)'}: {'met' if ok else 'MISSED'} "
           f"({target['median_ms']:.0f} ms vs aliked {aliked['median_ms'] if aliked else float('nan'):.0f} ms)")
     if args.json:
-        write_json(args.json, {"benchmark": "matcher", "machine": info, "peak_matmul_gflops": peak, "results": rows})
+        write_json(args.json, {"benchmark": "matcher", "machine": info, "peak_matmul_gflops": peak, "bf16_supported": bf16,
+                               "target": {"precision": best, "median_ms": target["median_ms"],
+                                          "aliked_ms": aliked["median_ms"] if aliked else None, "met": ok},
+                               "results": rows})
     return 0
 
 
