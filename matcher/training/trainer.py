@@ -329,15 +329,15 @@ class Trainer:
             return model
         path = Path(init)
         if path.suffix == ".pt":
-            state = load_checkpoint(path)
-            model.load_state_dict(state["ema"]["model"])
+            weights = load_checkpoint(path)["ema"]["model"]
+            if is_deploy_state(weights):
+                model.eval().reparameterize()
+            model.load_state_dict(weights)
             return model
-        meta_model = LiteSAM(DEFAULT_CONFIG)
-        load_weights(meta_model, path)
-        if meta_model.is_reparameterized:
-            raise WeightsError(f"train.init: {path} holds deploy (reparameterized) weights; fine-tuning needs "
-                               "train-time weights (a training checkpoint .pt or a train-state safetensors)")
-        return meta_model
+        # A deploy file (the shipped weights) trains in its folded form: each backbone block is
+        # one conv + bias, the same function the file describes, so training continues exactly
+        # where it stopped (the multi-branch over-parameterization is not recovered).
+        return load_weights(LiteSAM(DEFAULT_CONFIG), path)
 
     def _resume(self) -> None:
         path = self.out_dir / "last.pt"
@@ -506,6 +506,11 @@ def _rounded_fp16(model: LiteSAM) -> LiteSAM:
     return m
 
 
+def is_deploy_state(state: dict) -> bool:
+    """Does a LiteSAM state dict hold the folded (reparameterized) backbone?"""
+    return any(".fused." in k for k in state)
+
+
 def export_weights(checkpoint: str | Path, out_path: str | Path, *, use_ema: bool = True, fp16: bool | None = None,
                    check_pairs: int = 8, max_auc_drop: float = 0.01) -> dict:
     """Deploy weights from a training checkpoint: EMA (default), reparameterized, stored in
@@ -517,7 +522,10 @@ def export_weights(checkpoint: str | Path, out_path: str | Path, *, use_ema: boo
     state = load_checkpoint(ckpt_path)
     cfg = config_from_dict(state["config"], f"{ckpt_path} config")
     model = LiteSAM(LiteSAMConfig.from_dict(state["model_config"]))
-    model.load_state_dict(state["ema"]["model"] if use_ema else state["model"])
+    weights = state["ema"]["model"] if use_ema else state["model"]
+    if is_deploy_state(weights):  # a run fine-tuned from deploy weights trains folded
+        model.eval().reparameterize()
+    model.load_state_dict(weights)
     model.eval().reparameterize()
     device = torch.device("cpu")
 

@@ -162,3 +162,20 @@ def test_export_writes_checked_weights(one_step, tmp_path):
     path.write_bytes(bytes(raw))
     with pytest.raises(WeightsError, match="sha256"):
         build_litesam(path)
+
+
+def test_training_continues_from_deploy_weights(one_step, tmp_path):
+    """The shipped (folded) weights are a valid `train.init`: the run starts from exactly that
+    function, trains, checkpoints and exports again."""
+    deploy = tmp_path / "deploy.safetensors"
+    export_weights(one_step[0] / "last.pt", deploy, fp16=False, check_pairs=1)
+    trainer = Trainer(_cfg(init=str(deploy)), tmp_path / "ft")
+    assert trainer.model.is_reparameterized
+    ref = build_litesam(deploy).state_dict()
+    assert all(torch.equal(v, ref[k]) for k, v in trainer.model.state_dict().items())
+    s = trainer.run(max_steps=1)
+    assert s.step == 1 and math.isfinite(s.last_loss["loss"])
+    moved = [k for k, v in trainer.model.state_dict().items() if v.is_floating_point() and not torch.equal(v, ref[k])]
+    assert any(".fused." in k for k in moved)  # the folded backbone itself is trained
+    sc = export_weights(tmp_path / "ft" / "last.pt", tmp_path / "again.safetensors", check_pairs=1)
+    assert sc["step"] == 1 and build_litesam(tmp_path / "again.safetensors").is_reparameterized
