@@ -171,7 +171,12 @@ class AbsoluteFix:
 
     `t` is the capture time of the frame it came from; `t_arrival` when the estimator may see it
     (capture + processing latency). `position_ned` is the camera's position, `cov_position` its
-    NED covariance (m²). The diagnostics say how the fix was made."""
+    NED covariance (m²). The diagnostics say how the fix was made.
+
+    `prior_sigma_m` > 0 marks a relocalization fix searched around a prior WIDER than the
+    estimator's own covariance (the estimator went too long without a fix, so its covariance
+    is not to be trusted): the estimator widens its horizontal position uncertainty to at least
+    this 1σ before gating and fusing the fix (see nav.estimators.fusion). 0: an ordinary fix."""
 
     t: float
     position_ned: np.ndarray
@@ -181,12 +186,16 @@ class AbsoluteFix:
     n_matches: int = 0
     n_inliers: int = 0
     score: float = 0.0
+    prior_sigma_m: float = 0.0
 
     def __post_init__(self) -> None:
         _time(self)
         _time(self, "t_arrival")
         _vec(self, "position_ned")
         _mat(self, "cov_position")
+        _scalar(self, "prior_sigma_m")
+        if self.prior_sigma_m < 0:
+            raise MeasurementError(f"AbsoluteFix.prior_sigma_m: expected >= 0 (0: an ordinary fix), got {self.prior_sigma_m}")
         if self.t_arrival < self.t:
             raise MeasurementError(f"AbsoluteFix.t_arrival ({self.t_arrival}) is before its capture time t ({self.t})")
 

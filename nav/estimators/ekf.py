@@ -35,12 +35,13 @@ class EkfBackend(Backend):
         self.mech = mech
         self.t = init.t
         self.s = init.state.copy()
-        self.b = 0.0  # barometer bias (m)
+        self.b = float(init.baro_bias)  # barometer bias (m)
         self.kf = KalmanFilter(dim_x=_N, dim_z=1)
         self.kf.x = np.zeros((_N, 1))
         self.kf.P = np.zeros((_N, _N))
         self.kf.P[:BARO_BIAS, :BARO_BIAS] = init.cov
-        self.kf.P[BARO_BIAS, BARO_BIAS] = cfg.baro_bias_sigma_m**2
+        baro_sigma = init.baro_bias_sigma_m if init.baro_bias_sigma_m is not None else cfg.baro_bias_sigma_m
+        self.kf.P[BARO_BIAS, BARO_BIAS] = baro_sigma**2
         self.version = 0
         self._steps = 0
 

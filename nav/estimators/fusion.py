@@ -10,10 +10,20 @@ buffered samples up to t (cached, so a call per IMU sample costs one step).
 A backend implements the `Backend` protocol; any exception it raises (a GTSAM
 RuntimeError, a LinAlgError) turns the estimator `failed` with the message, it never
 escapes `push` or `estimate`.
+
+Relocalization fixes (`AbsoluteFix.prior_sigma_m` > 0) go through the same chi-square gate as
+any fix, but against the covariance widened to that 1σ horizontally: after a long time without
+a fix the estimator's own covariance can be far too small (unmodelled drift), so a correct fix
+hundreds of metres from it would be gated out and the estimator could never recover. The gate
+still rejects a fix outside the widened region. Only when the fix passes does the widening
+take effect: the backend is restarted from its prediction at the fix time with the widened
+covariance (process noise for the drift it did not model; the barometer bias is carried over),
+then the fix is fused as usual (`widenings` lists each (t, sigma)).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import itertools
 import math
@@ -76,6 +86,10 @@ class Backend(Predictor):
         """Barometer bias estimate and its 1-sigma (m); NaN sigma when not modelled."""
         return 0.0, math.nan
 
+    def take_pending(self, old: Backend) -> None:
+        """Adopt what `old` accepted but has not yet put into its estimate (a restart at the
+        same time and nominal state); nothing to adopt by default."""
+
 
 class FusionEstimator(Estimator):
     """Shared engine; subclasses only build their backend."""
@@ -102,6 +116,7 @@ class FusionEstimator(Estimator):
         self._head_version = -1
         self._last_good: tuple[NominalState, np.ndarray] | None = None
         self._aligner = GpsAligner(config.init, config) if not isinstance(config.init, PriorInit) else None
+        self.widenings: list[tuple[float, float]] = []  # (t, horizontal 1σ) of relocalization restarts
         if isinstance(config.init, PriorInit) and config.init.t is not None:
             self._start(from_prior(config.init, config.init.t, config))
 
@@ -284,8 +299,11 @@ class FusionEstimator(Estimator):
             else:
                 self.log.reject(m.t, m.kind, base.NOT_INITIALIZED, f"{m.kind} at t={m.t:.3f} arrived before initialization")
             return
+        delta = None
         try:
             inn = self._backend.innovation(m)
+            if m.prior_sigma > 0:
+                inn, delta = self._widened(inn, m.prior_sigma)
         except Rejected as r:
             self.log.reject(m.t, m.kind, r.code, r.message)
             return
@@ -294,10 +312,16 @@ class FusionEstimator(Estimator):
             return
         threshold = gate_threshold(self.cfg.gate.probability, inn.dof)
         if not inn.nis <= threshold:
+            widened = f" (covariance widened to {m.prior_sigma:.0f} m)" if delta is not None else ""
             self.log.reject(m.t, m.kind, base.GATE, f"{m.kind} at t={m.t:.3f}: NIS {inn.nis:.1f} above the "
-                                                    f"{self.cfg.gate.probability} gate {threshold:.1f} (dof {inn.dof})")
+                                                    f"{self.cfg.gate.probability} gate {threshold:.1f} (dof {inn.dof})"
+                                                    + widened)
             return
         try:
+            if delta is not None:
+                self._restart_widened(delta)
+                self.widenings.append((m.t, m.prior_sigma))
+                inn = self._backend.innovation(m)
             self._backend.fuse(m, inn)
         except Exception as exc:  # noqa: BLE001
             self._fail(exc)
@@ -306,6 +330,30 @@ class FusionEstimator(Estimator):
         if m.kind in ("fix", "gps"):
             self.log.nis.append(NisRecord(m.t, m.kind, inn.nis, inn.dof))
             self._last_fix_t = max(self._last_fix_t, m.t)
+
+    def _widened(self, inn: Innovation, sigma: float) -> tuple[Innovation, np.ndarray | None]:
+        """The fix's innovation against the prediction with the horizontal position covariance
+        widened to `sigma` (and the 2x2 widening), or unchanged when it is already that wide."""
+        _, p = self._backend.prediction()
+        delta = horizontal_widening(p[:2, :2], sigma)
+        if delta is None:
+            return inn, None
+        s = inn.s.copy()
+        s[:2, :2] += delta
+        return dataclasses.replace(inn, s=s, nis=float(inn.y @ np.linalg.solve(s, inn.y))), delta
+
+    def _restart_widened(self, delta: np.ndarray) -> None:
+        """A new backend at the current one's time and prediction, horizontal position
+        covariance widened by `delta` (m²), barometer bias carried over."""
+        b = self._backend
+        s, p = b.prediction()
+        p = 0.5 * (p + p.T)
+        p[:2, :2] += delta
+        bias, bias_sigma = b.baro_bias()
+        init = InitialState(b.t, s.copy(), p, bias, bias_sigma if math.isfinite(bias_sigma) else None)
+        self._backend = self._make_backend(init)
+        self._backend.take_pending(b)
+        self._head, self._head_version = None, -1
 
     def _predict_at(self, t: float) -> tuple[NominalState, np.ndarray]:
         b = self._backend
@@ -369,6 +417,13 @@ def _safe_time(m) -> float:
 def _horizontal_sigma(p: np.ndarray) -> float:
     """1-sigma of the largest axis of the horizontal error ellipse."""
     return float(np.sqrt(max(np.linalg.eigvalsh(p[:2, :2])[-1], 0.0)))
+
+
+def horizontal_widening(p_h: np.ndarray, sigma: float) -> np.ndarray | None:
+    """The isotropic 2x2 covariance to add to the horizontal block `p_h` (m²) so that every
+    horizontal axis has at least `sigma` (m) 1σ; None when it already has."""
+    add = float(sigma) ** 2 - float(np.linalg.eigvalsh(0.5 * (p_h + p_h.T))[0])
+    return np.eye(2) * add if add > 0 else None
 
 
 def _check_finite(s: NominalState, p: np.ndarray) -> None:

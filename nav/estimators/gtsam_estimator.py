@@ -195,9 +195,10 @@ class GtsamBackend(Backend):
         values.insert(X(0), pose)
         values.insert(V(0), s.v)
         values.insert(B(0), bias)
-        baro_prior = gtsam.noiseModel.Isotropic.Sigma(1, cfg.baro_bias_sigma_m)
-        graph.add(gtsam.PriorFactorVector(Z(0), np.zeros(1), baro_prior))
-        values.insert(Z(0), np.zeros(1))
+        baro_sigma = init.baro_bias_sigma_m if init.baro_bias_sigma_m is not None else cfg.baro_bias_sigma_m
+        baro0 = np.array([float(init.baro_bias)])
+        graph.add(gtsam.PriorFactorVector(Z(0), baro0, gtsam.noiseModel.Isotropic.Sigma(1, baro_sigma)))
+        values.insert(Z(0), baro0)
         self.t = init.t
         self._update(graph, values, 0, init.t)
         self._kf = self._read(0, init.t)
@@ -227,6 +228,13 @@ class GtsamBackend(Backend):
 
     def baro_bias(self) -> tuple[float, float]:
         return self._kf.baro_bias, float(np.sqrt(self._kf.cov[BARO_BIAS, BARO_BIAS]))
+
+    def take_pending(self, old: Backend) -> None:
+        """Baro and heading samples gated since `old`'s last keyframe (innovations against the
+        same nominal state) go into this backend's next keyframe instead."""
+        if isinstance(old, GtsamBackend):
+            for kind, samples in old._aux.items():
+                self._aux[kind].extend(samples)
 
     # -- Backend
     def fuse(self, m: Checked, inn: Innovation) -> None:

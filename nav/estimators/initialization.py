@@ -19,9 +19,14 @@ from nav.rotation import quat_from_euler, quat_to_dcm
 
 @dataclass
 class InitialState:
+    """Time, nominal state, 15x15 covariance (STATE_ORDER) and the barometer bias to start
+    from (its sigma None: EstimatorConfig.baro_bias_sigma_m; a restart carries both over)."""
+
     t: float
     state: NominalState
     cov: np.ndarray
+    baro_bias: float = 0.0
+    baro_bias_sigma_m: float | None = None
 
 
 def _rz(yaw: float) -> np.ndarray:

@@ -42,6 +42,7 @@ class Checked:
     z: np.ndarray  # fix/gps: position (+velocity); baro: [height]; heading: [yaw]; imu: [f, w]
     r: np.ndarray  # measurement covariance (imu: unused, shape (0, 0))
     dt: float = 0.0  # imu only
+    prior_sigma: float = 0.0  # fix only: AbsoluteFix.prior_sigma_m (widen before gating; 0: no)
 
 
 @dataclass(frozen=True)
@@ -133,7 +134,11 @@ def check(m, cfg: EstimatorConfig) -> Checked:
         t_arrival = _time(m, "t_arrival")
         if t_arrival < t:
             raise Rejected(INVALID, f"AbsoluteFix.t_arrival ({t_arrival}) is before its capture time t ({t})")
-        return Checked(kind, t, _array(m, "position_ned", (3,)), _covariance(m, "cov_position", 3, cfg.min_fix_sigma_m))
+        prior_sigma = float(_array(m, "prior_sigma_m", ())) if hasattr(m, "prior_sigma_m") else 0.0
+        if prior_sigma < 0:
+            raise Rejected(INVALID, f"AbsoluteFix.prior_sigma_m: expected >= 0, got {prior_sigma}")
+        return Checked(kind, t, _array(m, "position_ned", (3,)), _covariance(m, "cov_position", 3, cfg.min_fix_sigma_m),
+                       prior_sigma=prior_sigma)
     if kind == "gps":
         z = np.concatenate([_array(m, "position_ned", (3,)), _array(m, "velocity_ned", (3,))])
         r = np.zeros((6, 6))
