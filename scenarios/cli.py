@@ -60,6 +60,9 @@ def _summary(m: dict, out: Path) -> None:
     typer.echo(f"  horizontal RMSE {f(m['rmse_h_m'])} (dead reckoning {f(dr['rmse_h_m'])}), CEP95 {f(m['cep95_m'])}, "
                f"final {f(m['final_err_h_m'])}, NEES {f(m['nees_pos_mean'], '')}")
     typer.echo(f"  fixes accepted {m['fixes_accepted']}/{m['frames']} frames, within 30 m: {f(m['hit_rate_30m'], '')}")
+    if m.get("relocalizations"):
+        typer.echo(f"  relocalizations {m['relocalizations']} ({m['relocalization_successes']} accepted); converged "
+                   f"(< {m['converged_error_m']:g} m to the end) at {f(m['converged_at_s'], 's')}")
     typer.echo(f"  report: {out / 'report.md'}")
 
 

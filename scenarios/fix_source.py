@@ -8,6 +8,11 @@ A `FixSource` turns one camera trigger into a `FixAttempt`: an `AbsoluteFix` (ca
 - `OracleFixSource`: the true camera centre plus Gaussian noise (its own stream,
   "fix_source.oracle"), for isolating fusion from matching.
 
+`RelocalizationPolicy` (scenario `[relocalization]`, matcher source only) turns the estimator's
+relocalization signal into the prior the localizer searches around: after a fix timeout the
+estimate's horizontal covariance is widened to the search sigma, and the fix made from it says
+so (`AbsoluteFix.prior_sigma_m`), so that the estimator's gate is widened the same way.
+
 `FaultInjector` then applies the scenario's faults to every attempt, whatever its source:
 dropouts (per-fix probability, fixed windows, random bursts), outliers, a constant bias and
 extra latency. Each fault has its own named stream and draws the same numbers for every
@@ -27,6 +32,7 @@ from matcher.localizer import Localizer, NavPrior, Rejection
 from matcher.overlay import draw_matches
 from nav.camera import PinholeCamera, camera_pose
 from nav.errors import ConfigError
+from nav.estimators import Estimator, horizontal_widening
 from nav.messages import AbsoluteFix, CameraFrame, EstimatorStatus, NavEstimate, TruthState
 from nav.orthomap import OrthoMap
 from nav.rng import rng_for
@@ -49,6 +55,8 @@ class FixAttempt:
     timings: dict[str, float] = field(default_factory=dict)
     fault: str = ""
     overlay: np.ndarray | None = None  # match picture (RGB) when the source was asked for one
+    searched: bool = False  # the localizer searched the prior's region (matcher.relocalize)
+    search_windows: int = 0  # windows it scored
 
 
 class FixSource(ABC):
@@ -85,10 +93,73 @@ class MatcherFixSource(FixSource):
         overlay = None
         if self.make_overlays and result.matches is not None and result.crop is not None:
             overlay = draw_matches(frame.gray, result.crop.image, *result.matches)
+        search = {"searched": result.search is not None,
+                  "search_windows": len(result.search.windows) if result.search is not None else 0}
         if isinstance(out, Rejection):
             return FixAttempt(t, None, str(out.reason.value), out.detail, out.n_matches, out.n_inliers, result.timings,
-                              overlay=overlay)
-        return FixAttempt(t, out, "", "", out.n_matches, out.n_inliers, result.timings, overlay=overlay)
+                              overlay=overlay, **search)
+        return FixAttempt(t, out, "", "", out.n_matches, out.n_inliers, result.timings, overlay=overlay, **search)
+
+
+@dataclass(frozen=True)
+class RelocalizationRequest:
+    """The estimator asked for a relocalization at `t`: why (its reason), the prior the
+    localizer gets (the estimate, covariance widened when `widened`) and its horizontal 1σ."""
+
+    t: float
+    reason: str
+    prior: NavEstimate
+    sigma_m: float
+    widened: bool
+
+
+class RelocalizationPolicy:
+    """When the estimator signals (`Estimator.relocalization`), hand the localizer a prior that
+    reflects the real uncertainty: after `fix_timeout_s` without a fix, the estimate's
+    horizontal covariance widened to at least `search_sigma_m` (1σ); when its sigma itself is
+    what outgrew the crop, the estimate as it is (its covariance already says so)."""
+
+    def __init__(self, search_sigma_m: float, fix_timeout_s: float) -> None:
+        self.search_sigma_m = positive(search_sigma_m, "relocalization.search_sigma_m", ConfigError)
+        self.fix_timeout_s = positive(fix_timeout_s, "estimator.fix_timeout_s", ConfigError)
+
+    def request(self, estimator: Estimator, t: float, estimate: NavEstimate) -> RelocalizationRequest | None:
+        """The request for the camera trigger at `t` (`estimate`: the estimator's at `t`), or
+        None when the estimator does not ask for one (or has no usable state)."""
+        if estimate.status == EstimatorStatus.FAILED:
+            return None
+        signal = estimator.relocalization(t)
+        if not signal.needed:
+            return None
+        cov = estimate.covariance
+        delta = None
+        if signal.seconds_since_fix > self.fix_timeout_s:
+            delta = horizontal_widening(cov[:2, :2], self.search_sigma_m)
+        if delta is not None:
+            cov = cov.copy()
+            cov[:2, :2] += delta
+            estimate = dataclasses.replace(estimate, covariance=cov)
+        sigma = float(np.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])[-1], 0.0)))
+        return RelocalizationRequest(t, signal.reason, estimate, sigma, delta is not None)
+
+    @staticmethod
+    def stamp(attempt: FixAttempt, request: RelocalizationRequest | None) -> FixAttempt:
+        """Mark a fix made from a widened prior with that prior's sigma (the estimator widens
+        its gate to it); other attempts pass unchanged."""
+        if request is None or not request.widened or attempt.fix is None:
+            return attempt
+        return dataclasses.replace(attempt, fix=dataclasses.replace(attempt.fix, prior_sigma_m=request.sigma_m))
+
+
+def relocalization_event(attempt: FixAttempt, request: RelocalizationRequest | None) -> dict | None:
+    """The "relocalization" event of a camera trigger (None when it was no relocalization
+    attempt: the estimator did not ask and the localizer did not search)."""
+    if request is None and not attempt.searched:
+        return None
+    return {"trigger": request.reason if request is not None else "", "widened": bool(request and request.widened),
+            "prior_sigma_m": request.sigma_m if request is not None else None, "searched": attempt.searched,
+            "search_windows": attempt.search_windows, "outcome": attempt.reason or "fix", "detail": attempt.detail,
+            "fault": attempt.fault}
 
 
 class OracleFixSource(FixSource):

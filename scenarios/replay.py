@@ -48,6 +48,7 @@ from logs.schemas import from_record
 from nav.camera import camera_pose
 from nav.errors import ConfigError, LogError
 from nav.messages import AbsoluteFix, BaroSample, CameraFrame, GpsFix, HeadingSample, ImuSample, TruthState
+from scenarios.fix_source import RelocalizationPolicy, relocalization_event
 from scenarios.loader import parse_override, scenario_from_dict
 from scenarios.runner import STAGES, FixRecord, FrameRecord, RunResult, Track, refused_outcome, settle_fixes
 from scenarios.schema import Scenario
@@ -56,7 +57,7 @@ from scenarios.world import build_world
 # --set keys a replay may change: what the estimator is and how it is tuned, and (with
 # --rematch) the matcher. Anything else would describe a different flight than the recorded one.
 REPLAY_SECTIONS = ("estimator",)
-REMATCH_SECTIONS = ("estimator", "matcher", "fix_source", "faults")
+REMATCH_SECTIONS = ("estimator", "matcher", "fix_source", "faults", "relocalization")
 _MEASUREMENTS = (ImuSample, GpsFix, BaroSample, HeadingSample)
 
 Progress = Callable[[float, float], None]
@@ -136,6 +137,9 @@ class _Replay:
         self._step_t = -math.inf
         self.fix_source = world.fix_source() if rematch else None
         self.faults = world.faults() if rematch else None
+        self.reloc = world.relocalization() if rematch else None
+        # Camera triggers the live run recorded as relocalization attempts (a plain replay flags them).
+        self.reloc_times = {e.t for e in flight.events if e.kind == "relocalization"}
         if rematch and (not flight.camera or self.s.record.camera_every_n != 1):
             raise LogError(f"{flight.path}: --rematch needs every camera frame, and the recording has "
                            f"{len(flight.camera)} (recorded with record.camera_every_n = {self.s.record.camera_every_n}; "
@@ -244,9 +248,10 @@ class _Replay:
         times = [x.t for x in self.flight.truth]
         return np.array([np.interp(t, times, self._centres[:, i]) for i in range(3)])
 
-    def _fix_record(self, fix: AbsoluteFix, fault: str = "") -> None:
+    def _fix_record(self, fix: AbsoluteFix, fault: str = "", relocalization: bool | None = None) -> None:
+        reloc = fix.t in self.reloc_times if relocalization is None else relocalization
         self.fixes.append(FixRecord(fix.t, fix.t_arrival, fix.position_ned, fix.cov_position,
-                                    self._truth_centre(fix.t), fault))
+                                    self._truth_centre(fix.t), fault, relocalization=reloc))
 
     def _frames_from_records(self) -> None:
         where = f"{self.flight.path}: run_end event's pending_fixes"
@@ -254,13 +259,13 @@ class _Replay:
         for fix in pending:  # made live, never delivered before the run ended
             self._fix_record(fix)
         for fix in [*self.flight.fixes, *pending]:
-            self.frames.append(FrameRecord(fix.t, "", "", fix.n_matches, fix.n_inliers, "", 0.0))
+            self.frames.append(FrameRecord(fix.t, "", "", fix.n_matches, fix.n_inliers, "", 0.0, fix.t in self.reloc_times))
             self._count("frames")
         for r in self.flight.rejections:
             if r.reason.startswith("fix:"):
                 d = r.detail
                 self.frames.append(FrameRecord(r.t, r.reason[4:], d.get("detail", ""), d.get("n_matches", 0),
-                                               d.get("n_inliers", 0), d.get("fault", ""), 0.0))
+                                               d.get("n_inliers", 0), d.get("fault", ""), 0.0, r.t in self.reloc_times))
                 self._count("frames")
 
     def _camera(self, frame: CameraFrame) -> None:
@@ -270,14 +275,18 @@ class _Replay:
         if truth is None:
             raise LogError(f"{self.flight.path}: no truth sample at camera frame t={t!r} (needed to score fixes)")
         a = time.perf_counter()
-        attempt = self.faults.apply(self.fix_source.attempt(t, self.est.estimate(t), frame, truth))
+        prior = self.est.estimate(t)
+        request = self.reloc.request(self.est, t, prior) if self.reloc is not None else None
+        attempt = self.fix_source.attempt(t, request.prior if request is not None else prior, frame, truth)
+        attempt = self.faults.apply(RelocalizationPolicy.stamp(attempt, request))
         spent = time.perf_counter() - a
         self.timers["matcher"] += spent
         self._count("frames")
+        reloc = relocalization_event(attempt, request) is not None
         self.frames.append(FrameRecord(t, attempt.reason, attempt.detail, attempt.n_matches, attempt.n_inliers,
-                                       attempt.fault, spent))
+                                       attempt.fault, spent, reloc))
         if attempt.fix is not None:
-            self._fix_record(attempt.fix, attempt.fault)
+            self._fix_record(attempt.fix, attempt.fault, reloc)
             heapq.heappush(self.queue, (attempt.fix.t_arrival, next(self._seq), attempt.fix, len(self.fixes) - 1))
 
     def _sample(self, truth: TruthState) -> None:

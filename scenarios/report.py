@@ -5,8 +5,14 @@ figures are scored over the GPS-denied epochs (or the whole run when nothing is 
 the estimates sampled at `record.rate_hz`; `dead_reckoning` holds the same figures for the
 IMU+baro+heading twin of the same flight (GPS while available, never a fix). Fix figures
 (`fix_accept_rate`, `hit_rate_30m`, `rmse_at_30m`) count the camera frames captured in the
-scored epochs. Plots use matplotlib's Agg backend; the rerun recording is written headless
-when rerun-sdk is installed.
+scored epochs. `converged_at_s` is the first time after which the horizontal error of the
+estimate stays below `CONVERGED_ERROR_M` for the rest of the run (whole run, not only the scored
+epochs: a kidnapped start is judged from take-off; null if it never settles), and
+`rmse_h_after_convergence_m` the RMSE over the scored epochs from then on. Relocalization
+figures count the camera frames that were relocalization attempts (the estimator asked for one,
+or the localizer searched), the fixes they made and those the estimator accepted.
+Plots use matplotlib's Agg backend; the rerun recording is written headless when rerun-sdk is
+installed.
 """
 
 from __future__ import annotations
@@ -19,10 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from nav.errors import MetricsError
-from nav.metrics import chi2_band, denial_growth, error_stats, hit_rate, nees
+from nav.metrics import chi2_band, denial_growth, error_stats, hit_rate, nees, reconvergence_time
 from scenarios.runner import STAGES, RunResult
 
 HIT_RADIUS_M = 30.0
+CONVERGED_ERROR_M = 10.0  # "fix-level accuracy": well above a fix's metre, far below a search's region
 # Keys whose values depend on the machine, not on the scenario and seed.
 TIMING_KEYS = ("realtime_factor", "wall_s", "setup_s", "stage_seconds", "stage_share", "matcher_ms_median")
 
@@ -56,6 +63,27 @@ def _errors(est: np.ndarray, cov: np.ndarray, truth: np.ndarray, mask: np.ndarra
     return out
 
 
+def converged_at(r: RunResult, threshold_m: float = CONVERGED_ERROR_M) -> float | None:
+    """Scenario time from which the horizontal error stays below `threshold_m` to the end of
+    the record (epochs without an estimate count as not converged); None if it never does."""
+    ok = _finite_rows(r.estimate)
+    if not ok.any() or not ok[-1]:
+        return None
+    missing = np.nonzero(~ok)[0]
+    start = int(missing[-1]) + 1 if len(missing) else 0  # after the last epoch without an estimate
+    t, est, truth = r.t[start:], r.estimate[start:], r.truth[start:]
+    since = reconvergence_time(t, est, truth, float(t[0]), threshold_m)
+    return None if since is None else float(t[0] + since)
+
+
+def relocalization_figures(r: RunResult) -> dict:
+    """Relocalization attempts, the fixes they made, and those the estimator accepted."""
+    attempts = [f for f in r.frames if f.relocalization]
+    return {"relocalizations": len(attempts), "relocalization_fixes": sum(not f.reason for f in attempts),
+            "relocalization_successes": sum(f.relocalization and f.outcome == "accepted" for f in r.fixes),
+            "relocalization_outcomes": dict(sorted(Counter(f.reason or "fix" for f in attempts).items()))}
+
+
 def scored_mask(r: RunResult) -> tuple[np.ndarray, str]:
     if r.denial:
         return _in_windows(r.t, r.denial), "gps_denied"
@@ -67,6 +95,7 @@ def compute_metrics(r: RunResult) -> dict:
     s = r.scenario
     mask, scored = scored_mask(r)
     main = _errors(r.estimate, r.estimate_cov, r.truth, mask)
+    converged = converged_at(r)
     dr = _errors(r.dead_reckoning, r.dead_reckoning_cov, r.truth, mask)
     dr["growth_rate_mps"] = None  # least-squares slope of the error over the first denial window
     first = _in_windows(r.t, r.denial[:1]) & _finite_rows(r.dead_reckoning) if r.denial else np.zeros(0, bool)
@@ -89,6 +118,9 @@ def compute_metrics(r: RunResult) -> dict:
         "matcher": s.matcher.registry_name if s.fix_source.kind == "matcher" else None,
         "estimator": s.estimator.name, "autopilot_on_estimate_from_s": r.on_estimate_from,
         **main,
+        "converged_at_s": converged, "converged_error_m": CONVERGED_ERROR_M,
+        "rmse_h_after_convergence_m": _errors(r.estimate, r.estimate_cov, r.truth, mask & (r.t >= converged))["rmse_h_m"]
+        if converged is not None else None,
         "nis_fix_mean": float(np.mean(nis)) if nis else None,
         "frames": frames_scored, "fixes_made": len(fixes), "fixes_accepted": len(accepted),
         "fix_accept_rate": len(accepted) / frames_scored if frames_scored else None,
@@ -98,6 +130,7 @@ def compute_metrics(r: RunResult) -> dict:
         "frame_outcomes": dict(sorted(Counter(f.reason or "fix" for f in r.frames).items())),
         "fix_outcomes": dict(sorted(Counter(f.outcome.split(":")[0] for f in r.fixes).items())),
         "faults_injected": dict(sorted(Counter(f.fault for f in r.frames if f.fault).items())),
+        **relocalization_figures(r),
         "estimator_log": r.estimator_log,
         "counts": r.counts,
         "realtime_factor": r.realtime_factor, "wall_s": r.wall_s, "setup_s": r.setup_s,
@@ -274,12 +307,18 @@ def report_markdown(r: RunResult, metrics: dict, plots: dict[str, str]) -> str:
         "| figure | estimate | dead reckoning |", "|---|---|---|",
         *[f"| {label} | {_fmt(metrics[k])} | {_fmt(d[k])} |" for label, k in rows],
         f"| error growth in the first denial (m/s) | – | {_fmt(d['growth_rate_mps'], 3)} |", "",
+        f"- converged (horizontal error below {metrics['converged_error_m']:g} m from then to the end): "
+        + (f"**at {metrics['converged_at_s']:.1f} s**; horizontal RMSE from then on "
+           f"{_fmt(metrics['rmse_h_after_convergence_m'])} m" if metrics["converged_at_s"] is not None else "**never**"), "",
         "## Fixes", "",
         f"- frames in the scored epochs: {metrics['frames']}; fixes made: {metrics['fixes_made']}; accepted by the "
         f"estimator: {metrics['fixes_accepted']} (accept rate {_fmt(metrics['fix_accept_rate'])})",
         f"- fixes within {HIT_RADIUS_M:.0f} m of the truth: {_fmt(metrics['hit_rate_30m'])}; their RMSE "
         f"{_fmt(metrics['rmse_at_30m'])} m; NIS mean of accepted fixes {_fmt(metrics['nis_fix_mean'])} (3 = consistent)",
         f"- frame outcomes (whole run): {metrics['frame_outcomes']}; injected faults: {metrics['faults_injected'] or 'none'}",
+        f"- relocalization attempts (whole run): {metrics['relocalizations']}; fixes made: "
+        f"{metrics['relocalization_fixes']}; accepted by the estimator: {metrics['relocalization_successes']}"
+        + (f"; outcomes {metrics['relocalization_outcomes']}" if metrics["relocalizations"] else ""),
         f"- median localization time: {_fmt(metrics['matcher_ms_median'], 0)} ms", "",
         "## Where the time goes", "",
         "| stage | s | share of the loop |", "|---|---|---|",

@@ -5,7 +5,11 @@
 and into a dead-reckoning twin (the same estimator, same measurements, but never a fix), and
 records it. At each camera trigger (1 Hz) the frame is rendered from the truth, localized
 around the estimate at capture time, passed through the fault injector and queued; a fix
-reaches the estimator when its arrival time comes. The autopilot flies on the truth until GPS
+reaches the estimator when its arrival time comes. When the estimator asks for a
+relocalization and `[relocalization]` is enabled, the prior is the one the
+`RelocalizationPolicy` hands out (widened after a fix timeout); every relocalization attempt
+(that, or a frame the localizer searched for by itself) is flagged in its `FrameRecord` /
+`FixRecord` and recorded as a "relocalization" event. The autopilot flies on the truth until GPS
 is first denied and on the estimate from then on (`NavInput.from_estimate`: the estimated
 state, the latest gyro reading minus the estimated bias, and the pitot's true airspeed).
 
@@ -38,7 +42,7 @@ from nav.errors import MapError, SimError
 from nav.estimators import Estimator
 from nav.messages import AbsoluteFix, EstimatorStatus, ImuSample, NavEstimate, TruthState
 from nav.maps import MAPS_DIR, map_meta, shipped_maps
-from scenarios.fix_source import FixAttempt
+from scenarios.fix_source import FixAttempt, RelocalizationPolicy, relocalization_event
 from scenarios.schema import Scenario
 from scenarios.world import World, build_world
 from sim.autopilot import NavInput
@@ -93,6 +97,7 @@ class FixRecord:
     fault: str = ""
     outcome: str = "pending"  # accepted | rejected:<code> | pending (never reached the fused horizon)
     nis: float | None = None
+    relocalization: bool = False  # made by a relocalization attempt
 
 
 @dataclass(frozen=True)
@@ -106,6 +111,7 @@ class FrameRecord:
     n_inliers: int
     fault: str
     localize_s: float
+    relocalization: bool = False  # the estimator asked for a relocalization, or the localizer searched
 
 
 @dataclass
@@ -190,6 +196,7 @@ class _Loop:
         self.est: Estimator = world.estimator(config)
         self.dr: Estimator = world.estimator(config)
         self.fix_source = world.fix_source()
+        self.reloc = world.relocalization()
         self.faults = world.faults()
         self.renderer = world.renderer() if self.fix_source.needs_frame else None
         self.fixed_wing = world.kind == "fixed_wing"
@@ -314,14 +321,19 @@ class _Loop:
             self._record_frame(frame)
         a = time.perf_counter()
         prior = self.est.estimate(t)
+        request = self.reloc.request(self.est, t, prior) if self.reloc is not None else None
         b = time.perf_counter()
-        attempt = self.faults.apply(self.fix_source.attempt(t, prior, frame, truth))
+        attempt = self.fix_source.attempt(t, request.prior if request is not None else prior, frame, truth)
+        attempt = self.faults.apply(RelocalizationPolicy.stamp(attempt, request))
         c = time.perf_counter()
         self.timers["estimator"] += b - a
         self.timers["matcher"] += c - b
         self.counts["frames"] += 1
+        event = relocalization_event(attempt, request)
         self.frames.append(FrameRecord(t, attempt.reason, attempt.detail, attempt.n_matches, attempt.n_inliers,
-                                       attempt.fault, c - b))
+                                       attempt.fault, c - b, event is not None))
+        if event is not None:
+            self._event(t, "relocalization", {**event, "localize_s": c - b})  # wall time: not in the metrics
         if attempt.overlay is not None and self.recorder is not None:
             d = time.perf_counter()
             self.recorder.write_overlay(t, attempt.overlay)
@@ -332,7 +344,7 @@ class _Loop:
         fix = attempt.fix
         truth_centre = camera_pose(self.world.camera, truth.position_ned, truth.attitude).position_ned
         self.fixes.append(FixRecord(fix.t, fix.t_arrival, fix.position_ned, fix.cov_position, truth_centre,
-                                    attempt.fault))
+                                    attempt.fault, relocalization=event is not None))
         heapq.heappush(self.queue, (fix.t_arrival, next(self._seq), fix, len(self.fixes) - 1))
 
     def _deliver(self, fix: AbsoluteFix, index: int) -> None:

@@ -24,6 +24,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field
 
 import matcher as matcher_registry
 from matcher.localizer import LocalizerConfig
+from matcher.relocalize import RelocalizerConfig
 from nav.camera import PinholeCamera
 from nav.errors import OrthonavError
 from nav.estimators.base import EstimatorConfig, GateConfig, GpsInit
@@ -399,12 +400,26 @@ class FixSource(Section):
 
 class PriorSection(Section):
     """`init = "prior"`: the estimator starts from the truth plus an error drawn from these
-    1-sigma values (stream "estimator.init") and is told these sigmas."""
+    1-sigma values (stream "estimator.init") and is told these sigmas. `position_sigma_m` is
+    one number or (north, east, down).
 
-    position_sigma_m: Pos = 5.0
+    `horizontal_offset_m`: instead of a drawn horizontal error, put the prior exactly this far
+    from the truth (a kidnapped start), toward `offset_bearing_deg` (clockwise from north) or,
+    unset, a bearing drawn uniformly from the seed (stream "estimator.init.offset"); the
+    vertical error is still drawn. State a `position_sigma_m` that covers it."""
+
+    position_sigma_m: Pos | Annotated[list[Pos], Field(min_length=3, max_length=3)] = 5.0
     velocity_sigma_mps: Pos = 0.5
     attitude_sigma_rad: Annotated[list[Annotated[float, Field(gt=0.0, le=math.pi)]], Field(min_length=3, max_length=3)] = [
         0.02, 0.02, 0.05]
+    horizontal_offset_m: NonNeg | None = None
+    offset_bearing_deg: float | None = None
+
+    @model_validator(mode="after")
+    def _offset(self):
+        if self.offset_bearing_deg is not None and self.horizontal_offset_m is None:
+            raise ValueError("offset_bearing_deg: only applies with horizontal_offset_m")
+        return self
 
 
 _ESTIMATOR_EXCLUDE = ("imu", "init", "gate", "earth_rate_ned")
@@ -435,6 +450,8 @@ class Estimator(_EstimatorBase):  # type: ignore[valid-type,misc]
     def _check(self):
         if self.name != "gtsam" and self.gtsam is not None:
             raise ValueError(f"gtsam: only applies to name = 'gtsam' (this is {self.name!r})")
+        if self.init != "prior" and self.prior.horizontal_offset_m is not None:
+            raise ValueError(f"prior.horizontal_offset_m: only applies with init = 'prior' (this is {self.init!r})")
         try:  # EstimatorConfig's own range checks (imu and init are placeholders here)
             self.config(IMU_PRESETS[DEFAULT_IMU], GpsInit(), self.max_latency_s or 0.0)
         except OrthonavError as exc:
@@ -452,6 +469,27 @@ class Estimator(_EstimatorBase):  # type: ignore[valid-type,misc]
         names = [n for n in _fields_of(EstimatorConfig, _ESTIMATOR_EXCLUDE) if n != "max_latency_s"]
         return build_dataclass(EstimatorConfig, self, names, imu=imu, init=init, max_latency_s=max_latency_s,
                                gate=self.gate.build(GateConfig), earth_rate_ned=earth_rate_ned)
+
+
+SearchSection = component_section("SearchSection", (RelocalizerConfig, ()), doc="matcher.relocalize.RelocalizerConfig.")
+
+
+class Relocalization(Section):
+    """Relocalization in the loop (matcher fix source). The localizer searches by itself
+    whenever the prior's ±nσ region outgrows one crop (`matcher.localizer.relocalize`), with
+    the settings in `search`. With `enabled`, the runner also acts on the estimator's signal
+    (`estimator.fix_timeout_s` without an accepted fix, or a horizontal 1σ above
+    `estimator.max_horizontal_sigma_m`): after a fix timeout the estimator's covariance has
+    outlived its last fix and may be far too small, so the prior handed to the localizer is
+    widened to at least `search_sigma_m` (1σ, horizontal) and the resulting fix carries that
+    sigma (`AbsoluteFix.prior_sigma_m`): the estimator gates it against its covariance widened
+    the same way and, if it passes, adopts the widening (nav.estimators.fusion). Every frame
+    that was a relocalization attempt is counted in metrics.json and recorded as a
+    "relocalization" event."""
+
+    enabled: bool = False
+    search_sigma_m: Pos = 150.0
+    search: SearchSection = SearchSection()  # type: ignore[valid-type]
 
 
 class Faults(Section):
@@ -520,6 +558,7 @@ class Scenario(Section):
     camera: Camera = Camera()  # type: ignore[valid-type]
     matcher: MatcherSection = MatcherSection()
     fix_source: FixSource = FixSource()
+    relocalization: Relocalization = Relocalization()
     estimator: Estimator = Estimator()
     faults: Faults = Faults()
     termination: Termination = Termination()

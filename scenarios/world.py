@@ -16,6 +16,7 @@ import numpy as np
 
 import matcher as matcher_registry
 from matcher.localizer import Localizer, LocalizerConfig
+from matcher.relocalize import RelocalizerConfig
 from nav.camera import PinholeCamera
 from nav.errors import ConfigError
 from nav.estimators import Estimator, EstimatorConfig, GpsInit, PriorInit, earth_rate_ned, make_estimator
@@ -24,7 +25,7 @@ from nav.messages import TruthState
 from nav.orthomap import OrthoMap
 from nav.rng import rng_for
 from nav.rotation import quat_from_euler, quat_multiply
-from scenarios.fix_source import FaultInjector, FixSource, MatcherFixSource, OracleFixSource
+from scenarios.fix_source import FaultInjector, FixSource, MatcherFixSource, OracleFixSource, RelocalizationPolicy
 from scenarios.schema import LawnmowerRoute, RacetrackRoute, Scenario, WaypointRoute, effects_config
 from sim.aircraft import vehicle_spec
 from sim.camera import CameraConfig, CameraRenderer
@@ -88,10 +89,16 @@ class World:
         p = self.scenario.estimator.prior
         z = rng_for(self.scenario.seed, "estimator.init").standard_normal(9)
         att = np.asarray(p.attitude_sigma_rad)
+        pos_sigma = np.broadcast_to(np.asarray(p.position_sigma_m, float), (3,))
+        position = truth.position_ned + z[0:3] * pos_sigma
+        if p.horizontal_offset_m is not None:  # a kidnapped start: this far off, in this direction
+            bearing = (math.radians(p.offset_bearing_deg) if p.offset_bearing_deg is not None
+                       else float(rng_for(self.scenario.seed, "estimator.init.offset").uniform(0.0, 2.0 * math.pi)))
+            position[:2] = truth.position_ned[:2] + p.horizontal_offset_m * np.array([math.cos(bearing), math.sin(bearing)])
         # attitude error: roll/pitch about the body axes, yaw about down (small angles)
         dq = quat_from_euler(*(z[6:9] * att))
-        return PriorInit(truth.position_ned + z[0:3] * p.position_sigma_m, truth.velocity_ned + z[3:6] * p.velocity_sigma_mps,
-                         quat_multiply(truth.attitude, dq), p.position_sigma_m, p.velocity_sigma_mps, att, t=truth.t)
+        return PriorInit(position, truth.velocity_ned + z[3:6] * p.velocity_sigma_mps,
+                         quat_multiply(truth.attitude, dq), pos_sigma, p.velocity_sigma_mps, att, t=truth.t)
 
     def estimator(self, config: EstimatorConfig) -> Estimator:
         e = self.scenario.estimator
@@ -111,7 +118,15 @@ class World:
             opts["num_threads"] = m.num_threads
         the_matcher = matcher_registry.load(m.registry_name, **opts)
         config = m.localizer.build(LocalizerConfig, latency_s=s.fix_source.latency_s)
-        return MatcherFixSource(Localizer(the_matcher, config), self.camera, self.nav_map)
+        search = s.relocalization.search.build(RelocalizerConfig)
+        return MatcherFixSource(Localizer(the_matcher, config, search), self.camera, self.nav_map)
+
+    def relocalization(self) -> RelocalizationPolicy | None:
+        """The runner's relocalization policy (None when off or without a matcher fix source)."""
+        s = self.scenario
+        if not s.relocalization.enabled or s.fix_source.kind != "matcher":
+            return None
+        return RelocalizationPolicy(s.relocalization.search_sigma_m, s.estimator.fix_timeout_s)
 
 
 def _route(scenario: Scenario, ortho: OrthoMap) -> Route:
