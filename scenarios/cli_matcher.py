@@ -72,6 +72,8 @@ def export_matcher(
     out: Path = typer.Option(Path("matcher/weights/litesam_ortho.safetensors"), "--out", help="weights file to write"),
     precision: str = typer.Option("auto", "--precision", help="auto (fp16 if it holds accuracy), fp16 or fp32"),
     raw: bool = typer.Option(False, "--raw", help="export the raw weights instead of their EMA"),
+    train_state: bool = typer.Option(False, "--train-state",
+                                     help="keep the train-time (multi-branch) backbone: a file to continue training from"),
 ) -> None:
     """Write deploy weights (+ .json sidecar with sha256, config, metrics, commit) from a checkpoint."""
     from matcher.training.trainer import export_weights
@@ -80,7 +82,7 @@ def export_matcher(
     if precision not in choice:
         _fail(ValueError(f"--precision: expected one of {sorted(choice)}, got {precision!r}"))
     try:
-        sc = export_weights(checkpoint, out, use_ema=not raw, fp16=choice[precision])
+        sc = export_weights(checkpoint, out, use_ema=not raw, fp16=choice[precision], train_state=train_state)
     except OrthonavError as exc:
         _fail(exc)
     typer.echo(f"wrote {out} ({sc['dtype']}, sha256 {sc['sha256'][:16]}..., step {sc['step']}, {sc['pairs_seen']} pairs; "

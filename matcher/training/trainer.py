@@ -512,12 +512,14 @@ def is_deploy_state(state: dict) -> bool:
 
 
 def export_weights(checkpoint: str | Path, out_path: str | Path, *, use_ema: bool = True, fp16: bool | None = None,
-                   check_pairs: int = 8, max_auc_drop: float = 0.01) -> dict:
+                   check_pairs: int = 8, max_auc_drop: float = 0.01, train_state: bool = False) -> dict:
     """Deploy weights from a training checkpoint: EMA (default), reparameterized, stored in
     fp16 when that keeps the validation metrics within `max_auc_drop` of fp32 (fp16=None: decide
     by that check; True/False: force). Writes `out_path` and a sidecar `<stem>.json` with the
     sha256 (checked at load), training config, pairs seen, wall time, hardware, validation
-    metrics and the producing commit. Returns the sidecar's content."""
+    metrics and the producing commit. Returns the sidecar's content.
+    `train_state=True` keeps the multi-branch backbone (not folded): a file a later run continues
+    from exactly (`train.init`) when its checkpoints cannot be kept (a fresh machine per session)."""
     ckpt_path = Path(checkpoint)
     state = load_checkpoint(ckpt_path)
     cfg = config_from_dict(state["config"], f"{ckpt_path} config")
@@ -526,7 +528,9 @@ def export_weights(checkpoint: str | Path, out_path: str | Path, *, use_ema: boo
     if is_deploy_state(weights):  # a run fine-tuned from deploy weights trains folded
         model.eval().reparameterize()
     model.load_state_dict(weights)
-    model.eval().reparameterize()
+    model.eval()
+    if not train_state:
+        model.reparameterize()
     device = torch.device("cpu")
 
     check = heldout_pairs(load_maps(cfg.data.maps), cfg.data, check_pairs, cfg.train.val_seed)
@@ -547,6 +551,7 @@ def export_weights(checkpoint: str | Path, out_path: str | Path, *, use_ema: boo
             raise WeightsError(f"{out_path}: weights read back differ from what was written")
     sidecar = {
         "file": out_path.name, "sha256": file_sha256(out_path), "dtype": "fp16" if use_fp16 else "fp32",
+        "state": "deploy" if model.is_reparameterized else "train",
         "source_checkpoint": str(ckpt_path), "weights": "ema" if use_ema else "model",
         "step": state["step"], "pairs_seen": state["pairs_seen"], "wall_s": state["wall_s"],
         "wall_h": state["wall_s"] / 3600.0,  # optimizer steps only; sessions add validation and checkpoints

@@ -179,3 +179,15 @@ def test_training_continues_from_deploy_weights(one_step, tmp_path):
     assert any(".fused." in k for k in moved)  # the folded backbone itself is trained
     sc = export_weights(tmp_path / "ft" / "last.pt", tmp_path / "again.safetensors", check_pairs=1)
     assert sc["step"] == 1 and build_litesam(tmp_path / "again.safetensors").is_reparameterized
+
+
+def test_train_state_export_continues_multibranch(one_step, tmp_path):
+    """`train_state=True` keeps the branches, so a later run continues the same train-time model."""
+    path = tmp_path / "wip.safetensors"
+    sc = export_weights(one_step[0] / "last.pt", path, fp16=False, check_pairs=1, train_state=True)
+    assert sc["state"] == "train"
+    ema = load_checkpoint(one_step[0] / "last.pt")["ema"]["model"]
+    trainer = Trainer(_cfg(init=str(path)), tmp_path / "ft")
+    assert not trainer.model.is_reparameterized
+    assert all(torch.equal(v, ema[k]) for k, v in trainer.model.state_dict().items())
+    assert build_litesam(path).is_reparameterized  # still usable as a matcher (folded at load)
