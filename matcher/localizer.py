@@ -23,6 +23,17 @@ navigation prior (the estimator's belief, never the truth) and the georeferenced
    not in the table gets the conservative `UNCALIBRATED_FIX_COV`. Frames rendered from the
    map itself carry no georeferencing error: against a real map with its own error, set
    `sigma_floor_m` to that error.
+6. Time correlation: in the closed loop consecutive fixes' errors are correlated (SIFT on the
+   shipped racetracks: lag-1 autocorrelation 0.1-0.5 at 1 Hz, largest through the turns; at
+   25 m/s and 150 m up consecutive frames share ~80 % of their ground), while the estimator
+   fuses fixes as independent and so averages its covariance below the real error. Modelling
+   the error as first-order Gauss-Markov with correlation time τ (`fix_correlation_time_s`),
+   the stated covariance of a fix made dt after this localizer's previous fix is multiplied by
+   (1 + ρ)/(1 − ρ), ρ = exp(−dt/τ): the AR(1) variance factor, with which the average of a
+   long run of such fixes gets the variance it really has. The gate against the prior uses
+   the single-fix covariance (the marginal error). τ defaults to the matcher's entry in
+   `FIX_CORRELATION_TIME_S`, measured by the same benchmark on closed-loop flights (25 m/s,
+   150 m AGL, 1 Hz); slower flight or a faster camera overlaps more than that τ assumes.
 
 When the prior's ±nσ region does not fit one crop at the matching GSD (`needs_search`), the
 localizer hands the frame to `matcher.relocalize.Relocalizer`, which searches the region with
@@ -163,6 +174,16 @@ FIX_COV_CALIBRATION: dict[str, tuple[float, float]] = {
     "aliked-lightglue": (2.0, 0.1),
 }
 UNCALIBRATED_FIX_COV = (4.0, 0.5)  # matchers not measured (LiteSAM): the old, conservative values
+# Correlation time τ (s) of consecutive fixes' errors per matcher, from the same benchmark
+# (docstring there): τ = -dt / ln ρ₁, ρ₁ the lag-1 autocorrelation of the σ-normalised errors of
+# the fixes accepted in closed-loop flights (demo seeds 1-2, fixedwing_denied_10min 240 s
+# seed 1; dt = 1 s): sift ρ₁ = 0.28 (409 pairs; demo 0.52 / 0.45, fixedwing 0.10). Matchers not
+# measured assume the largest measured τ (conservative, like UNCALIBRATED_FIX_COV).
+FIX_CORRELATION_TIME_S: dict[str, float] = {
+    "sift": 0.79,
+}
+UNCALIBRATED_FIX_CORRELATION_TIME_S = max(FIX_CORRELATION_TIME_S.values())
+MAX_CORRELATION_FACTOR = 100.0  # fixes dt -> 0 apart carry (almost) nothing new: cap (1+ρ)/(1-ρ)
 
 
 @dataclass(frozen=True)
@@ -184,6 +205,9 @@ class LocalizerConfig:
     # above); None -> the matcher's FIX_COV_CALIBRATION entry
     cov_inflation: float | None = None
     sigma_floor_m: float | None = None
+    # correlation time of consecutive fixes' errors (module docstring, step 6); 0 -> fixes are
+    # independent (no AR(1) inflation); None -> the matcher's FIX_CORRELATION_TIME_S entry
+    fix_correlation_time_s: float | None = None
     max_sigma_m: float = 50.0  # a fix less certain than this is degenerate
     gate_sigma: float = 5.0  # Mahalanobis gate of fix vs prior (combined covariance)
     max_attitude_error_deg: float = 25.0  # PnP attitude vs prior attitude
@@ -200,6 +224,8 @@ class LocalizerConfig:
             positive(self.cov_inflation, "localizer.cov_inflation", ConfigError)
         if self.sigma_floor_m is not None:
             non_negative(self.sigma_floor_m, "localizer.sigma_floor_m", ConfigError)
+        if self.fix_correlation_time_s is not None:
+            non_negative(self.fix_correlation_time_s, "localizer.fix_correlation_time_s", ConfigError)
         for name in ("min_valid_fraction", "min_inlier_ratio", "min_inlier_spread"):
             v = non_negative(getattr(self, name), f"localizer.{name}", ConfigError)
             if v > 1.0:
@@ -219,6 +245,22 @@ class LocalizerConfig:
         k, f = FIX_COV_CALIBRATION.get(matcher_name, UNCALIBRATED_FIX_COV)
         return (k if self.cov_inflation is None else self.cov_inflation,
                 f if self.sigma_floor_m is None else self.sigma_floor_m)
+
+    def fix_correlation_time(self, matcher_name: str) -> float:
+        """τ (s) for `matcher_name`: the configured value, else the matcher's calibration, else
+        the largest calibrated one."""
+        if self.fix_correlation_time_s is not None:
+            return float(self.fix_correlation_time_s)
+        return FIX_CORRELATION_TIME_S.get(matcher_name, UNCALIBRATED_FIX_CORRELATION_TIME_S)
+
+
+def correlation_factor(dt: float, tau: float) -> float:
+    """AR(1) variance factor (1 + ρ)/(1 − ρ), ρ = exp(−dt/τ), for a fix `dt` seconds after
+    the previous one (1 with no previous fix, dt <= 0 or τ = 0; capped at MAX_CORRELATION_FACTOR)."""
+    if tau <= 0.0 or not math.isfinite(dt) or dt <= 0.0:
+        return 1.0
+    rho = math.exp(-dt / tau)
+    return min((1.0 + rho) / (1.0 - rho), MAX_CORRELATION_FACTOR) if rho < 1.0 else MAX_CORRELATION_FACTOR
 
 
 class _Reject(Exception):
@@ -310,6 +352,8 @@ class Localizer:
         self.config = config or LocalizerConfig()
         self.matcher_name = str(getattr(matcher, "name", type(matcher).__name__))
         self.cov_inflation, self.sigma_floor_m = self.config.fix_cov_terms(self.matcher_name)
+        self.correlation_time_s = self.config.fix_correlation_time(self.matcher_name)
+        self._last_fix_t = -math.inf  # capture time of the previous fix made (step 6)
         self._search_config = search
         self._relocalizer = None
         if search is not None:
@@ -322,6 +366,21 @@ class Localizer:
     def localize_detailed(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> Localization:
         """`localize` with its diagnostics (quality, timings, recovered attitude, the crop; the
         search's candidates and windows in `search` when the frame was relocalized)."""
+        return self._correlated(self._localize_detailed(frame, camera, prior, ortho))
+
+    def _correlated(self, out: Localization) -> Localization:
+        """Step 6: inflate a fix by the AR(1) factor for the time since the previous fix.
+        A frame earlier than the previous fix (a restarted sequence) counts as independent."""
+        fix = out.result
+        if not isinstance(fix, AbsoluteFix):
+            return out
+        g = correlation_factor(fix.t - self._last_fix_t, self.correlation_time_s)
+        self._last_fix_t = fix.t
+        if g == 1.0:
+            return out
+        return dataclasses.replace(out, result=dataclasses.replace(fix, cov_position=fix.cov_position * g))
+
+    def _localize_detailed(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> Localization:
         _check_inputs(frame, camera, prior, ortho)
         if self.config.relocalize and self.needs_search(camera, prior, ortho):
             return self.relocalizer.relocalize_detailed(frame, camera, prior, ortho).localization

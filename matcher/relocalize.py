@@ -171,7 +171,10 @@ class Relocalizer:
             raise ConfigError(f"relocalizer.localizer_config: expected a LocalizerConfig, got {type(localizer_config).__name__}")
         self.config = config or RelocalizerConfig()
         # The refine must never search again: its prior is the candidate, a few metres wide.
-        self.localizer = Localizer(matcher, dataclasses.replace(localizer_config or LocalizerConfig(), relocalize=False))
+        # A search is one attempt, not a step of the frame sequence: the Localizer that dispatched
+        # here applies the time-correlation factor to what comes back, so the refine does not.
+        self.localizer = Localizer(matcher, dataclasses.replace(localizer_config or LocalizerConfig(), relocalize=False,
+                                                                fix_correlation_time_s=0.0))
         self.matcher = self.localizer.matcher
 
     def relocalize(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> AbsoluteFix | Rejection:

@@ -13,7 +13,14 @@ import pytest
 
 import matcher
 from matcher import Localizer, LocalizerConfig, NavPrior
-from matcher.localizer import FIX_COV_CALIBRATION, UNCALIBRATED_FIX_COV
+from matcher.localizer import (
+    FIX_COV_CALIBRATION,
+    FIX_CORRELATION_TIME_S,
+    MAX_CORRELATION_FACTOR,
+    UNCALIBRATED_FIX_COV,
+    UNCALIBRATED_FIX_CORRELATION_TIME_S,
+    correlation_factor,
+)
 from nav.camera import PinholeCamera
 from nav.errors import ConfigError
 from nav.messages import AbsoluteFix
@@ -32,7 +39,7 @@ BAND_H = (0.4, 4.0)
 
 
 def _nees_samples(autzen, vienna) -> tuple[np.ndarray, np.ndarray]:
-    loc = Localizer(matcher.load("sift"))
+    loc = Localizer(matcher.load("sift"), LocalizerConfig(fix_correlation_time_s=0.0))  # independent poses
     n3, nh = [], []
     for ortho in (autzen, vienna):
         n0, n1, e0, e1 = ortho.bounds_ne
@@ -82,3 +89,40 @@ def test_calibration_resolves_per_matcher():
         LocalizerConfig(cov_inflation=0.0)
     with pytest.raises(ConfigError, match="sigma_floor_m"):
         LocalizerConfig(sigma_floor_m=-1.0)
+
+
+def test_correlation_factor_is_the_ar1_variance_factor():
+    rho = math.exp(-1.0 / 0.79)
+    assert correlation_factor(1.0, 0.79) == pytest.approx((1 + rho) / (1 - rho))
+    assert correlation_factor(1.0, 0.0) == 1.0  # off
+    assert correlation_factor(math.inf, 0.79) == 1.0  # no previous fix
+    assert correlation_factor(-1.0, 0.79) == 1.0  # a restarted sequence
+    assert correlation_factor(1e-9, 0.79) == MAX_CORRELATION_FACTOR
+    assert correlation_factor(30.0, 0.79) == pytest.approx(1.0, abs=1e-12)  # decorrelated
+    cfg = LocalizerConfig()
+    assert cfg.fix_correlation_time("sift") == FIX_CORRELATION_TIME_S["sift"]
+    assert cfg.fix_correlation_time("litesam") == UNCALIBRATED_FIX_CORRELATION_TIME_S
+    assert LocalizerConfig(fix_correlation_time_s=0.0).fix_correlation_time("sift") == 0.0
+    with pytest.raises(ConfigError, match="fix_correlation_time_s"):
+        LocalizerConfig(fix_correlation_time_s=-1.0)
+
+
+def test_consecutive_fixes_are_inflated(autzen):
+    """The same frame localized as a sequence: the first fix keeps the single-fix covariance,
+    one 1 s later is multiplied by the AR(1) factor, one after a restart (earlier t) is not."""
+    loc = Localizer(matcher.load("sift"))
+    raw = Localizer(matcher.load("sift"), LocalizerConfig(fix_correlation_time_s=0.0))
+    pos = np.array([0.0, 0.0, float(autzen.ground_down(0.0, 0.0)) - 150.0])
+    att = quat_from_euler(0.0, 0.0, 0.3)
+    renderer = CameraRenderer(autzen, CAMERA, CameraConfig(effects=effects_preset("off")), seed=0)
+    prior = NavPrior(pos, att, np.eye(3), math.radians(2.0))
+    covs = []
+    for t in (10.0, 11.0, 5.0):
+        frame = renderer.render(pos, att, t).frame
+        fix, ref = loc.localize(frame, CAMERA, prior, autzen), raw.localize(frame, CAMERA, prior, autzen)
+        assert isinstance(fix, AbsoluteFix) and isinstance(ref, AbsoluteFix)
+        covs.append(fix.cov_position / ref.cov_position)
+    g = correlation_factor(1.0, FIX_CORRELATION_TIME_S["sift"])
+    np.testing.assert_allclose(covs[0], 1.0)
+    np.testing.assert_allclose(covs[1], g)
+    np.testing.assert_allclose(covs[2], 1.0)
