@@ -43,18 +43,21 @@ error shared along a stretch counts), τ = -dt / ln ρ₁ at dt = 1 s.
 
     python benchmarks/calibrate_fix_covariance.py --matchers sift --correlation-only --tracks 8
 
-Result (seed 0, SIFT, 2-core machine shared with a training job, 4.8 min):
+Result (seed 0, 2-core machine shared with a training job; SIFT 4.8 min, ORB 2.6 min):
 
-    SIFT             pairs   ρ₁ (ρ₂, ρ₃)          ρ₁ per run / group          τ
-    closed loop        409   0.28 (0.18, 0.09)    demo 0.52, 0.45; fw 0.10    0.79 s
-    open-loop legs     284   0.04 (0.09, 0.01)    0.04, 0.03, 0.07, 0.03      0.31 s
+    matcher                pairs   ρ₁ (ρ₂, ρ₃)          ρ₁ per run / group          τ
+    sift closed loop         409   0.28 (0.18, 0.09)    demo 0.52, 0.45; fw 0.10    0.79 s
+    sift open-loop legs      284   0.04 (0.09, 0.01)    0.04, 0.03, 0.07, 0.03      0.31 s
+    orb closed loop          411   0.20 (0.17, 0.11)    demo 0.30, 0.28; fw 0.13    0.62 s
+    orb open-loop legs       279   0.04 (0.06, 0.10)    0.18, 0.08, -0.13, 0.06     0.31 s
 
 Random legs over the maps are nearly uncorrelated, the shipped racetrack is not (most in its
 turns, ~19 deg bank, where the demo's fixes put the camera ~0.1 m high for tens of seconds):
 the shared error depends on the ground and pose along the route, so τ comes from the closed loop.
 With τ = 0.79 s (factor 1.78 at 1 Hz) the demo's (seed 0, not used here) position NEES goes
 from 6.26 to 3.92 (RMSE 0.156 -> 0.154 m); fixedwing 240 s seed 0 from 2.85 to 2.18 (0.125 ->
-0.131 m). ORB and ALIKED+LightGlue are not measured yet and use the largest measured τ.
+0.131 m); ORB (τ = 0.62 s), demo seed 0: 4.84 -> 2.75 (0.248 -> 0.201 m). ALIKED+LightGlue is
+not measured yet and uses the largest measured τ.
 """
 
 from __future__ import annotations

@@ -177,10 +177,12 @@ UNCALIBRATED_FIX_COV = (4.0, 0.5)  # matchers not measured (LiteSAM): the old, c
 # Correlation time τ (s) of consecutive fixes' errors per matcher, from the same benchmark
 # (docstring there): τ = -dt / ln ρ₁, ρ₁ the lag-1 autocorrelation of the σ-normalised errors of
 # the fixes accepted in closed-loop flights (demo seeds 1-2, fixedwing_denied_10min 240 s
-# seed 1; dt = 1 s): sift ρ₁ = 0.28 (409 pairs; demo 0.52 / 0.45, fixedwing 0.10). Matchers not
-# measured assume the largest measured τ (conservative, like UNCALIBRATED_FIX_COV).
+# seed 1; dt = 1 s): sift ρ₁ = 0.28 (409 pairs; demo 0.52 / 0.45, fixedwing 0.10), orb 0.20
+# (411; 0.30 / 0.28, 0.13). Matchers not measured (aliked-lightglue, LiteSAM) assume the largest
+# measured τ (conservative, like UNCALIBRATED_FIX_COV).
 FIX_CORRELATION_TIME_S: dict[str, float] = {
     "sift": 0.79,
+    "orb": 0.62,
 }
 UNCALIBRATED_FIX_CORRELATION_TIME_S = max(FIX_CORRELATION_TIME_S.values())
 MAX_CORRELATION_FACTOR = 100.0  # fixes dt -> 0 apart carry (almost) nothing new: cap (1+ρ)/(1-ρ)
