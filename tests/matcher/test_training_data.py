@@ -126,3 +126,11 @@ def test_config_errors_name_the_field(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "missing.toml")
     assert load_config("cpu_256").data.size == 256  # shipped configs by name
+
+
+@pytest.mark.parametrize("name", ["cpu_128", "cpu_128_easy", "cpu_256", "cpu_256_finetune", "gpu_512", "tiny_test"])
+def test_shipped_training_configs_validate(name):
+    """Every shipped config passes the schema, including its effect overrides."""
+    cfg = load_config(name)
+    assert cfg.data.size % 32 == 0 and cfg.optim.warmup_steps < cfg.optim.total_steps
+    cfg.data.effects0.to_ranges(), cfg.data.effects1.to_ranges()
