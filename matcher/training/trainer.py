@@ -211,6 +211,33 @@ class ModelMatcher(LiteSAMMatcher):
         self.threshold = model.config.thr if mode == "full" else model.config.thr_opt
 
 
+def coarse_progress(model: LiteSAM, pairs: list[EvalPair], device: torch.device, precision: str = "fp32") -> dict:
+    """Progress a young model shows before any match clears the threshold: the share of true
+    coarse cells (homography ground truth) whose dual-softmax row argmax is their match (chance
+    is 1 / cells) and the median over pairs of the largest probability. Pairs whose sides are
+    not multiples of 32 are skipped (the network pads those, which shifts the grid)."""
+    hits = total = 0
+    max_p: list[float] = []
+    model.eval()
+    for p in pairs:
+        if any(n % 32 for n in p.image0.shape + p.image1.shape):
+            continue
+        x0, x1 = (torch.from_numpy(np.ascontiguousarray(im)).float().div_(255.0)[None, None].to(device)
+                  for im in (p.image0, p.image1))
+        with torch.inference_mode(), autocast(device, precision):
+            conf = model({"image0": x0, "image1": x1}, mode="full")["conf_matrix"][0].float()
+        g0 = (p.image0.shape[0] // 8, p.image0.shape[1] // 8)
+        g1 = (p.image1.shape[0] // 8, p.image1.shape[1] // 8)
+        ones0 = torch.ones((1, *p.image0.shape), dtype=torch.bool)
+        ones1 = torch.ones((1, *p.image1.shape), dtype=torch.bool)
+        gt = coarse_targets(torch.from_numpy(p.H).double()[None], ones0, ones1, g0, g1)
+        hits += int((conf.argmax(1).cpu()[gt.i] == gt.j).sum())
+        total += len(gt.i)
+        max_p.append(float(conf.max()))
+    return {"coarse_acc": hits / total if total else 0.0, "coarse_cells": total,
+            "coarse_max_p": float(np.median(max_p)) if max_p else 0.0}
+
+
 # -- checkpoints --------------------------------------------------------------------------------
 def save_checkpoint(path: Path, state: dict) -> Path:
     """torch.save to a temporary file, fsync, rename over `path` (never a half-written file)."""
@@ -425,6 +452,7 @@ class Trainer:
         with torch.inference_mode():
             m = ModelMatcher(self.ema.model, self.device, self.precision)
             summary = score_matcher(m, self.val_pairs, "litesam-ema").summary()
+        summary.update(coarse_progress(self.ema.model, self.val_pairs, self.device, self.precision))
         summary.update(step=self.step, pairs_seen=self.pairs_seen, seconds=time.perf_counter() - t0)
         self.history.append(summary)
         if self.best is None or summary["auc@10"] > self.best["auc@10"]:
@@ -477,7 +505,8 @@ class Trainer:
                 if self.step % cfg.train.val_every == 0:
                     val = self.validate()
                     self.log(f"step {self.step}: val auc@3/5/10 {val['auc@3']:.3f}/{val['auc@5']:.3f}/{val['auc@10']:.3f}, "
-                             f"prec@3 {val['prec@3']:.3f}, {val['matches_per_pair']:.0f} matches/pair")
+                             f"prec@3 {val['prec@3']:.3f}, {val['matches_per_pair']:.0f} matches/pair; coarse argmax "
+                             f"accuracy {val['coarse_acc']:.3f}, median max P {val['coarse_max_p']:.3f}")
                 if self.step % cfg.train.ckpt_every == 0 or time.perf_counter() - t_ckpt > cfg.train.ckpt_every_s:
                     self.checkpoint()
                     t_ckpt = time.perf_counter()

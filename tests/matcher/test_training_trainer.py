@@ -191,3 +191,14 @@ def test_train_state_export_continues_multibranch(one_step, tmp_path):
     assert not trainer.model.is_reparameterized
     assert all(torch.equal(v, ema[k]) for k, v in trainer.model.state_dict().items())
     assert build_litesam(path).is_reparameterized  # still usable as a matcher (folded at load)
+
+
+def test_validation_reports_coarse_progress(tmp_path):
+    """Validation reports the coarse argmax accuracy against the homography ground truth (so a
+    young model's progress shows before any match clears the threshold); it is deterministic
+    and a random model sits near chance."""
+    trainer = Trainer(_cfg(val_pairs=2), tmp_path / "v")
+    a, b = trainer.validate(), trainer.validate()
+    assert a["coarse_cells"] > 0 and 0.0 <= a["coarse_acc"] <= 1.0 and 0.0 <= a["coarse_max_p"] <= 1.0
+    assert a["coarse_acc"] == b["coarse_acc"] and a["coarse_max_p"] == b["coarse_max_p"]
+    assert a["coarse_acc"] < 0.2  # 16x16 cells at 128 px: chance is 0.4 %
