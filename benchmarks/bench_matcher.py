@@ -114,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     # slower than fp32, which says nothing about the model (the matcher refuses it there too).
     bf16 = _bf16_supported(torch.device("cpu"))
     precisions = ("fp32", "bf16") if bf16 else ("fp32",)
-    peak = {prec: peak_matmul_gflops(getattr(torch, {"fp32": "float32", "bf16": "bfloat16"}[prec])) for prec in precisions}
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
+    peak = {prec: peak_matmul_gflops(dtypes[prec]) for prec in precisions}
     rows = []
     litesams = {(mode, prec): LiteSAMMatcher(weights=weights, mode=mode, precision=prec)
                 for mode in ("full", "opt") for prec in precisions}

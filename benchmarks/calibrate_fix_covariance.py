@@ -101,18 +101,28 @@ class FixSample:
     pnp_cov: np.ndarray
 
 
+def _renderers(maps, effects, cam, seed: int):
+    """(map name, map, effects preset, renderer) for every map x effects preset: the frames
+    both calibrations localize come from these."""
+    from nav.maps import load_map
+    from sim.camera import CameraConfig, CameraRenderer
+    from sim.effects import effects_preset
+
+    for map_name in maps:
+        ortho = load_map(map_name)
+        for fx in effects:
+            yield map_name, ortho, fx, CameraRenderer(ortho, cam, CameraConfig(effects=effects_preset(fx)), seed=seed)
+
+
 def collect(matcher_name: str, frames: int, seed: int, maps=MAPS, effects=EFFECTS, log=None) -> tuple[list[FixSample], int]:
     """Render `frames` poses per map and effects preset, localize them, return the fixes (with
     P recovered from the stated covariance of the current defaults) and the number of frames."""
     import matcher
     from matcher import Localizer, LocalizerConfig, NavPrior
     from nav.camera import PinholeCamera
-    from nav.maps import load_map
     from nav.messages import AbsoluteFix
     from nav.rng import rng_for
     from nav.rotation import quat_from_euler
-    from sim.camera import CameraConfig, CameraRenderer
-    from sim.effects import effects_preset
 
     m = matcher.load(matcher_name)
     cfg = LocalizerConfig(fix_correlation_time_s=0.0)  # independent poses, not a sequence
@@ -121,30 +131,27 @@ def collect(matcher_name: str, frames: int, seed: int, maps=MAPS, effects=EFFECT
     cam = PinholeCamera()
     out: list[FixSample] = []
     n = 0
-    for map_name in maps:
-        ortho = load_map(map_name)
+    for map_name, ortho, fx, renderer in _renderers(maps, effects, cam, seed):
         n0, n1, e0, e1 = ortho.bounds_ne
-        for fx in effects:
-            renderer = CameraRenderer(ortho, cam, CameraConfig(effects=effects_preset(fx)), seed=seed)
-            for i in range(frames):
-                rng = rng_for(seed, f"fixcov/{map_name}/{fx}/{i}")
-                agl = rng.uniform(100.0, 200.0)
-                margin = 0.6 * agl + 30.0
-                north, east = rng.uniform(n0 + margin, n1 - margin), rng.uniform(e0 + margin, e1 - margin)
-                pos = np.array([north, east, float(ortho.ground_down(north, east)) - agl])
-                rpy = (rng.uniform(-1, 1) * math.radians(8), rng.uniform(-1, 1) * math.radians(8),
-                       rng.uniform(-math.pi, math.pi))
-                rendered = renderer.render(pos, quat_from_euler(*rpy), float(i))
-                off = np.r_[rng.normal(0, 5.0, 2), rng.normal(0, 2.0)]
-                prior = NavPrior(pos + off, quat_from_euler(rpy[0], rpy[1], rpy[2] + rng.normal(0, math.radians(2))),
-                                 np.diag([64.0, 64.0, 9.0]), math.radians(4.0))
-                fix = loc.localize(rendered.frame, cam, prior, ortho)
-                n += 1
-                if isinstance(fix, AbsoluteFix):
-                    p = (fix.cov_position - np.eye(3) * f**2) / k
-                    out.append(FixSample(matcher_name, map_name, fx, fix.position_ned - rendered.pose.position_ned, p))
-            if log:
-                log(f"{matcher_name} {map_name} {fx}: {sum(s.map_name == map_name and s.effects == fx for s in out)}/{frames} fixes")
+        for i in range(frames):
+            rng = rng_for(seed, f"fixcov/{map_name}/{fx}/{i}")
+            agl = rng.uniform(100.0, 200.0)
+            margin = 0.6 * agl + 30.0
+            north, east = rng.uniform(n0 + margin, n1 - margin), rng.uniform(e0 + margin, e1 - margin)
+            pos = np.array([north, east, float(ortho.ground_down(north, east)) - agl])
+            rpy = (rng.uniform(-1, 1) * math.radians(8), rng.uniform(-1, 1) * math.radians(8),
+                   rng.uniform(-math.pi, math.pi))
+            rendered = renderer.render(pos, quat_from_euler(*rpy), float(i))
+            off = np.r_[rng.normal(0, 5.0, 2), rng.normal(0, 2.0)]
+            prior = NavPrior(pos + off, quat_from_euler(rpy[0], rpy[1], rpy[2] + rng.normal(0, math.radians(2))),
+                             np.diag([64.0, 64.0, 9.0]), math.radians(4.0))
+            fix = loc.localize(rendered.frame, cam, prior, ortho)
+            n += 1
+            if isinstance(fix, AbsoluteFix):
+                p = (fix.cov_position - np.eye(3) * f**2) / k
+                out.append(FixSample(matcher_name, map_name, fx, fix.position_ned - rendered.pose.position_ned, p))
+        if log:
+            log(f"{matcher_name} {map_name} {fx}: {sum(s.map_name == map_name and s.effects == fx for s in out)}/{frames} fixes")
     return out, n
 
 
@@ -159,48 +166,42 @@ def collect_sequences(matcher_name: str, tracks: int, frames: int, seed: int, ma
     import matcher
     from matcher import Localizer, LocalizerConfig, NavPrior
     from nav.camera import PinholeCamera
-    from nav.maps import load_map
     from nav.messages import AbsoluteFix
     from nav.rng import rng_for
     from nav.rotation import quat_from_euler
-    from sim.camera import CameraConfig, CameraRenderer
-    from sim.effects import effects_preset
 
     loc = Localizer(matcher.load(matcher_name), LocalizerConfig(fix_correlation_time_s=0.0))  # the raw σ
     cam = PinholeCamera()
     out: list[list[np.ndarray | None]] = []
-    for map_name in maps:
-        ortho = load_map(map_name)
+    for map_name, ortho, fx, renderer in _renderers(maps, effects, cam, seed):
         n0, n1, e0, e1 = ortho.bounds_ne
-        for fx in effects:
-            renderer = CameraRenderer(ortho, cam, CameraConfig(effects=effects_preset(fx)), seed=seed)
-            for i in range(tracks):
-                rng = rng_for(seed, f"fixcov.seq/{map_name}/{fx}/{i}")
-                agl = rng.uniform(100.0, 200.0)
-                rate = 0.0 if i % 2 == 0 else float(rng.choice([-1.0, 1.0])) * SEQ_SPEED_MPS / SEQ_TURN_RADIUS_M
-                bank = math.atan(SEQ_SPEED_MPS * rate / 9.80665)
-                pitch = rng.uniform(-1, 1) * math.radians(3)
-                ne, yaw = _leg(frames, rate, rng.uniform(-math.pi, math.pi))
-                # keep the leg's footprints on the map where it is large enough (else centre it)
-                margin = 0.6 * agl + 30.0 + np.abs(ne).max(axis=0)
-                lo, hi = np.array([n0, e0]) + margin, np.array([n1, e1]) - margin
-                ne = ne + np.where(lo < hi, lo + rng.uniform(0, 1, 2) * (hi - lo), (lo + hi) / 2)
-                track: list[np.ndarray | None] = []
-                for j in range(frames):
-                    pos = np.array([ne[j, 0], ne[j, 1], float(ortho.ground_down(*ne[j])) - agl])
-                    jit = rng.normal(0, math.radians(0.5), 3)
-                    att = quat_from_euler(bank + jit[0], pitch + jit[1], yaw[j] + jit[2])
-                    rendered = renderer.render(pos, att, j * SEQ_DT_S)
-                    off = rng.normal(0, SEQ_PRIOR_SIGMA_M, 3)
-                    prior = NavPrior(pos + off, att, np.eye(3) * SEQ_PRIOR_SIGMA_M**2, math.radians(1.0))
-                    fix = loc.localize(rendered.frame, cam, prior, ortho)
-                    err = fix.position_ned - rendered.pose.position_ned if isinstance(fix, AbsoluteFix) else None
-                    ok = err is not None and np.linalg.norm(err) < GROSS_M
-                    track.append(err / np.sqrt(np.diag(fix.cov_position)) if ok else None)
-                out.append(track)
-            if log:
-                made = sum(z is not None for tr in out[-tracks:] for z in tr)
-                log(f"{matcher_name} {map_name} {fx} sequences: {made}/{tracks * frames} fixes")
+        for i in range(tracks):
+            rng = rng_for(seed, f"fixcov.seq/{map_name}/{fx}/{i}")
+            agl = rng.uniform(100.0, 200.0)
+            rate = 0.0 if i % 2 == 0 else float(rng.choice([-1.0, 1.0])) * SEQ_SPEED_MPS / SEQ_TURN_RADIUS_M
+            bank = math.atan(SEQ_SPEED_MPS * rate / 9.80665)
+            pitch = rng.uniform(-1, 1) * math.radians(3)
+            ne, yaw = _leg(frames, rate, rng.uniform(-math.pi, math.pi))
+            # keep the leg's footprints on the map where it is large enough (else centre it)
+            margin = 0.6 * agl + 30.0 + np.abs(ne).max(axis=0)
+            lo, hi = np.array([n0, e0]) + margin, np.array([n1, e1]) - margin
+            ne = ne + np.where(lo < hi, lo + rng.uniform(0, 1, 2) * (hi - lo), (lo + hi) / 2)
+            track: list[np.ndarray | None] = []
+            for j in range(frames):
+                pos = np.array([ne[j, 0], ne[j, 1], float(ortho.ground_down(*ne[j])) - agl])
+                jit = rng.normal(0, math.radians(0.5), 3)
+                att = quat_from_euler(bank + jit[0], pitch + jit[1], yaw[j] + jit[2])
+                rendered = renderer.render(pos, att, j * SEQ_DT_S)
+                off = rng.normal(0, SEQ_PRIOR_SIGMA_M, 3)
+                prior = NavPrior(pos + off, att, np.eye(3) * SEQ_PRIOR_SIGMA_M**2, math.radians(1.0))
+                fix = loc.localize(rendered.frame, cam, prior, ortho)
+                err = fix.position_ned - rendered.pose.position_ned if isinstance(fix, AbsoluteFix) else None
+                ok = err is not None and np.linalg.norm(err) < GROSS_M
+                track.append(err / np.sqrt(np.diag(fix.cov_position)) if ok else None)
+            out.append(track)
+        if log:
+            made = sum(z is not None for tr in out[-tracks:] for z in tr)
+            log(f"{matcher_name} {map_name} {fx} sequences: {made}/{tracks * frames} fixes")
     return out
 
 

@@ -32,7 +32,7 @@ from matcher.localizer import Localizer, NavPrior, Rejection
 from matcher.overlay import draw_matches
 from nav.camera import PinholeCamera, camera_pose
 from nav.errors import ConfigError
-from nav.estimators import Estimator, horizontal_widening
+from nav.estimators import Estimator, horizontal_sigma, horizontal_widening
 from nav.messages import AbsoluteFix, CameraFrame, EstimatorStatus, NavEstimate, TruthState
 from nav.orthomap import OrthoMap
 from nav.rng import rng_for
@@ -139,8 +139,7 @@ class RelocalizationPolicy:
             cov = cov.copy()
             cov[:2, :2] += delta
             estimate = dataclasses.replace(estimate, covariance=cov)
-        sigma = float(np.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])[-1], 0.0)))
-        return RelocalizationRequest(t, signal.reason, estimate, sigma, delta is not None)
+        return RelocalizationRequest(t, signal.reason, estimate, horizontal_sigma(cov), delta is not None)
 
     @staticmethod
     def stamp(attempt: FixAttempt, request: RelocalizationRequest | None) -> FixAttempt:

@@ -356,11 +356,7 @@ class Trainer:
             return model
         path = Path(init)
         if path.suffix == ".pt":
-            weights = load_checkpoint(path)["ema"]["model"]
-            if is_deploy_state(weights):
-                model.eval().reparameterize()
-            model.load_state_dict(weights)
-            return model
+            return load_state(model, load_checkpoint(path)["ema"]["model"])
         # A deploy file (the shipped weights) trains in its folded form: each backbone block is
         # one conv + bias, the same function the file describes, so training continues exactly
         # where it stopped (the multi-branch over-parameterization is not recovered).
@@ -540,6 +536,15 @@ def is_deploy_state(state: dict) -> bool:
     return any(".fused." in k for k in state)
 
 
+def load_state(model: LiteSAM, state: dict) -> LiteSAM:
+    """Load a checkpoint's state dict into `model`, folding `model` first when the dict is folded
+    (a run fine-tuned from deploy weights trains folded)."""
+    if is_deploy_state(state):
+        model.eval().reparameterize()
+    model.load_state_dict(state)
+    return model
+
+
 def export_weights(checkpoint: str | Path, out_path: str | Path, *, use_ema: bool = True, fp16: bool | None = None,
                    check_pairs: int = 8, max_auc_drop: float = 0.01, train_state: bool = False) -> dict:
     """Deploy weights from a training checkpoint: EMA (default), reparameterized, stored in
@@ -553,11 +558,7 @@ def export_weights(checkpoint: str | Path, out_path: str | Path, *, use_ema: boo
     state = load_checkpoint(ckpt_path)
     cfg = config_from_dict(state["config"], f"{ckpt_path} config")
     model = LiteSAM(LiteSAMConfig.from_dict(state["model_config"]))
-    weights = state["ema"]["model"] if use_ema else state["model"]
-    if is_deploy_state(weights):  # a run fine-tuned from deploy weights trains folded
-        model.eval().reparameterize()
-    model.load_state_dict(weights)
-    model.eval()
+    load_state(model, state["ema"]["model"] if use_ema else state["model"]).eval()
     if not train_state:
         model.reparameterize()
     device = torch.device("cpu")

@@ -19,7 +19,7 @@ from nav.estimators.base import (
     Relocalization,
 )
 from nav.estimators.ekf import EkfEstimator
-from nav.estimators.fusion import horizontal_widening
+from nav.estimators.fusion import horizontal_sigma, horizontal_widening
 from nav.estimators.gtsam_estimator import GtsamConfig, GtsamEstimator
 from nav.estimators.strapdown import earth_rate_ned
 
@@ -39,4 +39,4 @@ def make_estimator(name: str, config: EstimatorConfig, gtsam_config: GtsamConfig
 
 __all__ = ["ESTIMATORS", "EkfEstimator", "Estimator", "EstimatorConfig", "GateConfig", "GpsInit", "GtsamConfig",
            "GtsamEstimator", "MeasurementLog", "NisRecord", "PriorInit", "Rejection", "Relocalization", "earth_rate_ned",
-           "horizontal_widening", "make_estimator"]
+           "horizontal_sigma", "horizontal_widening", "make_estimator"]

@@ -40,8 +40,7 @@ class EkfBackend(Backend):
         self.kf.x = np.zeros((_N, 1))
         self.kf.P = np.zeros((_N, _N))
         self.kf.P[:BARO_BIAS, :BARO_BIAS] = init.cov
-        baro_sigma = init.baro_bias_sigma_m if init.baro_bias_sigma_m is not None else cfg.baro_bias_sigma_m
-        self.kf.P[BARO_BIAS, BARO_BIAS] = baro_sigma**2
+        self.kf.P[BARO_BIAS, BARO_BIAS] = init.baro_sigma(cfg.baro_bias_sigma_m) ** 2
         self.version = 0
         self._steps = 0
 

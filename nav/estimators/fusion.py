@@ -208,7 +208,7 @@ class FusionEstimator(Estimator):
 
     def relocalization(self, t: float | None = None) -> Relocalization:
         est = self.estimate(t)
-        sigma = _horizontal_sigma(est.covariance)
+        sigma = horizontal_sigma(est.covariance)
         since = est.t - self._last_fix_t
         reasons = self._degraded_reasons(sigma, since)
         if est.status == EstimatorStatus.FAILED:
@@ -386,7 +386,7 @@ class FusionEstimator(Estimator):
         return out
 
     def _status(self, t: float, p: np.ndarray) -> tuple[EstimatorStatus, str]:
-        reasons = self._degraded_reasons(_horizontal_sigma(p), t - self._last_fix_t)
+        reasons = self._degraded_reasons(horizontal_sigma(p), t - self._last_fix_t)
         if reasons:
             return EstimatorStatus.DEGRADED, "; ".join(reasons)
         return EstimatorStatus.HEALTHY, ""
@@ -414,7 +414,7 @@ def _safe_time(m) -> float:
     return t
 
 
-def _horizontal_sigma(p: np.ndarray) -> float:
+def horizontal_sigma(p: np.ndarray) -> float:
     """1-sigma of the largest axis of the horizontal error ellipse."""
     return float(np.sqrt(max(np.linalg.eigvalsh(p[:2, :2])[-1], 0.0)))
 

@@ -195,7 +195,7 @@ class GtsamBackend(Backend):
         values.insert(X(0), pose)
         values.insert(V(0), s.v)
         values.insert(B(0), bias)
-        baro_sigma = init.baro_bias_sigma_m if init.baro_bias_sigma_m is not None else cfg.baro_bias_sigma_m
+        baro_sigma = init.baro_sigma(cfg.baro_bias_sigma_m)
         baro0 = np.array([float(init.baro_bias)])
         graph.add(gtsam.PriorFactorVector(Z(0), baro0, gtsam.noiseModel.Isotropic.Sigma(1, baro_sigma)))
         values.insert(Z(0), baro0)

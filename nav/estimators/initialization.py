@@ -28,6 +28,10 @@ class InitialState:
     baro_bias: float = 0.0
     baro_bias_sigma_m: float | None = None
 
+    def baro_sigma(self, default_m: float) -> float:
+        """The barometer bias prior 1σ: the carried-over one, else `default_m`."""
+        return self.baro_bias_sigma_m if self.baro_bias_sigma_m is not None else default_m
+
 
 def _rz(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
