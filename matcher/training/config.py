@@ -68,6 +68,12 @@ class DataConfig(_Strict):
     max_tries: int = Field(20, ge=1, le=1000)  # draws per pair before giving up on a location
     effects0: EffectRangesModel = Field(default_factory=EffectRangesModel)  # map crop appearance
     effects1: EffectRangesModel = Field(default_factory=EffectRangesModel)  # UAV frame appearance
+    # Curriculum (see matcher.training.data.difficulty): heading error, tilt, the log of the
+    # scale range and every effect probability ramp linearly from curriculum_start x their
+    # configured value at step 0 to the full value at curriculum_steps (0 = full from the
+    # start). Translation (max_shift) is never eased. Validation always uses the full ranges.
+    curriculum_steps: int = Field(0, ge=0)
+    curriculum_start: float = Field(0.0, ge=0.0, le=1.0)
 
     @field_validator("size")
     @classmethod

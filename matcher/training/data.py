@@ -18,7 +18,7 @@ that map from the split (`PairSampler.regions` says which maps remain).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import cv2
 import numpy as np
@@ -130,6 +130,27 @@ def _valid_perspective(m: np.ndarray, lw: int, lh: int, size: int) -> np.ndarray
     return ok & (x >= 0) & (x <= lw) & (y >= 0) & (y <= lh)
 
 
+def difficulty(step: int, cfg: DataConfig) -> float:
+    """Curriculum difficulty in [0, 1] at a training step: curriculum_start at step 0, rising
+    linearly to 1 at cfg.curriculum_steps (1 throughout when the curriculum is off).
+
+    Why: from scratch, the coarse dual softmax collapses to uniform within ~200 steps on the
+    full flight distribution (every token alike: the loss's easiest minimum, and a stationary
+    point) and stays there for thousands of steps on a CPU budget; near-identical views reward
+    distinct tokens from the first step."""
+    if not isinstance(step, (int, np.integer)) or step < 0:
+        raise ConfigError(f"curriculum difficulty: step must be a non-negative integer, got {step!r}")
+    if cfg.curriculum_steps == 0:
+        return 1.0
+    t = min(1.0, float(step) / cfg.curriculum_steps)
+    return cfg.curriculum_start + (1.0 - cfg.curriculum_start) * t
+
+
+def eased_effects(ranges: EffectRanges, d: float) -> EffectRanges:
+    """Effect ranges with every probability p_* scaled by difficulty d (strengths unchanged)."""
+    return replace(ranges, **{f.name: getattr(ranges, f.name) * d for f in fields(ranges) if f.name.startswith("p_")})
+
+
 def _appearance(rgb: np.ndarray, valid: np.ndarray, ranges: EffectRanges, rng: np.random.Generator) -> np.ndarray:
     """Random sim effects on an RGB image, then gray (what the matcher sees); invalid pixels stay 0."""
     fx = random_effects(rng, ranges)
@@ -177,32 +198,40 @@ class PairSampler:
         return Region(m, lo, hi, gsd_lo, gsd_hi)
 
     # -- drawing ----------------------------------------------------------------------------
-    def sample(self, rng: np.random.Generator) -> Pair:
+    def sample(self, rng: np.random.Generator, difficulty: float = 1.0) -> Pair:
         """One pair; draws are repeated (up to cfg.max_tries) until the pair fits its region
-        and at least cfg.min_overlap of image 0's cells see valid image-1 content."""
+        and at least cfg.min_overlap of image 0's cells see valid image-1 content.
+        `difficulty` in [0, 1] scales heading error, tilt, log scale range and effect
+        probabilities (the curriculum); the random draws are the same at any difficulty."""
         if not isinstance(rng, np.random.Generator):
             raise ConfigError(f"PairSampler.sample: expected a numpy Generator, got {type(rng).__name__}")
+        if not isinstance(difficulty, (int, float)) or not 0.0 <= difficulty <= 1.0:
+            raise ConfigError(f"PairSampler.sample: difficulty must be in [0, 1], got {difficulty!r}")
+        d = float(difficulty)
         geo, fx0, fx1 = (np.random.default_rng(int(s)) for s in rng.integers(0, 2**63, size=3))
+        ease = None if d == 1.0 else (d, eased_effects(self.ranges0, d), eased_effects(self.ranges1, d))
         last = ""
         for _ in range(self.cfg.max_tries):
-            pair = self._try(geo, fx0, fx1)
+            pair = self._try(geo, fx0, fx1, ease)
             if isinstance(pair, Pair):
                 return pair
             last = pair
         raise MapError(f"no valid {self.split} pair in {self.cfg.max_tries} draws (last: {last}); "
                        "lower data.min_overlap / max_shift or raise data.max_tries")
 
-    def _try(self, geo: np.random.Generator, fx0: np.random.Generator, fx1: np.random.Generator) -> Pair | str:
+    def _try(self, geo: np.random.Generator, fx0: np.random.Generator, fx1: np.random.Generator,
+             ease: tuple[float, EffectRanges, EffectRanges] | None = None) -> Pair | str:
         cfg, size = self.cfg, self.cfg.size
+        d, ranges0, ranges1 = ease if ease is not None else (1.0, self.ranges0, self.ranges1)
         region = self.regions[int(geo.choice(len(self.regions), p=self._weights))]
         m = region.ortho
         u = geo.random(9)
         gsd = float(math.exp(math.log(region.gsd_lo) + u[0] * (math.log(region.gsd_hi) - math.log(region.gsd_lo))))
         heading = 2.0 * math.pi * u[1]
-        yaw = math.radians(cfg.heading_error_deg) * (2.0 * u[2] - 1.0)
-        lo_s, hi_s = (math.log(v) for v in cfg.scale_range)
+        yaw = d * math.radians(cfg.heading_error_deg) * (2.0 * u[2] - 1.0)
+        lo_s, hi_s = (d * math.log(v) for v in cfg.scale_range)
         scale = math.exp(lo_s + u[3] * (hi_s - lo_s))
-        roll, pitch = (math.radians(cfg.tilt_deg) * (2.0 * x - 1.0) for x in u[4:6])
+        roll, pitch = (d * math.radians(cfg.tilt_deg) * (2.0 * x - 1.0) for x in u[4:6])
         shift = (cfg.max_shift * size * (2.0 * u[6] - 1.0), cfg.max_shift * size * (2.0 * u[7] - 1.0))
         h01 = flight_homography(size, yaw, scale, roll, pitch, shift, cfg.hfov_deg)
         h10 = np.linalg.inv(h01)
@@ -234,8 +263,8 @@ class PairSampler:
         valid0 = crop.valid
         if _overlap(h01, valid0, valid1, size) < cfg.min_overlap:
             return "too little overlap"
-        img0 = _appearance(crop.image, valid0, self.ranges0, fx0)
-        img1 = _appearance(rgb1, valid1, self.ranges1, fx1)
+        img0 = _appearance(crop.image, valid0, ranges0, fx0)
+        img1 = _appearance(rgb1, valid1, ranges1, fx1)
         swapped = bool(geo.random() < cfg.swap_prob)
         foot = np.vstack([foot0, foot1])
         if swapped:
@@ -248,10 +277,10 @@ class PairSampler:
             return bool(n.min() >= region.north_lo + margin)
         return bool(n.max() <= region.north_hi - margin)
 
-    def batch(self, rng: np.random.Generator, n: int) -> list[Pair]:
+    def batch(self, rng: np.random.Generator, n: int, difficulty: float = 1.0) -> list[Pair]:
         """`n` pairs, each from its own child stream of `rng` (item k never depends on n)."""
         seeds = rng.integers(0, 2**63, size=n)
-        return [self.sample(np.random.default_rng(int(s))) for s in seeds]
+        return [self.sample(np.random.default_rng(int(s)), difficulty) for s in seeds]
 
 
 def _overlap(h01: np.ndarray, valid0: np.ndarray, valid1: np.ndarray, size: int, stride: int = 8) -> float:

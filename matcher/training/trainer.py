@@ -35,7 +35,7 @@ from matcher.litesam.inference import LiteSAMMatcher, _bf16_supported
 from matcher.litesam.model import DEFAULT_CONFIG, LiteSAM, LiteSAMConfig
 from matcher.litesam.weights import file_sha256, load_weights, save_weights
 from matcher.training.config import LossConfig, OptimConfig, TrainingConfig, config_from_dict
-from matcher.training.data import PairSampler, load_maps, pairs_to_batch
+from matcher.training.data import PairSampler, difficulty, load_maps, pairs_to_batch
 from matcher.training.evaluate import EvalPair, heldout_pairs, score_matcher
 from matcher.training.losses import LossParts, litesam_loss
 from matcher.training.supervision import CoarseTargets, coarse_targets, fine_targets
@@ -290,7 +290,8 @@ class StepBatches(torch.utils.data.Dataset):
     def __getitem__(self, step: int) -> tuple[dict, int]:
         rng = rng_for(self.seed, f"litesam.train/{int(step)}")
         data_seed, torch_seed = (int(s) for s in rng.integers(0, 2**63, size=2))
-        pairs = self.sampler.batch(np.random.default_rng(data_seed), self.batch_size)
+        pairs = self.sampler.batch(np.random.default_rng(data_seed), self.batch_size,
+                                   difficulty(int(step), self.sampler.cfg))
         return pairs_to_batch(pairs), torch_seed
 
 
@@ -492,7 +493,8 @@ class Trainer:
                 last_loss = loss.scalars()
                 pairs_s = cfg.optim.batch_size / dt
                 if self.step % cfg.train.log_every == 0 or self.step == end:
-                    rec = {"step": self.step, **last_loss, "lr": self.scheduler.get_last_lr()[0], "s_step": dt,
+                    rec = {"step": self.step, **last_loss, "lr": self.scheduler.get_last_lr()[0],
+                           "difficulty": difficulty(self.step - 1, cfg.data), "s_step": dt,
                            "s_data": t_data, "pairs_seen": self.pairs_seen, "wall_s": self.wall_s}
                     with log_path.open("a") as f:
                         f.write(json.dumps(rec) + "\n")

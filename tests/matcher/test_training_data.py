@@ -128,9 +128,45 @@ def test_config_errors_name_the_field(tmp_path):
     assert load_config("cpu_256").data.size == 256  # shipped configs by name
 
 
-@pytest.mark.parametrize("name", ["cpu_128", "cpu_128_easy", "cpu_256", "cpu_256_finetune", "gpu_512", "tiny_test"])
+@pytest.mark.parametrize("name", ["cpu_128", "cpu_128_easy", "cpu_128_translate", "cpu_128_curriculum", "cpu_256", "cpu_256_finetune", "gpu_512", "tiny_test"])
 def test_shipped_training_configs_validate(name):
     """Every shipped config passes the schema, including its effect overrides."""
     cfg = load_config(name)
     assert cfg.data.size % 32 == 0 and cfg.optim.warmup_steps < cfg.optim.total_steps
     cfg.data.effects0.to_ranges(), cfg.data.effects1.to_ranges()
+
+
+def test_curriculum_ramps_difficulty_and_eases_geometry_and_effects(autzen):
+    """difficulty(step) rises linearly from curriculum_start to 1; at difficulty 0 image 1 is a
+    pure translation of image 0 (H has identity linear part) with no effects; at 1 the pair is
+    exactly the un-eased one (same draws)."""
+    from matcher.training.data import difficulty, eased_effects
+
+    cfg = DataConfig(size=128, curriculum_steps=100, curriculum_start=0.2)
+    assert difficulty(0, cfg) == pytest.approx(0.2)
+    assert difficulty(50, cfg) == pytest.approx(0.6)
+    assert difficulty(100, cfg) == 1.0 and difficulty(10_000, cfg) == 1.0
+    assert difficulty(7, DataConfig(size=128)) == 1.0  # off by default
+    with pytest.raises(ConfigError, match="step must be a non-negative integer"):
+        difficulty(-1, cfg)
+    eased = eased_effects(PairSampler([autzen], cfg, "train").ranges1, 0.5)
+    assert eased.p_noise == pytest.approx(0.25) and eased.read_sigma == (0.5, 4.0)
+
+    s = PairSampler([autzen], DataConfig(size=128, swap_prob=0.0), "train")
+    for seed in range(4):
+        easy = s.sample(np.random.default_rng(seed), difficulty=0.0)
+        assert np.allclose(easy.H[:2, :2], np.eye(2), atol=1e-9) and np.allclose(easy.H[2, :2], 0.0, atol=1e-12)
+        assert np.array_equal(easy.image0[easy.valid0], s.sample(np.random.default_rng(seed), 0.0).image0[easy.valid0])
+        full = s.sample(np.random.default_rng(seed), difficulty=1.0)
+        again = s.sample(np.random.default_rng(seed))
+        assert np.array_equal(full.image1, again.image1) and np.array_equal(full.H, again.H)
+        assert not np.allclose(full.H[:2, :2], np.eye(2), atol=1e-3)
+    with pytest.raises(ConfigError, match="difficulty must be in"):
+        s.sample(np.random.default_rng(0), difficulty=1.5)
+
+
+def test_curriculum_config_is_validated():
+    with pytest.raises(ConfigError, match="curriculum_start"):
+        config_from_dict({"data": {"curriculum_start": 1.5}})
+    with pytest.raises(ConfigError, match="curriculum_steps"):
+        config_from_dict({"data": {"curriculum_steps": -3}})
