@@ -547,6 +547,28 @@ def load_state(model: LiteSAM, state: dict) -> LiteSAM:
     return model
 
 
+def lineage(state: dict, max_depth: int = 16) -> list[dict]:
+    """The runs a checkpoint descends from through `train.init` (itself first): each one's step,
+    pairs seen, optimizer wall time and hardware, so shipped weights state their whole training
+    (a curriculum is several runs). An init that is a deploy file, or a checkpoint no longer
+    on disk, ends the chain with what is known of it."""
+    chain: list[dict] = []
+    while state is not None and len(chain) < max_depth:
+        cfg = state["config"]
+        chain.append({"out_dir": cfg["train"]["out_dir"], "step": state["step"], "pairs_seen": state["pairs_seen"],
+                      "wall_s": state["wall_s"], "hardware": [x.get("hardware") for x in state["sessions"]],
+                      "init": cfg["train"]["init"]})
+        init = cfg["train"]["init"]
+        path = Path(init) if Path(init).is_absolute() else REPO_ROOT / init
+        if init == "random" or path.suffix != ".pt":
+            break
+        if not path.is_file():
+            chain.append({"out_dir": None, "init_missing": init})
+            break
+        state = load_checkpoint(path)
+    return chain
+
+
 def export_weights(checkpoint: str | Path, out_path: str | Path, *, use_ema: bool = True, fp16: bool | None = None,
                    check_pairs: int = 8, max_auc_drop: float = 0.01, train_state: bool = False) -> dict:
     """Deploy weights from a training checkpoint: EMA (default), reparameterized, stored in
@@ -559,6 +581,7 @@ def export_weights(checkpoint: str | Path, out_path: str | Path, *, use_ema: boo
     ckpt_path = Path(checkpoint)
     state = load_checkpoint(ckpt_path)
     cfg = config_from_dict(state["config"], f"{ckpt_path} config")
+    chain = lineage(state)
     model = LiteSAM(LiteSAMConfig.from_dict(state["model_config"]))
     load_state(model, state["ema"]["model"] if use_ema else state["model"]).eval()
     if not train_state:
@@ -589,6 +612,8 @@ def export_weights(checkpoint: str | Path, out_path: str | Path, *, use_ema: boo
         "wall_h": state["wall_s"] / 3600.0,  # optimizer steps only; sessions add validation and checkpoints
         "sessions_wall_h": sum(x.get("wall_s", 0.0) for x in state["sessions"]) / 3600.0, "sessions": state["sessions"],
         "val_last": state["history"][-1] if state["history"] else None, "val_best": state.get("best"),
+        "lineage": chain, "pairs_seen_total": sum(x.get("pairs_seen", 0) for x in chain),
+        "wall_h_total": sum(x.get("wall_s", 0.0) for x in chain) / 3600.0,
         "fp16_check": {"pairs": check_pairs, "fp32": ref, "fp16": half, "max_drop": drop, "accepted": use_fp16},
         "training_config": state["config"], "model_config": state["model_config"],
         "code": state.get("code"), "exported_by": git_commit(),

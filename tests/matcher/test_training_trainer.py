@@ -202,3 +202,26 @@ def test_validation_reports_coarse_progress(tmp_path):
     assert a["coarse_cells"] > 0 and 0.0 <= a["coarse_acc"] <= 1.0 and 0.0 <= a["coarse_max_p"] <= 1.0
     assert a["coarse_acc"] == b["coarse_acc"] and a["coarse_max_p"] == b["coarse_max_p"]
     assert a["coarse_acc"] < 0.2  # 16x16 cells at 128 px: chance is 0.4 %
+
+
+def test_exported_weights_state_their_whole_lineage(one_step, tmp_path):
+    """A run initialised from another run's checkpoint: the sidecar lists both runs and sums
+    their pairs (a curriculum's weights must say everything they were trained on)."""
+    from matcher.training.trainer import lineage
+
+    out = one_step[0]
+    trainer = Trainer(_cfg(init=str(out / "last.pt")), tmp_path / "phase2")
+    trainer.run(max_steps=1)
+    chain = lineage(load_checkpoint(tmp_path / "phase2" / "last.pt"))
+    assert [c["pairs_seen"] for c in chain] == [1, 1] and chain[0]["init"] == str(out / "last.pt")
+    assert chain[1]["init"] == "random" and chain[0]["hardware"][0]["torch"] == torch.__version__
+    sc = export_weights(tmp_path / "phase2" / "last.pt", tmp_path / "w.safetensors", fp16=False, check_pairs=1)
+    assert sc["pairs_seen_total"] == 2 and len(sc["lineage"]) == 2
+    # an init checkpoint that is gone ends the chain and says so
+    moved = tmp_path / "gone.pt"
+    (out / "last.pt").rename(moved)
+    try:
+        assert lineage(load_checkpoint(tmp_path / "phase2" / "last.pt"))[-1] == {"out_dir": None,
+                                                                                "init_missing": str(out / "last.pt")}
+    finally:
+        moved.rename(out / "last.pt")
