@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
@@ -159,6 +160,32 @@ def relocalization_event(attempt: FixAttempt, request: RelocalizationRequest | N
             "prior_sigma_m": request.sigma_m if request is not None else None, "searched": attempt.searched,
             "search_windows": attempt.search_windows, "outcome": attempt.reason or "fix", "detail": attempt.detail,
             "fault": attempt.fault}
+
+
+@dataclass(frozen=True)
+class CameraStep:
+    """What one camera trigger produced, and its wall-clock costs (estimate + relocalization
+    request; fix source + faults)."""
+
+    attempt: FixAttempt
+    event: dict | None  # the "relocalization" event, None when it was no relocalization attempt
+    estimate_s: float
+    localize_s: float
+
+
+def localize_trigger(estimator: Estimator, fix_source: FixSource, reloc: RelocalizationPolicy | None,
+                     faults: FaultInjector, t: float, frame: CameraFrame | None, truth: TruthState) -> CameraStep:
+    """The camera-trigger sequence the live runner and replay share: the estimate at `t`, a
+    relocalization request when the policy asks, the fix source on the (possibly widened)
+    prior, the widened-prior stamp, then the scenario's faults."""
+    a = time.perf_counter()
+    prior = estimator.estimate(t)
+    request = reloc.request(estimator, t, prior) if reloc is not None else None
+    b = time.perf_counter()
+    attempt = fix_source.attempt(t, request.prior if request is not None else prior, frame, truth)
+    attempt = faults.apply(RelocalizationPolicy.stamp(attempt, request))
+    c = time.perf_counter()
+    return CameraStep(attempt, relocalization_event(attempt, request), b - a, c - b)
 
 
 class OracleFixSource(FixSource):

@@ -48,7 +48,7 @@ from logs.schemas import from_record
 from nav.camera import camera_pose
 from nav.errors import ConfigError, LogError
 from nav.messages import AbsoluteFix, BaroSample, CameraFrame, GpsFix, HeadingSample, ImuSample, TruthState
-from scenarios.fix_source import RelocalizationPolicy, relocalization_event
+from scenarios.fix_source import localize_trigger
 from scenarios.loader import parse_override, scenario_from_dict
 from scenarios.runner import STAGES, FixRecord, FrameRecord, RunResult, Track, refused_outcome, settle_fixes
 from scenarios.schema import Scenario
@@ -274,17 +274,12 @@ class _Replay:
         truth = self.truth_at.get(t)
         if truth is None:
             raise LogError(f"{self.flight.path}: no truth sample at camera frame t={t!r} (needed to score fixes)")
-        a = time.perf_counter()
-        prior = self.est.estimate(t)
-        request = self.reloc.request(self.est, t, prior) if self.reloc is not None else None
-        attempt = self.fix_source.attempt(t, request.prior if request is not None else prior, frame, truth)
-        attempt = self.faults.apply(RelocalizationPolicy.stamp(attempt, request))
-        spent = time.perf_counter() - a
+        step = localize_trigger(self.est, self.fix_source, self.reloc, self.faults, t, frame, truth)
+        attempt, reloc = step.attempt, step.event is not None
+        spent = step.estimate_s + step.localize_s
         self.timers["matcher"] += spent
         self._count("frames")
-        reloc = relocalization_event(attempt, request) is not None
-        self.frames.append(FrameRecord(t, attempt.reason, attempt.detail, attempt.n_matches, attempt.n_inliers,
-                                       attempt.fault, spent, reloc))
+        self.frames.append(FrameRecord.of(t, attempt, spent, reloc))
         if attempt.fix is not None:
             self._fix_record(attempt.fix, attempt.fault, reloc)
             heapq.heappush(self.queue, (attempt.fix.t_arrival, next(self._seq), attempt.fix, len(self.fixes) - 1))

@@ -42,7 +42,7 @@ from nav.errors import MapError, SimError
 from nav.estimators import Estimator
 from nav.messages import AbsoluteFix, EstimatorStatus, ImuSample, NavEstimate, TruthState
 from nav.maps import MAPS_DIR, map_meta, shipped_maps
-from scenarios.fix_source import FixAttempt, RelocalizationPolicy, relocalization_event
+from scenarios.fix_source import FixAttempt, localize_trigger
 from scenarios.schema import Scenario
 from scenarios.world import World, build_world
 from sim.autopilot import NavInput
@@ -112,6 +112,11 @@ class FrameRecord:
     fault: str
     localize_s: float
     relocalization: bool = False  # the estimator asked for a relocalization, or the localizer searched
+
+    @classmethod
+    def of(cls, t: float, attempt: FixAttempt, localize_s: float, relocalization: bool) -> FrameRecord:
+        return cls(t, attempt.reason, attempt.detail, attempt.n_matches, attempt.n_inliers, attempt.fault,
+                   localize_s, relocalization)
 
 
 @dataclass
@@ -319,21 +324,14 @@ class _Loop:
             frame = self.renderer.render(truth.position_ned, truth.attitude, t).frame
             self.timers["render"] += time.perf_counter() - a
             self._record_frame(frame)
-        a = time.perf_counter()
-        prior = self.est.estimate(t)
-        request = self.reloc.request(self.est, t, prior) if self.reloc is not None else None
-        b = time.perf_counter()
-        attempt = self.fix_source.attempt(t, request.prior if request is not None else prior, frame, truth)
-        attempt = self.faults.apply(RelocalizationPolicy.stamp(attempt, request))
-        c = time.perf_counter()
-        self.timers["estimator"] += b - a
-        self.timers["matcher"] += c - b
+        step = localize_trigger(self.est, self.fix_source, self.reloc, self.faults, t, frame, truth)
+        attempt, event = step.attempt, step.event
+        self.timers["estimator"] += step.estimate_s
+        self.timers["matcher"] += step.localize_s
         self.counts["frames"] += 1
-        event = relocalization_event(attempt, request)
-        self.frames.append(FrameRecord(t, attempt.reason, attempt.detail, attempt.n_matches, attempt.n_inliers,
-                                       attempt.fault, c - b, event is not None))
+        self.frames.append(FrameRecord.of(t, attempt, step.localize_s, event is not None))
         if event is not None:
-            self._event(t, "relocalization", {**event, "localize_s": c - b})  # wall time: not in the metrics
+            self._event(t, "relocalization", {**event, "localize_s": step.localize_s})  # wall time: not in the metrics
         if attempt.overlay is not None and self.recorder is not None:
             d = time.perf_counter()
             self.recorder.write_overlay(t, attempt.overlay)
