@@ -128,7 +128,7 @@ def test_config_errors_name_the_field(tmp_path):
     assert load_config("cpu_256").data.size == 256  # shipped configs by name
 
 
-@pytest.mark.parametrize("name", ["cpu_128", "cpu_128_easy", "cpu_128_translate", "cpu_128_curriculum", "cpu_256", "cpu_256_finetune", "gpu_512", "tiny_test"])
+@pytest.mark.parametrize("name", ["cpu_128", "cpu_128_easy", "cpu_128_translate", "cpu_128_curriculum_lr1e-3", "cpu_128_curriculum", "cpu_256", "cpu_256_finetune", "gpu_512", "tiny_test"])
 def test_shipped_training_configs_validate(name):
     """Every shipped config passes the schema, including its effect overrides."""
     cfg = load_config(name)
