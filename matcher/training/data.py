@@ -209,20 +209,19 @@ class PairSampler:
             raise ConfigError(f"PairSampler.sample: difficulty must be in [0, 1], got {difficulty!r}")
         d = float(difficulty)
         geo, fx0, fx1 = (np.random.default_rng(int(s)) for s in rng.integers(0, 2**63, size=3))
-        ease = None if d == 1.0 else (d, eased_effects(self.ranges0, d), eased_effects(self.ranges1, d))
+        ranges0, ranges1 = eased_effects(self.ranges0, d), eased_effects(self.ranges1, d)
         last = ""
         for _ in range(self.cfg.max_tries):
-            pair = self._try(geo, fx0, fx1, ease)
+            pair = self._try(geo, fx0, fx1, d, ranges0, ranges1)
             if isinstance(pair, Pair):
                 return pair
             last = pair
         raise MapError(f"no valid {self.split} pair in {self.cfg.max_tries} draws (last: {last}); "
                        "lower data.min_overlap / max_shift or raise data.max_tries")
 
-    def _try(self, geo: np.random.Generator, fx0: np.random.Generator, fx1: np.random.Generator,
-             ease: tuple[float, EffectRanges, EffectRanges] | None = None) -> Pair | str:
+    def _try(self, geo: np.random.Generator, fx0: np.random.Generator, fx1: np.random.Generator, d: float,
+             ranges0: EffectRanges, ranges1: EffectRanges) -> Pair | str:
         cfg, size = self.cfg, self.cfg.size
-        d, ranges0, ranges1 = ease if ease is not None else (1.0, self.ranges0, self.ranges1)
         region = self.regions[int(geo.choice(len(self.regions), p=self._weights))]
         m = region.ortho
         u = geo.random(9)

@@ -559,7 +559,7 @@ def lineage(state: dict, max_depth: int = 16) -> list[dict]:
                       "wall_s": state["wall_s"], "hardware": [x.get("hardware") for x in state["sessions"]],
                       "init": cfg["train"]["init"]})
         init = cfg["train"]["init"]
-        path = Path(init) if Path(init).is_absolute() else REPO_ROOT / init
+        path = Path(init)  # resolved as Trainer._init_model resolves it
         if init == "random" or path.suffix != ".pt":
             break
         if not path.is_file():
