@@ -90,12 +90,21 @@ class Matcher(abc.ABC):
     `match` is the public entry point and checks the inputs once for all of them."""
 
     name: str = "matcher"
+    # How far `search_match` points may sit from where `match` would put them (px): relocalization
+    # widens its homography threshold by this. 0 when `search_match` is `match`.
+    search_point_error_px: float = 0.0
 
     def match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
         """Correspondences between `img0` and `img1` (HxW uint8 grayscale, any size)."""
         a = check_image(img0, f"{self.name}.match img0")
         b = check_image(img1, f"{self.name}.match img1")
         return self._match(a, b)
+
+    def search_match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
+        """Correspondences good enough to score relocalization windows (which window holds the
+        frame, roughly where), not to make a fix. A matcher with a cheaper, coarser pass
+        overrides this (LiteSAM: its coarse level only); the default is `match`."""
+        return self.match(img0, img1)
 
     @abc.abstractmethod
     def _match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:

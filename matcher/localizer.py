@@ -528,12 +528,13 @@ class Localizer:
         local = np.c_[corners @ right, corners @ fwd]  # (right, forward) offsets from the nadir
         return Footprint(heading, nadir.copy(), local.min(axis=0), local.max(axis=0), camera.gsd_at(agl), agl)
 
-    def _homography_inliers(self, pts_small: np.ndarray, pts_crop: np.ndarray, trace: _Trace) -> tuple[np.ndarray, np.ndarray]:
-        """The MAGSAC homography frame -> crop and its inlier mask; raises _Reject."""
+    def _homography_inliers(self, pts_small: np.ndarray, pts_crop: np.ndarray, trace: _Trace,
+                            threshold_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The MAGSAC homography frame -> crop and its inlier mask (threshold default
+        `homography_threshold_px`); raises _Reject."""
         cfg = self.config
-        h, mask = cv2.findHomography(
-            pts_small, pts_crop, cv2.USAC_MAGSAC, cfg.homography_threshold_px, maxIters=10000, confidence=0.9999
-        )
+        thr = cfg.homography_threshold_px if threshold_px is None else threshold_px
+        h, mask = cv2.findHomography(pts_small, pts_crop, cv2.USAC_MAGSAC, thr, maxIters=10000, confidence=0.9999)
         if h is None or mask is None:
             raise _Reject(RejectReason.TOO_FEW_INLIERS, "no homography consensus among the matches")
         inliers = mask.ravel().astype(bool)

@@ -7,7 +7,9 @@ coarse that the frame no longer matches it, so the region is searched instead:
 1. Windows. The prior footprint (`Localizer.footprint`: the frame's corners on the ground,
    widened by ±nσ of heading) fixes the window orientation (image-up along the frame's) and
    the search GSD: the frame is shrunk so its long side is `search_frame_px` (never finer than
-   the map or the frame). Windows of `window_px` (at least twice the footprint) are laid on a
+   the map or the frame, never coarser than `max_search_gsd_ratio` x the map: beyond ~3x the
+   texture frame and map share is gone; at 150 m AGL a 128 px frame at 4.5x found only one of
+   two identical copies of a place). Windows of `window_px` (at least twice the footprint) are laid on a
    grid whose cells ("cores") are window minus footprint, so every camera position in a core
    sees its whole footprint inside that core's window; cores that miss the prior's ±nσ
    ellipse, and windows whose on-map area is below `min_footprint_on_map` of one frame
@@ -71,7 +73,8 @@ from nav.validate import positive
 class RelocalizerConfig:
     """Search settings (units in the names); see the module docstring for the steps."""
 
-    search_frame_px: int = 192  # long side of the shrunk frame at the search GSD
+    search_frame_px: int = 128  # long side of the shrunk frame at the search GSD
+    max_search_gsd_ratio: float = 3.0  # ... but the search GSD at most this times the map's
     window_px: int = 768  # search window side (grown to twice the footprint if smaller)
     min_footprint_on_map: float = 0.25  # skip windows with less map than this share of a footprint
     max_windows: int = 400  # more -> SEARCH_TOO_LARGE (bounds the cost of a huge prior)
@@ -96,6 +99,8 @@ class RelocalizerConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
                 raise ConfigError(f"relocalizer.{name}: expected a fraction in [0, 1], got {v!r}")
+        if positive(self.max_search_gsd_ratio, "relocalizer.max_search_gsd_ratio", ConfigError) < 1.0:
+            raise ConfigError(f"relocalizer.max_search_gsd_ratio: expected a ratio >= 1, got {self.max_search_gsd_ratio}")
         for name in ("ambiguity_distance_m", "candidate_sigma_m", "rotation_margin_deg"):
             positive(getattr(self, name), f"relocalizer.{name}", ConfigError)
         if positive(self.max_scale_ratio, "relocalizer.max_scale_ratio", ConfigError) <= 1.0:
@@ -235,7 +240,7 @@ class Relocalizer:
         foot = self.localizer.footprint(camera, prior, down)
         extent = foot.hi - foot.lo + 2 * lcfg.crop_margin_m  # (right, forward) m
         long_m = max(camera.width, camera.height) * foot.frame_gsd
-        gsd = max(ortho.gsd, foot.frame_gsd, long_m / cfg.search_frame_px)
+        gsd = max(ortho.gsd, foot.frame_gsd, min(long_m / cfg.search_frame_px, cfg.max_search_gsd_ratio * ortho.gsd))
         window_m = np.maximum(cfg.window_px * gsd, 2.0 * extent)
         size = (int(math.ceil(window_m[0] / gsd)), int(math.ceil(window_m[1] / gsd)))
         if max(size) > 8192:
@@ -301,11 +306,12 @@ class Relocalizer:
         h, w = frame.gray.shape
         centre_small = np.array([w / 2.0, h / 2.0]) * scale
         max_rot = math.degrees(loc.config.search_sigma * prior.heading_sigma_rad) + cfg.rotation_margin_deg
+        threshold = loc.config.homography_threshold_px + float(getattr(self.matcher, "search_point_error_px", 0.0))
         out, errors = [], []
         for i, win in enumerate(windows):
             crop = ortho.crop(win.center_ne, win.heading, win.gsd, win.size)
             try:
-                matches = self.matcher.match(small, crop.image)
+                matches = self.matcher.search_match(small, crop.image)
             except Exception as exc:  # one failing window must not end the search
                 errors.append(f"{loc.matcher_name}: {type(exc).__name__}: {exc}")
                 continue
@@ -313,7 +319,7 @@ class Relocalizer:
             if len(pts_frame) < loc.config.min_matches:
                 continue
             try:
-                hom, inliers = loc._homography_inliers(pts_frame * scale, pts_crop, _Trace(n_matches=len(pts_frame)))
+                hom, inliers = loc._homography_inliers(pts_frame * scale, pts_crop, _Trace(n_matches=len(pts_frame)), threshold)
             except _Reject:
                 continue
             a = hom[:2, :2] / hom[2, 2]

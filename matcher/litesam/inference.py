@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import torch
 
-from matcher.base import Matcher, Matches
-from matcher.litesam.geometry import padded_size, resized_size
+from matcher.base import Matcher, Matches, check_image
+from matcher.litesam.geometry import STRIDE, padded_size, resized_size
 from matcher.litesam.model import DEFAULT_CONFIG, MODES, LiteSAM, LiteSAMConfig
 from matcher.litesam.weights import load_weights, read_config
 from nav.errors import ConfigError, MatcherError, WeightsError
@@ -24,6 +24,10 @@ from nav.validate import finite
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "litesam_ortho.safetensors"
 PRECISIONS = ("fp32", "bf16")
 MIN_SIDE = 64  # 8 coarse cells: the 2-cell border removal leaves nothing matchable below this
+# Coarse cells dropped at each edge in `search_match`: the search frame is small (128 px: 16 x 12
+# cells), and the default 2 would discard half of it; on the AVL hard band 1 gives ~40 % more
+# window inliers at the true place and no more at wrong ones.
+SEARCH_BORDER = 1
 
 
 def build_litesam(weights: str | Path | None = None, *, seed: int = 0, config: LiteSAMConfig | None = None,
@@ -72,6 +76,7 @@ class LiteSAMMatcher(Matcher):
     """
 
     name = "litesam"
+    search_point_error_px = float(STRIDE)  # coarse points are cell centres: up to half a cell off in each image
 
     def __init__(self, weights: str | Path | None = None, mode: str = "full", precision: str = "fp32",
                  device: str | None = None, threshold: float | None = None, max_size: int | None = None,
@@ -105,17 +110,26 @@ class LiteSAMMatcher(Matcher):
         self.threshold = threshold
         self.model = model.to(self.device, memory_format=torch.channels_last).eval()
 
+    def search_match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
+        """Coarse-level matches only (cell centres, 8 px quantized; images at their own size,
+        `max_size` ignored): the FPN and fine stage, ~2/3 of a forward, are skipped; enough to
+        rank search windows."""
+        a = check_image(img0, f"{self.name}.search_match img0")
+        b = check_image(img1, f"{self.name}.search_match img1")
+        return self._match(a, b, coarse_only=True)
+
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.precision == "bf16":
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def prepare(self, img: np.ndarray, name: str) -> tuple[torch.Tensor, tuple[int, int], np.ndarray]:
-        """(padded (1, 1, H, W) tensor in [0, 1], valid (h, w), point scale (sx, sy) back to `img`)."""
+    def prepare(self, img: np.ndarray, name: str, resize: bool = True) -> tuple[torch.Tensor, tuple[int, int], np.ndarray]:
+        """(padded (1, 1, H, W) tensor in [0, 1], valid (h, w), point scale (sx, sy) back to `img`);
+        shrunk to `max_size` unless `resize` is False."""
         h, w = img.shape
         if min(h, w) < MIN_SIDE:
             raise MatcherError(f"{name}: LiteSAM needs at least {MIN_SIDE}x{MIN_SIDE} pixels, got {w}x{h}")
-        hr, wr = resized_size(h, w, self.max_size)
+        hr, wr = resized_size(h, w, self.max_size if resize else None)
         if (hr, wr) != (h, w):
             img = cv2.resize(img, (wr, hr), interpolation=cv2.INTER_AREA)
         hp, wp = padded_size(hr, wr)
@@ -124,12 +138,15 @@ class LiteSAMMatcher(Matcher):
         x = x.to(self.device).contiguous(memory_format=torch.channels_last)
         return x, (hr, wr), np.array([w / wr, h / hr])
 
-    def _match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
-        x0, v0, s0 = self.prepare(img0, f"{self.name}.match img0")
-        x1, v1, s1 = self.prepare(img1, f"{self.name}.match img1")
+    def _match(self, img0: np.ndarray, img1: np.ndarray, coarse_only: bool = False) -> Matches:
+        """Full matching, or (`coarse_only`) the search pass: coarse level, no resize, SEARCH_BORDER."""
+        # The search sizes its own windows and frame (and needs their relative scale): no resize.
+        x0, v0, s0 = self.prepare(img0, f"{self.name}.match img0", resize=not coarse_only)
+        x1, v1, s1 = self.prepare(img1, f"{self.name}.match img1", resize=not coarse_only)
         batch = {"image0": x0, "image1": x1, "valid0": v0, "valid1": v1}
         with torch.inference_mode(), self._autocast():
-            out = self.model(batch, mode=self.mode, thr=self.threshold)
+            out = self.model(batch, mode=self.mode, thr=self.threshold, coarse_only=coarse_only,
+                             border=SEARCH_BORDER if coarse_only else None)
         k0 = out["mkpts0"].double().cpu().numpy() * s0
         k1 = out["mkpts1"].double().cpu().numpy() * s1
         conf = out["mconf"].double().cpu().numpy()

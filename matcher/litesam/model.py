@@ -136,7 +136,8 @@ class LiteSAM(nn.Module):
 
     def forward(self, batch: dict[str, Any], *, mode: str | None = None, thr: float | None = None,
                 fine_targets_fn: FineTargetsFn | None = None, generator: torch.Generator | None = None,
-                coarse_ids: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> dict[str, Any]:
+                coarse_ids: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+                coarse_only: bool = False, border: int | None = None) -> dict[str, Any]:
         """Match a batch of image pairs.
 
         batch: "image0", "image1" (N, 1, H, W) float in [0, 1], H and W multiples of 32;
@@ -149,6 +150,9 @@ class LiteSAM(nn.Module):
         merged into the output so the loss finds its targets there.
         coarse_ids = (b, i, j) replaces the coarse selection (evaluating the fine stage on known
         coarse matches; random-weight tests, where coarse matching finds nothing).
+        coarse_only stops after coarse matching: mkpts0/mkpts1 are the matched cell centres
+        (8 px quantized) and the FPN, ~70 % of the cost, never runs (relocalization scoring).
+        border overrides `config.border` (coarse cells dropped at each edge of the valid region).
 
         Returns (M = number of coarse matches, points in pixels of the model input):
         conf_matrix (N, L0, L1), hw0_c/hw1_c grids, valid0_c/valid1_c, b_ids/i_ids/j_ids, mconf,
@@ -160,6 +164,9 @@ class LiteSAM(nn.Module):
         if mode not in MODES:
             raise ConfigError(f"litesam mode: expected one of {MODES}, got {mode!r}")
         thr = (cfg.thr if mode == "full" else cfg.thr_opt) if thr is None else thr
+        border = cfg.border if border is None else border
+        if isinstance(border, bool) or not isinstance(border, int) or border < 0:
+            raise ConfigError(f"litesam border: expected a non-negative integer, got {border!r}")
         img0, img1 = _check_images(batch)
         hw0, hw1 = tuple(img0.shape[2:]), tuple(img1.shape[2:])
         v0_c = valid_cells(*_valid_px(batch, "valid0", img0), cfg.agg)
@@ -176,7 +183,7 @@ class LiteSAM(nn.Module):
         if self.training and "gt_b_ids" in batch:
             gt = (batch["gt_b_ids"], batch["gt_i_ids"], batch["gt_j_ids"])
         co = coarse_match(c0.flatten(2).transpose(1, 2), c1.flatten(2).transpose(1, 2), g0, g1, v0_c, v1_c,
-                          mode=mode, thr=thr, temperature=cfg.temperature, border=cfg.border,
+                          mode=mode, thr=thr, temperature=cfg.temperature, border=border,
                           low_precision=_opt_dtype(c0.device) if mode == "opt" else None, train_gt=gt,
                           train_percent=cfg.train_coarse_percent, train_min_gt=cfg.train_pad_num_gt_min,
                           generator=generator)
@@ -189,6 +196,9 @@ class LiteSAM(nn.Module):
             "mconf": co.mconf, "is_gt": co.is_gt,
             "mkpts0_c": cell_centers(co.i, g0[1]), "mkpts1_c": cell_centers(co.j, g1[1]),
         }
+        if coarse_only:
+            out.update({"mkpts0": out["mkpts0_c"], "mkpts1": out["mkpts1_c"]})
+            return out
         teacher = None
         if fine_targets_fn is not None:  # supervision must see the coarse matches before the fine stage
             extra = dict(fine_targets_fn(out) or {})

@@ -105,3 +105,56 @@ def test_registry_builds_litesam_with_the_named_mode():
 
     m = matcher.load("litesam-opt", weights="random", device="cpu")
     assert isinstance(m, LiteSAMMatcher) and m.mode == "opt" and m.threshold == 25.0
+
+
+# -- the relocalization search pass ------------------------------------------------------------
+@pytest.fixture(scope="module")
+def shipped() -> LiteSAMMatcher:
+    return LiteSAMMatcher(device="cpu")
+
+
+def _window_and_frame(autzen) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A 512 px map window, and a 128 x 96 frame cut from it at (200, 136) px (the search shrinks
+    the frame to the window's GSD)."""
+    img = np.ascontiguousarray(autzen.gray()[1200:1712, 900:1412])
+    frame = np.ascontiguousarray(img[136:136 + 96, 200:200 + 128])
+    return img, frame, np.array([200.0, 136.0])
+
+
+def test_search_match_is_the_coarse_level_of_match(shipped, autzen):
+    """Cell-centre points; with the default border, exactly the coarse matches the full forward
+    refines; and the right placement of the frame in the window, to within a cell."""
+    win, frame, origin = _window_and_frame(autzen)
+    res = shipped.search_match(frame, win)
+    assert len(res) >= 30
+    for k in (res.kpts0, res.kpts1):
+        assert np.all(np.mod(k, 8.0) == 4.0)  # centre 8 (c + 0.5) of a coarse cell
+    # frame pixel p sits at window pixel origin + p (origin is a whole number of cells, so exact)
+    err = np.linalg.norm(res.kpts1 - (origin + res.kpts0), axis=1)
+    assert np.mean(err == 0.0) >= 0.9  # the right cell, nearly always
+    x0, v0, _ = shipped.prepare(frame, "f")
+    x1, v1, _ = shipped.prepare(win, "w")
+    batch = {"image0": x0, "image1": x1, "valid0": v0, "valid1": v1}
+    with torch.inference_mode():
+        coarse = shipped.model(batch, coarse_only=True)
+        full = shipped.model(batch)
+    for key in ("b_ids", "i_ids", "j_ids"):
+        assert torch.equal(coarse[key], full[key])
+    assert "offset" not in coarse and torch.equal(coarse["mkpts1"], full["mkpts1_c"])
+
+
+def test_search_match_keeps_the_images_size_and_drops_one_border_cell(autzen, shipped):
+    win, frame, _ = _window_and_frame(autzen)
+    small = LiteSAMMatcher(device="cpu", max_size=128)  # would shrink the window 4x in `match`
+    a, b = shipped.search_match(frame, win), small.search_match(frame, win)
+    assert np.array_equal(a.kpts0, b.kpts0) and np.array_equal(a.kpts1, b.kpts1)
+    # border 1: frame cells in the outer ring but one are matchable (16 x 12 cells, 2 .. 13 / 10)
+    cols, rows = a.kpts0[:, 0] // 8, a.kpts0[:, 1] // 8
+    assert cols.min() >= 1 and rows.min() >= 1 and cols.max() <= 14 and rows.max() <= 10
+    assert np.any((cols == 1) | (rows == 1) | (cols == 14) | (rows == 10))
+
+
+def test_bad_border_names_the_field(shipped):
+    x = torch.zeros(1, 1, 64, 64)
+    with pytest.raises(ConfigError, match="border"):
+        shipped.model({"image0": x, "image1": x}, border=-1)

@@ -90,7 +90,8 @@ def _inside_window(window, corners_ne, ortho):
 
 
 def test_window_count_grows_with_the_searched_area(autzen, sift):
-    reloc = Relocalizer(sift)
+    # fine windows (small GSD, small side) so even the 50 m prior needs more than one
+    reloc = Relocalizer(sift, RelocalizerConfig(search_frame_px=192, window_px=512))
     rpy = (0.0, 0.0, 0.3)
     counts = []
     for sigma in (50.0, 100.0, 200.0):
@@ -98,7 +99,8 @@ def test_window_count_grows_with_the_searched_area(autzen, sift):
         counts.append(len(reloc.plan(CAMERA, prior, autzen)[0]))
     assert counts[0] < counts[1] < counts[2]
     # ~ area / core area until the map edge caps it: 4x the area gives well over 2x the windows
-    assert counts[1] >= 2 * counts[0]
+    # (away from the one-window floor of the smallest prior)
+    assert counts[2] >= 2 * counts[1]
 
 
 @pytest.mark.parametrize("seed", range(4))
