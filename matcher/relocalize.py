@@ -306,20 +306,26 @@ class Relocalizer:
         h, w = frame.gray.shape
         centre_small = np.array([w / 2.0, h / 2.0]) * scale
         max_rot = math.degrees(loc.config.search_sigma * prior.heading_sigma_rad) + cfg.rotation_margin_deg
-        threshold = loc.config.homography_threshold_px + float(getattr(self.matcher, "search_point_error_px", 0.0))
+        coarse = float(getattr(self.matcher, "search_point_error_px", 0.0))
+        threshold = loc.config.homography_threshold_px + coarse
         out, errors = [], []
         for i, win in enumerate(windows):
             crop = ortho.crop(win.center_ne, win.heading, win.gsd, win.size)
+            (r0, r1), (c0, c1) = _on_map_box(crop.valid, small.shape)
             try:
-                matches = self.matcher.search_match(small, crop.image)
+                matches = self.matcher.search_match(small, np.ascontiguousarray(crop.image[r0:r1, c0:c1]))
             except Exception as exc:  # one failing window must not end the search
                 errors.append(f"{loc.matcher_name}: {type(exc).__name__}: {exc}")
                 continue
-            pts_frame, pts_crop = _usable_matches(matches, small.shape, scale, frame.valid, crop.valid)
+            pts_frame, pts_crop = _usable_matches(matches, small.shape, scale, frame.valid, crop.valid[r0:r1, c0:c1])
+            pts_crop = pts_crop + np.array([c0, r0], float)
             if len(pts_frame) < loc.config.min_matches:
                 continue
             try:
-                hom, inliers = loc._homography_inliers(pts_frame * scale, pts_crop, _Trace(n_matches=len(pts_frame)), threshold)
+                if coarse > 0:
+                    hom, inliers = _similarity_inliers(pts_frame * scale, pts_crop, threshold, loc.config.min_inliers)
+                else:
+                    hom, inliers = loc._homography_inliers(pts_frame * scale, pts_crop, _Trace(n_matches=len(pts_frame)), threshold)
             except _Reject:
                 continue
             a = hom[:2, :2] / hom[2, 2]
@@ -376,6 +382,35 @@ class Relocalizer:
         s = prior.cov_position + fix.cov_position
         return math.sqrt(float(d @ np.linalg.solve(s, d)))
 
+
+
+def _on_map_box(valid: np.ndarray, min_shape: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
+    """Rows and columns [start, stop) of the window that hold map pixels, grown to at least
+    `min_shape` (the search frame): a window on the map's edge is matched only where the map is
+    (the rest is padding the matcher would still pay for; edge windows are ~1/3 of a search)."""
+    out = []
+    for axis, need in ((1, min_shape[0]), (0, min_shape[1])):
+        idx = np.flatnonzero(valid.any(axis=axis))
+        n = valid.shape[0 if axis == 1 else 1]
+        lo, hi = (int(idx[0]), int(idx[-1]) + 1) if len(idx) else (0, n)
+        grow = max(need - (hi - lo), 0)
+        lo = max(0, min(lo - grow // 2, n - max(need, hi - lo)))
+        out.append((lo, min(n, max(hi, lo + need))))
+    return out[0], out[1]
+
+
+def _similarity_inliers(pts_small: np.ndarray, pts_crop: np.ndarray, threshold_px: float,
+                        min_inliers: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation + scale + translation frame -> window (as a 3x3) and its RANSAC inliers, for
+    coarse search points: quantized to a cell of a ~128 px frame, they cannot resolve
+    perspective, and a homography's 8 DOF then fit distorted consensus (an AVL frame whose true
+    window had 48 homography inliers at scale 1.2 x 2.0, dropped, and no other candidate).
+    Raises _Reject."""
+    a, mask = cv2.estimateAffinePartial2D(pts_small, pts_crop, method=cv2.RANSAC, ransacReprojThreshold=threshold_px,
+                                          maxIters=10000, confidence=0.9999, refineIters=10)
+    if a is None or mask is None or int(mask.sum()) < min_inliers:
+        raise _Reject(RejectReason.TOO_FEW_INLIERS, "no similarity consensus among the search matches")
+    return np.vstack([a, [0.0, 0.0, 1.0]]), mask.ravel().astype(bool)
 
 
 def _merge(candidates: list[Candidate], distance_m: float) -> list[Candidate]:

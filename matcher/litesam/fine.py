@@ -20,6 +20,10 @@ from matcher.litesam.coarse import at_least_fp32, dual_softmax
 from matcher.litesam.geometry import WIN
 
 WIN1 = WIN + 2  # image-1 window with its 1-px ring
+# Coarse cells around the matched cells over which `FineFPN.around` computes the 1/2 map: a
+# crop's edge error spreads 1 px (upsampling) + 2 px (two 3x3 convs) at 1/4, then x2 + 1 + 2 px
+# at 1/2 = 9 half-res px, and a window reads from 4r-1: 3 cells are exact (tested), 4 for margin.
+FPN_MARGIN = 4
 
 
 def _conv(cin: int, cout: int, k: int) -> nn.Conv2d:
@@ -52,6 +56,25 @@ class FineFPN(nn.Module):
         a = self.out4(self.lat4(x4).add_(_up2(self.lat8(c))))
         return self.out2(self.lat2(x2).add_(_up2(a)))
 
+    def around(self, c: torch.Tensor, x4: torch.Tensor, x2: torch.Tensor, cells: torch.Tensor,
+               w_c: int) -> tuple[torch.Tensor, tuple[int, int]]:
+        """The 1/2 map only over the bounding box of coarse cells `cells` (row-major, w_c wide)
+        plus FPN_MARGIN cells, and that box's top-left cell (row, col). Where the box is inside
+        the image its border values differ from the full map's (zero padding, edge-clamped
+        upsampling) but never within FPN_MARGIN cells of it, so every window `gather_windows`
+        reads is exactly the full map's. Matches of a small frame in a large crop cover a small
+        part of it: the FPN is ~70 % of a full forward."""
+        rows, cols = c.shape[-2:]
+        if len(cells) == 0:
+            return self(c, x4, x2), (0, 0)
+        r, q = cells // w_c, cells % w_c
+        r0, r1 = max(int(r.min()) - FPN_MARGIN, 0), min(int(r.max()) + 1 + FPN_MARGIN, rows)
+        c0, c1 = max(int(q.min()) - FPN_MARGIN, 0), min(int(q.max()) + 1 + FPN_MARGIN, cols)
+        if (r0, c0, r1, c1) == (0, 0, rows, cols):
+            return self(c, x4, x2), (0, 0)
+        half = self(c[..., r0:r1, c0:c1], x4[..., 2 * r0:2 * r1, 2 * c0:2 * c1], x2[..., 4 * r0:4 * r1, 4 * c0:4 * c1])
+        return half, (r0, c0)
+
 
 def upsample_matrix(device: torch.device | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """(10, 6) weights: stride-1 pixels 8r-1 .. 8r+8 of a cell from rows 4r-1 .. 4r+4 of the 1/2 map.
@@ -71,16 +94,19 @@ def upsample_matrix(device: torch.device | None = None, dtype: torch.dtype = tor
 
 
 def gather_windows(half: torch.Tensor, b: torch.Tensor, cell: torch.Tensor, w_c: int,
-                   full_hw: tuple[int, int], ring: bool) -> torch.Tensor:
-    """Stride-1 windows of cells `cell` of items `b`, from the 1/2 map `half` (N, C, H/2, W/2),
-    channel-major in fp32: (M, C, 100) with the 1-px ring (zeros outside the image, as unfold's
-    padding) when `ring`, else the cell's own (M, C, 64). Pixels are row-major."""
+                   full_hw: tuple[int, int], ring: bool, origin: tuple[int, int] = (0, 0)) -> torch.Tensor:
+    """Stride-1 windows of cells `cell` (row-major on the full w_c-wide grid) of items `b`, from
+    the 1/2 map `half` (N, C, ., .) whose top-left is coarse cell `origin` (row, col) of the full
+    map (`FineFPN.around`), channel-major in fp32: (M, C, 100) with the 1-px ring (zeros outside
+    the image, as unfold's padding) when `ring`, else the cell's own (M, C, 64). Pixels are row-major."""
     hh, wh = half.shape[-2:]
     cl = half.permute(0, 2, 3, 1)  # (N, H/2, W/2, C): a free view of a channels-last map
     r, c = cell // w_c, cell % w_c
     ar = torch.arange(-1, 5, device=half.device)
-    rows = ((4 * r)[:, None] + ar).clamp_(0, hh - 1)  # half-res rows 4r-1 .. 4r+4, replicated at edges
-    cols = ((4 * c)[:, None] + ar).clamp_(0, wh - 1)
+    # half-res rows 4r-1 .. 4r+4, replicated at the edges (a cropped map ends at an image edge or
+    # has FPN_MARGIN cells beyond every requested cell, so its clamp is the full map's)
+    rows = ((4 * (r - origin[0]))[:, None] + ar).clamp_(0, hh - 1)
+    cols = ((4 * (c - origin[1]))[:, None] + ar).clamp_(0, wh - 1)
     patch = cl[b[:, None, None], rows[:, :, None], cols[:, None, :]]  # (M, 6, 6, C)
     m, ch = len(patch), patch.shape[-1]
     patch = at_least_fp32(patch).permute(0, 3, 1, 2).reshape(m * ch, 36)

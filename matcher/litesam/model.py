@@ -228,10 +228,14 @@ class LiteSAM(nn.Module):
                     torch.zeros(0, cfg.fine_dim, WIN1 * WIN1, device=dev))
         scale = cfg.d_model ** 0.5  # keeps the FPN input small (fp16/bf16 overflow guard)
         (c0, x4_0, x2_0), (c1, x4_1, x2_1) = feats0, feats1
-        h0, h1 = _pairwise(self.fpn, (c0 / scale, x4_0, x2_0), (c1 / scale, x4_1, x2_1))
         w_c0, w_c1 = c0.shape[-1], c1.shape[-1]
-        return (gather_windows(h0, co.b, co.i, w_c0, hw0, ring=False),
-                gather_windows(h1, co.b, co.j, w_c1, hw1, ring=True))
+        if self.training:  # supervision pads with matches anywhere: the whole map, both images at once
+            (h0, h1), o0, o1 = _pairwise(self.fpn, (c0 / scale, x4_0, x2_0), (c1 / scale, x4_1, x2_1)), (0, 0), (0, 0)
+        else:  # only around the matched cells (exact; a frame in a larger crop matches a part of it)
+            h0, o0 = self.fpn.around(c0 / scale, x4_0, x2_0, co.i, w_c0)
+            h1, o1 = self.fpn.around(c1 / scale, x4_1, x2_1, co.j, w_c1)
+        return (gather_windows(h0, co.b, co.i, w_c0, hw0, ring=False, origin=o0),
+                gather_windows(h1, co.b, co.j, w_c1, hw1, ring=True, origin=o1))
 
 
 def _opt_dtype(device: torch.device) -> torch.dtype | None:

@@ -8,6 +8,7 @@ import torch.nn.functional as F
 
 from matcher.litesam import LiteSAM, LiteSAMConfig, build_litesam
 from matcher.litesam.coarse import cell_mask, coarse_match, mutual_nearest, pad_with_ground_truth
+from matcher.litesam import fine
 from matcher.litesam.fine import gather_windows, subpixel_patch
 from matcher.litesam.taiformer import TAIFormer, apply_rope, rope_angles
 from nav.errors import ConfigError, MatcherError
@@ -108,6 +109,42 @@ def test_gathered_windows_equal_upsample_then_unfold():
     win0 = gather_windows(half, b, cells, wc, (h, w), ring=False)
     assert torch.allclose(win1, ref1[b, cells].flatten(1, 2).transpose(1, 2), atol=1e-5)
     assert torch.allclose(win0, ref0[b, cells].flatten(1, 2).transpose(1, 2), atol=1e-5)
+
+
+@pytest.mark.parametrize("margin", [3, fine.FPN_MARGIN])
+def test_fpn_around_the_matched_cells_gives_the_full_maps_windows(monkeypatch, margin):
+    """The 1/2 map cut to the matched cells' box (+ margin) yields exactly the windows of the
+    full map, for cells in the interior and at the image edges; 2 cells of margin would not."""
+    g = torch.Generator().manual_seed(5)
+    torch.manual_seed(5)
+    fpn = fine.FineFPN(32, 16, 8, 16).eval()
+    with torch.no_grad():  # non-trivial eval statistics
+        for m in fpn.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 1.5)
+    n, h, w = 1, 160, 224
+    hc, wc = h // 8, w // 8
+    c, x4, x2 = (torch.randn(n, ch, h // s, w // s, generator=g) for ch, s in ((32, 8), (16, 4), (8, 2)))
+    groups = {"interior": [(8, 10), (11, 14), (9, 12)], "corner": [(0, 0), (2, 3)], "bottom right": [(hc - 1, wc - 1), (hc - 3, wc - 2)]}
+    with torch.no_grad():
+        full = fpn(c, x4, x2)
+        for name, rc in groups.items():
+            cells = torch.tensor([r * wc + q for r, q in rc])
+            b = torch.zeros(len(cells), dtype=torch.long)
+            for ring in (True, False):
+                ref = fine.gather_windows(full, b, cells, wc, (h, w), ring=ring)
+                for mg, exact in ((margin, True), (2, False)):
+                    monkeypatch.setattr(fine, "FPN_MARGIN", mg)
+                    half, origin = fpn.around(c, x4, x2, cells, wc)
+                    got = fine.gather_windows(half, b, cells, wc, (h, w), ring=ring, origin=origin)
+                    if name == "interior":
+                        assert half.shape[-2] < full.shape[-2] and origin != (0, 0)
+                    same = torch.allclose(got, ref, atol=1e-5, rtol=0)
+                    if exact:
+                        assert same, (name, ring, mg)
+                    elif name == "interior":  # the box's own edge error reaches the windows
+                        assert not same, (name, ring, mg)
 
 
 def test_subpixel_patch_is_the_3x3_block_of_the_correlation():

@@ -10,7 +10,7 @@ import pytest
 import matcher
 from matcher import Localizer, LocalizerConfig, NavPrior, Rejection
 from matcher.localizer import RejectReason
-from matcher.relocalize import Relocalizer, RelocalizerConfig, _box_meets_ellipse
+from matcher.relocalize import Relocalizer, RelocalizerConfig, _box_meets_ellipse, _on_map_box
 from nav.camera import PinholeCamera, camera_pose, image_to_ground
 from nav.errors import ConfigError, MatcherError
 from nav.messages import AbsoluteFix, CameraFrame
@@ -148,6 +148,34 @@ def test_400m_prior_is_relocalized_within_5m_with_sift(autzen, sift, ne, rpy, be
     assert {"search_windows", "search_match", "refine", "total"} <= set(out.timings)
     if bearing == 200.0:
         assert not autzen.contains(*prior.position_ned[:2]) and search.n_skipped > 0
+
+
+def test_400m_prior_is_relocalized_with_litesams_coarse_search(autzen):
+    """LiteSAM scores the windows with its coarse level (cell centres, a similarity fit with the
+    threshold widened by a cell) and refines with the full network."""
+    lite = matcher.load("litesam")
+    assert lite.search_point_error_px == 8.0
+    ne, rpy = (-300.0, 150.0), (0.04, -0.03, 2.2)
+    rendered = _render(autzen, ne, rpy, agl=75.0)
+    truth = rendered.pose.position_ned
+    prior = _far_prior(truth, rpy, _offset(400.0, 20.0), SIGMA_400)
+    out = Relocalizer(lite).relocalize_detailed(rendered.frame, CAMERA, prior, autzen)
+    assert isinstance(out.result, AbsoluteFix), out.result
+    assert np.linalg.norm(out.result.position_ned[:2] - truth[:2]) < 5.0
+    best = out.candidates[0]
+    assert np.linalg.norm(best.position_ne - truth[:2]) < 3.0 * out.search_gsd + 5.0
+    assert best.score >= 3 * RelocalizerConfig().min_candidate_inliers
+    assert len(out.candidates) == 1 or out.candidates[1].score < 0.5 * best.score  # a clear winner
+
+
+def test_edge_windows_are_matched_only_where_the_map_is():
+    valid = np.zeros((768, 768), bool)
+    valid[500:, 100:300] = True  # the map's corner in the window's bottom left
+    assert _on_map_box(valid, (96, 128)) == ((500, 768), (100, 300))
+    valid[:] = False
+    valid[700:, 10:40] = True  # a sliver: grown to the frame's size, kept inside the window
+    (r0, r1), (c0, c1) = _on_map_box(valid, (96, 128))
+    assert (r0, r1) == (672, 768) and c1 - c0 == 128 and c0 <= 10 and c1 >= 40 and c0 >= 0
 
 
 def test_relocalizer_is_deterministic(autzen, sift):
