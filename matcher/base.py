@@ -91,7 +91,8 @@ class Matcher(abc.ABC):
 
     name: str = "matcher"
     # How far `search_match` points may sit from where `match` would put them (px): relocalization
-    # widens its homography threshold by this. 0 when `search_match` is `match`.
+    # widens its fit threshold by this and, when it is not 0, fits a similarity instead of a
+    # homography (quantized points cannot resolve perspective). 0 when `search_match` is `match`.
     search_point_error_px: float = 0.0
 
     def match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:

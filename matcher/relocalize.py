@@ -7,20 +7,26 @@ coarse that the frame no longer matches it, so the region is searched instead:
 1. Windows. The prior footprint (`Localizer.footprint`: the frame's corners on the ground,
    widened by ±nσ of heading) fixes the window orientation (image-up along the frame's) and
    the search GSD: the frame is shrunk so its long side is `search_frame_px` (never finer than
-   the map or the frame, never coarser than `max_search_gsd_ratio` x the map: beyond ~3x the
-   texture frame and map share is gone; at 150 m AGL a 128 px frame at 4.5x found only one of
-   two identical copies of a place). Windows of `window_px` (at least twice the footprint) are laid on a
-   grid whose cells ("cores") are window minus footprint, so every camera position in a core
-   sees its whole footprint inside that core's window; cores that miss the prior's ±nσ
-   ellipse, and windows whose on-map area is below `min_footprint_on_map` of one frame
-   footprint (no frame could see enough map there), are skipped. Cost: windows ≈ ellipse area ∩ map / core area, each one matcher call on a
-   `window_px`² window and the shrunk frame — linear in the searched area (2-D: quadratic in
-   the search radius) until the map edge caps it.
+   the map or the frame, and never coarser than `max_search_gsd_ratio` x the map's GSD, so a
+   frame from high up keeps more pixels: beyond ~3x the texture frame and map share is gone;
+   at 150 m AGL a 128 px frame at 4.5x found only one of two identical copies of a place).
+   Windows of `window_px` (at least twice the footprint) are laid on a grid whose cells
+   ("cores") are window minus footprint, so every camera position in a core sees its whole
+   footprint inside that core's window; cores that miss the prior's ±nσ ellipse, and windows
+   whose on-map area is below `min_footprint_on_map` of one frame footprint (no frame could see
+   enough map there), are skipped. Cost: windows ≈ ellipse area ∩ map / core area, each one
+   matcher call on at most a `window_px`² window (trimmed to its on-map rows and columns) and
+   the shrunk frame — linear in the searched area (2-D: quadratic in the search radius) until
+   the map edge caps it.
 2. Scores. Each window is matched against the shrunk frame with the localizer's own matcher
-   (the same appearance model the refine trusts, so no second descriptor has to generalize);
-   a MAGSAC homography frame -> window gives the score (inlier count) and the candidate
-   position (where the frame centre lands). Homographies that mirror, rescale beyond
-   `max_scale_ratio` or rotate beyond ±nσ heading + `rotation_margin_deg` are dropped.
+   (the same appearance model the refine trusts, so no second descriptor has to generalize),
+   through its `search_match` pass: `match` itself for SIFT, ORB and ALIKED; LiteSAM's coarse
+   level only (cell centres, no fine stage: ~1/3 of a forward). A fit frame -> window gives
+   the score (inlier count) and the candidate position (where the frame centre lands): a
+   MAGSAC homography for exact points, a 4-DOF similarity (RANSAC, threshold widened by the
+   matcher's `search_point_error_px`) for quantized ones, which cannot resolve perspective.
+   Fits that mirror, rescale beyond `max_scale_ratio` or rotate beyond ±nσ heading +
+   `rotation_margin_deg` are dropped.
 3. Candidates. Scores are sorted; a candidate within `ambiguity_distance_m` of a better one is
    the same place seen from an overlapping window and is merged into it. No candidate with
    `min_candidate_inliers` -> NO_CANDIDATE; a second place scoring ≥ `ambiguity_ratio` of the
@@ -78,13 +84,13 @@ class RelocalizerConfig:
     window_px: int = 768  # search window side (grown to twice the footprint if smaller)
     min_footprint_on_map: float = 0.25  # skip windows with less map than this share of a footprint
     max_windows: int = 400  # more -> SEARCH_TOO_LARGE (bounds the cost of a huge prior)
-    min_candidate_inliers: int = 12  # best window's homography inliers below this -> NO_CANDIDATE
+    min_candidate_inliers: int = 12  # best window's fit inliers below this -> NO_CANDIDATE
     ambiguity_ratio: float = 0.8  # second place scoring ≥ this fraction of the best -> AMBIGUOUS
     ambiguity_distance_m: float = 30.0  # candidates closer than this are the same place
     keep_candidates: int = 5  # candidates kept in the report (best first)
     refine_candidates: int = 2  # candidates tried at full resolution before giving up
     candidate_sigma_m: float = 5.0  # 1σ horizontal of the refine prior (floor; ≥ 3 search pixels)
-    max_scale_ratio: float = 1.5  # window/frame scale of a candidate homography within [1/r, r]
+    max_scale_ratio: float = 1.5  # window/frame scale of a candidate fit within [1/r, r]
     rotation_margin_deg: float = 10.0  # candidate rotation within ±(nσ heading + this)
 
     def __post_init__(self) -> None:
@@ -99,7 +105,8 @@ class RelocalizerConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
                 raise ConfigError(f"relocalizer.{name}: expected a fraction in [0, 1], got {v!r}")
-        if positive(self.max_search_gsd_ratio, "relocalizer.max_search_gsd_ratio", ConfigError) < 1.0:
+        if isinstance(self.max_search_gsd_ratio, bool) or positive(self.max_search_gsd_ratio, "relocalizer.max_search_gsd_ratio",
+                                                                    ConfigError) < 1.0:
             raise ConfigError(f"relocalizer.max_search_gsd_ratio: expected a ratio >= 1, got {self.max_search_gsd_ratio}")
         for name in ("ambiguity_distance_m", "candidate_sigma_m", "rotation_margin_deg"):
             positive(getattr(self, name), f"relocalizer.{name}", ConfigError)
@@ -122,8 +129,8 @@ class SearchWindow:
 @dataclass(frozen=True)
 class Candidate:
     """A place the search found: the vehicle's north/east if the frame was taken there, the
-    homography inliers (the score) and matches at the search GSD, the window it came from, and
-    the homography's rotation (deg, frame -> window) and scale."""
+    fit's inliers (the score) and matches at the search GSD, the window it came from, and the
+    fit's rotation (deg, frame -> window) and scale."""
 
     position_ne: np.ndarray
     score: int
@@ -298,7 +305,7 @@ class Relocalizer:
 
     def _score(self, frame: CameraFrame, grid: _Grid, windows: list[SearchWindow], prior: NavPrior,
                ortho: OrthoMap) -> list[Candidate]:
-        """One candidate per window whose homography is plausible, best first (each window is
+        """One candidate per window whose fit is plausible, best first (each window is
         cut from the map just before it is matched: one crop in memory at a time)."""
         cfg, loc = self.config, self.localizer
         scale = min(1.0, grid.foot.frame_gsd / grid.gsd)
@@ -306,14 +313,14 @@ class Relocalizer:
         h, w = frame.gray.shape
         centre_small = np.array([w / 2.0, h / 2.0]) * scale
         max_rot = math.degrees(loc.config.search_sigma * prior.heading_sigma_rad) + cfg.rotation_margin_deg
-        coarse = float(getattr(self.matcher, "search_point_error_px", 0.0))
+        search, coarse = _search_pass(self.matcher)
         threshold = loc.config.homography_threshold_px + coarse
         out, errors = [], []
         for i, win in enumerate(windows):
             crop = ortho.crop(win.center_ne, win.heading, win.gsd, win.size)
             (r0, r1), (c0, c1) = _on_map_box(crop.valid, small.shape)
             try:
-                matches = self.matcher.search_match(small, np.ascontiguousarray(crop.image[r0:r1, c0:c1]))
+                matches = search(small, np.ascontiguousarray(crop.image[r0:r1, c0:c1]))
             except Exception as exc:  # one failing window must not end the search
                 errors.append(f"{loc.matcher_name}: {type(exc).__name__}: {exc}")
                 continue
@@ -344,7 +351,7 @@ class Relocalizer:
     def _check_candidates(self, candidates: list[Candidate]) -> None:
         cfg = self.config
         if not candidates or candidates[0].score < cfg.min_candidate_inliers:
-            best = f"best {candidates[0].score} inliers" if candidates else "no plausible homography in any window"
+            best = f"best {candidates[0].score} inliers" if candidates else "no plausible fit in any window"
             raise _Reject(RejectReason.NO_CANDIDATE, f"no search window matched confidently ({best}; need {cfg.min_candidate_inliers})")
         if len(candidates) > 1 and candidates[1].score >= cfg.ambiguity_ratio * candidates[0].score:
             a, b = candidates[0], candidates[1]
@@ -384,18 +391,33 @@ class Relocalizer:
 
 
 
+def _search_pass(m) -> tuple:
+    """The matcher's search pass and its point error (px): `search_match` where it has one (any
+    object with `match` is a matcher to the Localizer), else `match` with no extra error."""
+    err = getattr(m, "search_point_error_px", 0.0)
+    if isinstance(err, bool) or not isinstance(err, (int, float)) or not math.isfinite(err) or err < 0:
+        raise ConfigError(f"{type(m).__name__}.search_point_error_px: expected a non-negative number of pixels, got {err!r}")
+    return getattr(m, "search_match", m.match), float(err)
+
+
+# Trimmed windows are grown to whole multiples of this (LiteSAM matches whole 32 px blocks: a
+# ragged edge would lose up to 31 px of real map).
+TRIM_MULTIPLE_PX = 32
+
+
 def _on_map_box(valid: np.ndarray, min_shape: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
     """Rows and columns [start, stop) of the window that hold map pixels, grown to at least
-    `min_shape` (the search frame): a window on the map's edge is matched only where the map is
-    (the rest is padding the matcher would still pay for; edge windows are ~1/3 of a search)."""
+    `min_shape` (the search frame) and to a multiple of TRIM_MULTIPLE_PX, inside the window: a
+    window on the map's edge is matched only where the map is (the rest is padding the matcher
+    would still pay for; edge windows are ~1/3 of a search)."""
     out = []
     for axis, need in ((1, min_shape[0]), (0, min_shape[1])):
         idx = np.flatnonzero(valid.any(axis=axis))
         n = valid.shape[0 if axis == 1 else 1]
         lo, hi = (int(idx[0]), int(idx[-1]) + 1) if len(idx) else (0, n)
-        grow = max(need - (hi - lo), 0)
-        lo = max(0, min(lo - grow // 2, n - max(need, hi - lo)))
-        out.append((lo, min(n, max(hi, lo + need))))
+        size = min(n, -(-max(need, hi - lo) // TRIM_MULTIPLE_PX) * TRIM_MULTIPLE_PX)
+        lo = max(0, min(lo - (size - (hi - lo)) // 2, n - size))
+        out.append((lo, lo + size))
     return out[0], out[1]
 
 

@@ -112,8 +112,9 @@ class LiteSAMMatcher(Matcher):
 
     def search_match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
         """Coarse-level matches only (cell centres, 8 px quantized; images at their own size,
-        `max_size` ignored): the FPN and fine stage, ~2/3 of a forward, are skipped; enough to
-        rank search windows."""
+        `max_size` ignored: the search sizes its frame and windows, `RelocalizerConfig.window_px`
+        bounds them): the FPN and fine stage, ~2/3 of a forward, are skipped; enough to rank
+        search windows."""
         a = check_image(img0, f"{self.name}.search_match img0")
         b = check_image(img1, f"{self.name}.search_match img1")
         return self._match(a, b, coarse_only=True)

@@ -216,6 +216,33 @@ def test_forward_outputs_and_keypoint_geometry(model):
     assert float(frac.abs().max()) == 0.0
 
 
+def test_eval_forward_with_the_fpn_box_equals_the_full_fpn(model, monkeypatch):
+    """Two items whose coarse matches sit in different places of a large image 1: the fine
+    output through `FineFPN.around` (one box per image over the batch) is the full map's."""
+    g = torch.Generator().manual_seed(6)
+    batch = {"image0": torch.rand(2, 1, 96, 128, generator=g), "image1": torch.rand(2, 1, 320, 384, generator=g)}
+    w1 = 384 // 8
+    b = torch.tensor([0, 0, 0, 1, 1, 1])
+    i = torch.tensor([20, 21, 40, 33, 34, 50])
+    j = torch.tensor([3 * w1 + 4, 3 * w1 + 6, 5 * w1 + 5, 12 * w1 + 14, 13 * w1 + 16, 11 * w1 + 18])
+    shapes = []
+    around = fine.FineFPN.around
+
+    def spy(self, *args):
+        half, origin = around(self, *args)
+        shapes.append(tuple(half.shape[-2:]))
+        return half, origin
+
+    monkeypatch.setattr(fine.FineFPN, "around", spy)
+    with torch.inference_mode():
+        boxed = model(batch, coarse_ids=(b, i, j))
+        monkeypatch.setattr(fine, "FPN_MARGIN", 10_000)  # the box is the whole map
+        full = model(batch, coarse_ids=(b, i, j))
+    assert shapes[1][0] < 160 and shapes[1][1] < 192 and shapes[3] == (160, 192)  # image 1's 1/2 map: boxed, then whole
+    for key in ("conf_matrix_f", "mkpts0", "mkpts1", "offset"):
+        assert torch.allclose(boxed[key], full[key], atol=1e-5, rtol=0), key
+
+
 def test_eval_is_deterministic_and_seeded():
     a, b = build_litesam("random", seed=7), build_litesam("random", seed=7)
     batch = _images(seed=1)

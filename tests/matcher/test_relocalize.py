@@ -10,7 +10,8 @@ import pytest
 import matcher
 from matcher import Localizer, LocalizerConfig, NavPrior, Rejection
 from matcher.localizer import RejectReason
-from matcher.relocalize import Relocalizer, RelocalizerConfig, _box_meets_ellipse, _on_map_box
+from matcher.localizer import _Reject
+from matcher.relocalize import Relocalizer, RelocalizerConfig, _box_meets_ellipse, _on_map_box, _similarity_inliers
 from nav.camera import PinholeCamera, camera_pose, image_to_ground
 from nav.errors import ConfigError, MatcherError
 from nav.messages import AbsoluteFix, CameraFrame
@@ -171,11 +172,54 @@ def test_400m_prior_is_relocalized_with_litesams_coarse_search(autzen):
 def test_edge_windows_are_matched_only_where_the_map_is():
     valid = np.zeros((768, 768), bool)
     valid[500:, 100:300] = True  # the map's corner in the window's bottom left
-    assert _on_map_box(valid, (96, 128)) == ((500, 768), (100, 300))
+    # grown to whole 32 px blocks around it, inside the window
+    assert _on_map_box(valid, (96, 128)) == ((480, 768), (88, 312))
     valid[:] = False
     valid[700:, 10:40] = True  # a sliver: grown to the frame's size, kept inside the window
-    (r0, r1), (c0, c1) = _on_map_box(valid, (96, 128))
-    assert (r0, r1) == (672, 768) and c1 - c0 == 128 and c0 <= 10 and c1 >= 40 and c0 >= 0
+    assert _on_map_box(valid, (96, 128)) == ((672, 768), (0, 128))
+    valid[:] = True
+    assert _on_map_box(valid, (96, 128)) == ((0, 768), (0, 768))
+
+
+def test_similarity_fit_recovers_rotation_scale_and_shift():
+    rng = np.random.default_rng(3)
+    src = rng.uniform(0, 128, (60, 2))
+    a = 1.1 * np.array([[np.cos(0.2), -np.sin(0.2)], [np.sin(0.2), np.cos(0.2)]])
+    dst = src @ a.T + [300.0, 200.0] + rng.uniform(-4, 4, src.shape)  # cell quantization
+    dst[:15] = rng.uniform(0, 768, (15, 2))  # outliers
+    hom, inliers = _similarity_inliers(src, dst, 12.0, 12)
+    assert np.allclose(hom[:2, :2], a, atol=0.03) and np.allclose(hom[:2, 2], [300, 200], atol=4.0)
+    assert inliers[15:].all() and inliers[:15].sum() <= 1
+    with pytest.raises(_Reject):
+        _similarity_inliers(src[:10], rng.uniform(0, 768, (10, 2)), 12.0, 12)
+
+
+def test_search_gsd_is_capped_relative_to_the_map(autzen, sift):
+    """From 400 m up a 128 px frame would be 4.5 m/px; the cap keeps it at 3x the map's."""
+    prior = NavPrior([0.0, 0.0, -400.0], quat_from_euler(0.0, 0.0, 0.3), np.diag([300.0**2, 300.0**2, 25.0]))
+    grid = Relocalizer(sift).grid(CAMERA, prior, autzen)
+    assert grid.gsd == pytest.approx(3.0 * autzen.gsd)
+    free = Relocalizer(sift, RelocalizerConfig(max_search_gsd_ratio=100.0)).grid(CAMERA, prior, autzen)
+    assert free.gsd > 4.0 * autzen.gsd
+
+
+def test_a_matcher_without_a_search_pass_searches_with_match(autzen):
+    class Plain:  # the Localizer takes any object with match()
+        def __init__(self):
+            self.sift = matcher.load("sift")
+
+        def match(self, a, b):
+            return self.sift.match(a, b)
+
+    ne, rpy = (-300.0, 150.0), (0.04, -0.03, 2.2)
+    rendered = _render(autzen, ne, rpy)
+    prior = _far_prior(rendered.pose.position_ned, rpy, _offset(400.0, 20.0), SIGMA_400)
+    fix = Relocalizer(Plain()).relocalize(rendered.frame, CAMERA, prior, autzen)
+    assert isinstance(fix, AbsoluteFix), fix
+    bad = Plain()
+    bad.search_point_error_px = -1.0
+    with pytest.raises(ConfigError, match="search_point_error_px"):
+        Relocalizer(bad).relocalize(rendered.frame, CAMERA, prior, autzen)
 
 
 def test_relocalizer_is_deterministic(autzen, sift):
@@ -245,7 +289,8 @@ def test_dispatch_only_when_the_region_outgrows_a_crop(autzen, sift):
 @pytest.mark.parametrize(
     ("field", "value"),
     [("window_px", 10), ("search_frame_px", 16.5), ("ambiguity_ratio", 1.5), ("ambiguity_distance_m", 0.0),
-     ("max_scale_ratio", 0.9), ("refine_candidates", 0), ("min_footprint_on_map", -0.1)],
+     ("max_scale_ratio", 0.9), ("refine_candidates", 0), ("min_footprint_on_map", -0.1), ("max_search_gsd_ratio", 0.5),
+     ("max_search_gsd_ratio", True)],
 )
 def test_bad_relocalizer_config_names_the_field(field, value):
     with pytest.raises(ConfigError, match=rf"relocalizer\.{field}"):
