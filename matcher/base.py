@@ -94,6 +94,10 @@ class Matcher(abc.ABC):
     # widens its fit threshold by this and, when it is not 0, fits a similarity instead of a
     # homography (quantized points cannot resolve perspective). 0 when `search_match` is `match`.
     search_point_error_px: float = 0.0
+    # Long side (px) of the frame when relocalization scores windows with it (the search GSD):
+    # keypoint detectors need the pixels (SIFT on the AVL benchmark's hard band: 80 % hits at 192,
+    # 74 % at 128 on Autzen, 100 vs 80 % on Vienna).
+    search_frame_px: int = 192
 
     def match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
         """Correspondences between `img0` and `img1` (HxW uint8 grayscale, any size)."""

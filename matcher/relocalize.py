@@ -6,7 +6,9 @@ coarse that the frame no longer matches it, so the region is searched instead:
 
 1. Windows. The prior footprint (`Localizer.footprint`: the frame's corners on the ground,
    widened by ±nσ of heading) fixes the window orientation (image-up along the frame's) and
-   the search GSD: the frame is shrunk so its long side is `search_frame_px` (never finer than
+   the search GSD: the frame is shrunk so its long side is `search_frame_px` (default: the
+   matcher's own, `Matcher.search_frame_px`: 192 px for keypoint matchers, which need the
+   pixels, 128 for LiteSAM, whose coarse level finds the place at that size; never finer than
    the map or the frame, and never coarser than `max_search_gsd_ratio` x the map's GSD, so a
    frame from high up keeps more pixels: beyond ~3x the texture frame and map share is gone;
    at 150 m AGL a 128 px frame at 4.5x found only one of two identical copies of a place).
@@ -79,7 +81,7 @@ from nav.validate import positive
 class RelocalizerConfig:
     """Search settings (units in the names); see the module docstring for the steps."""
 
-    search_frame_px: int = 128  # long side of the shrunk frame at the search GSD
+    search_frame_px: int | None = None  # long side of the shrunk frame at the search GSD (None: the matcher's own)
     max_search_gsd_ratio: float = 3.0  # ... but the search GSD at most this times the map's
     window_px: int = 768  # search window side (grown to twice the footprint if smaller)
     min_footprint_on_map: float = 0.25  # skip windows with less map than this share of a footprint
@@ -94,7 +96,9 @@ class RelocalizerConfig:
     rotation_margin_deg: float = 10.0  # candidate rotation within ±(nσ heading + this)
 
     def __post_init__(self) -> None:
-        for name, lo in (("search_frame_px", 32), ("window_px", 64), ("max_windows", 1), ("min_candidate_inliers", 6),
+        if self.search_frame_px is not None:
+            _check_frame_px(self.search_frame_px, "relocalizer.search_frame_px")
+        for name, lo in (("window_px", 64), ("max_windows", 1), ("min_candidate_inliers", 6),
                          ("keep_candidates", 1), ("refine_candidates", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -247,7 +251,8 @@ class Relocalizer:
         foot = self.localizer.footprint(camera, prior, down)
         extent = foot.hi - foot.lo + 2 * lcfg.crop_margin_m  # (right, forward) m
         long_m = max(camera.width, camera.height) * foot.frame_gsd
-        gsd = max(ortho.gsd, foot.frame_gsd, min(long_m / cfg.search_frame_px, cfg.max_search_gsd_ratio * ortho.gsd))
+        frame_px = cfg.search_frame_px or matcher_search_frame_px(self.matcher)
+        gsd = max(ortho.gsd, foot.frame_gsd, min(long_m / frame_px, cfg.max_search_gsd_ratio * ortho.gsd))
         window_m = np.maximum(cfg.window_px * gsd, 2.0 * extent)
         size = (int(math.ceil(window_m[0] / gsd)), int(math.ceil(window_m[1] / gsd)))
         if max(size) > 8192:
@@ -389,6 +394,17 @@ class Relocalizer:
         s = prior.cov_position + fix.cov_position
         return math.sqrt(float(d @ np.linalg.solve(s, d)))
 
+
+
+def _check_frame_px(v, name: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 32:
+        raise ConfigError(f"{name}: expected an integer >= 32, got {v!r}")
+    return int(v)
+
+
+def matcher_search_frame_px(m) -> int:
+    """The matcher's search resolution (`Matcher.search_frame_px`; 192 for an object without one)."""
+    return _check_frame_px(getattr(m, "search_frame_px", 192), f"{type(m).__name__}.search_frame_px")
 
 
 def _search_pass(m) -> tuple:

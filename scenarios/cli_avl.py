@@ -37,7 +37,8 @@ def avl_bench(
     threads: int | None = typer.Option(None, "--threads", min=1, help="torch threads for the learned matchers"),
     litesam_weights: str | None = typer.Option(None, "--litesam-weights", help="LiteSAM weights path, or 'random' (plumbing only)"),
     max_crop_px: int = typer.Option(1600, "--max-crop-px", help="localizer crop limit: larger priors are searched"),
-    search_frame_px: int = typer.Option(128, "--search-frame-px", help="frame long side at the search GSD"),
+    search_frame_px: int | None = typer.Option(None, "--search-frame-px",
+                                               help="frame long side at the search GSD (default: each matcher's own, 128 LiteSAM, 192 others)"),
     window_px: int = typer.Option(768, "--window-px", help="search window side, px"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
 ) -> None:

@@ -77,6 +77,9 @@ class LiteSAMMatcher(Matcher):
 
     name = "litesam"
     search_point_error_px = float(STRIDE)  # coarse points are cell centres: up to half a cell off in each image
+    # The coarse level finds the place in a 128 px frame (AVL hard band, Autzen: 88 % hits, 4.7 s per
+    # frame on 2 cores; at 192 px the map is 2.25x the pixels, the time with it)
+    search_frame_px = 128
 
     def __init__(self, weights: str | Path | None = None, mode: str = "full", precision: str = "fp32",
                  device: str | None = None, threshold: float | None = None, max_size: int | None = None,

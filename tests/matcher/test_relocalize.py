@@ -203,6 +203,25 @@ def test_search_gsd_is_capped_relative_to_the_map(autzen, sift):
     assert free.gsd > 4.0 * autzen.gsd
 
 
+def test_search_resolution_is_the_matchers_unless_configured(autzen, sift):
+    prior = NavPrior([0.0, 0.0, -75.0], quat_from_euler(0.0, 0.0, 0.3), np.diag([200.0**2, 200.0**2, 25.0]))
+    class Coarse:
+        search_frame_px = 128
+
+        def match(self, a, b):
+            return sift.match(a, b)
+
+    assert sift.search_frame_px == 192 and matcher.load("litesam", weights="random").search_frame_px == 128
+    fine_gsd = Relocalizer(sift).grid(CAMERA, prior, autzen).gsd  # ~0.45 m/px: the frame's long side is 192 px
+    assert fine_gsd > autzen.gsd and Relocalizer(Coarse()).grid(CAMERA, prior, autzen).gsd == pytest.approx(fine_gsd * 192 / 128)
+    fixed = Relocalizer(Coarse(), RelocalizerConfig(search_frame_px=160)).grid(CAMERA, prior, autzen)
+    assert fixed.gsd == pytest.approx(fine_gsd * 192 / 160)
+    bad = Coarse()
+    bad.search_frame_px = 8
+    with pytest.raises(ConfigError, match="search_frame_px"):
+        Relocalizer(bad).grid(CAMERA, prior, autzen)
+
+
 def test_a_matcher_without_a_search_pass_searches_with_match(autzen):
     class Plain:  # the Localizer takes any object with match()
         def __init__(self):
