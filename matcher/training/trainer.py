@@ -225,7 +225,8 @@ def coarse_progress(model: LiteSAM, pairs: list[EvalPair], device: torch.device,
         x0, x1 = (torch.from_numpy(np.ascontiguousarray(im)).float().div_(255.0)[None, None].to(device)
                   for im in (p.image0, p.image1))
         with torch.inference_mode(), autocast(device, precision):
-            conf = model({"image0": x0, "image1": x1}, mode="full")["conf_matrix"][0].float()
+            # coarse level only: the conf matrix is all this needs (the FPN is ~70 % of a forward)
+            conf = model({"image0": x0, "image1": x1}, mode="full", coarse_only=True)["conf_matrix"][0].float()
         g0 = (p.image0.shape[0] // 8, p.image0.shape[1] // 8)
         g1 = (p.image1.shape[0] // 8, p.image1.shape[1] // 8)
         ones0 = torch.ones((1, *p.image0.shape), dtype=torch.bool)
