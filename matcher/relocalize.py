@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from matcher.base import Matcher
 from matcher.localizer import (
     Footprint,
     Localization,
@@ -97,12 +98,10 @@ class RelocalizerConfig:
 
     def __post_init__(self) -> None:
         if self.search_frame_px is not None:
-            _check_frame_px(self.search_frame_px, "relocalizer.search_frame_px")
+            _int_at_least(self.search_frame_px, 32, "relocalizer.search_frame_px")
         for name, lo in (("window_px", 64), ("max_windows", 1), ("min_candidate_inliers", 6),
                          ("keep_candidates", 1), ("refine_candidates", 1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-                raise ConfigError(f"relocalizer.{name}: expected an integer >= {lo}, got {v!r}")
+            _int_at_least(getattr(self, name), lo, f"relocalizer.{name}")
         if self.window_px > 8192:
             raise ConfigError(f"relocalizer.window_px: expected at most 8192 (OrthoMap.crop's limit), got {self.window_px}")
         for name in ("min_footprint_on_map", "ambiguity_ratio"):
@@ -251,7 +250,7 @@ class Relocalizer:
         foot = self.localizer.footprint(camera, prior, down)
         extent = foot.hi - foot.lo + 2 * lcfg.crop_margin_m  # (right, forward) m
         long_m = max(camera.width, camera.height) * foot.frame_gsd
-        frame_px = cfg.search_frame_px or matcher_search_frame_px(self.matcher)
+        frame_px = search_frame_px(cfg, self.matcher)
         gsd = max(ortho.gsd, foot.frame_gsd, min(long_m / frame_px, cfg.max_search_gsd_ratio * ortho.gsd))
         window_m = np.maximum(cfg.window_px * gsd, 2.0 * extent)
         size = (int(math.ceil(window_m[0] / gsd)), int(math.ceil(window_m[1] / gsd)))
@@ -396,15 +395,18 @@ class Relocalizer:
 
 
 
-def _check_frame_px(v, name: str) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 32:
-        raise ConfigError(f"{name}: expected an integer >= 32, got {v!r}")
+def _int_at_least(v, lo: int, name: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise ConfigError(f"{name}: expected an integer >= {lo}, got {v!r}")
     return int(v)
 
 
-def matcher_search_frame_px(m) -> int:
-    """The matcher's search resolution (`Matcher.search_frame_px`; 192 for an object without one)."""
-    return _check_frame_px(getattr(m, "search_frame_px", 192), f"{type(m).__name__}.search_frame_px")
+def search_frame_px(config: RelocalizerConfig, m) -> int:
+    """The search frame's long side: the config's, else the matcher's (`Matcher.search_frame_px`;
+    the base class's for an object without one)."""
+    if config.search_frame_px is not None:
+        return config.search_frame_px
+    return _int_at_least(getattr(m, "search_frame_px", Matcher.search_frame_px), 32, f"{type(m).__name__}.search_frame_px")
 
 
 def _search_pass(m) -> tuple:

@@ -46,7 +46,7 @@ import numpy as np
 
 import matcher
 from matcher import Localizer, LocalizerConfig, NavPrior
-from matcher.relocalize import RelocalizerConfig, matcher_search_frame_px
+from matcher.relocalize import RelocalizerConfig, search_frame_px
 from matcher.training.data import SUPPORT_PX, holdout_split_north
 from nav.camera import PinholeCamera, camera_pose, image_to_ground
 from nav.errors import ConfigError, OrthonavError
@@ -363,7 +363,7 @@ def run_avl_bench(map_name: str | Path, matchers=MATCHERS, cfg: AvlConfig | None
                 continue
             res = localize_all(m, name, frames, priors, ortho, cfg, camera, on_step=lambda: step(name, 1))
             results += res
-            frame_px = cfg.relocalizer.search_frame_px or matcher_search_frame_px(m)
+            frame_px = search_frame_px(cfg.relocalizer, m)
             rows += [{"matcher": name, "search_frame_px": frame_px, **summarize(res, b)} for b in cfg.bands]
     settings = {"map": ortho.name, "map_path": str(ortho.path), "frames": len(frames), "frames_dir": str(frames_dir) if frames_dir else None,
                 "camera": {"width": camera.width, "height": camera.height, "hfov_deg": camera.hfov_deg},
