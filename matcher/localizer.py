@@ -343,14 +343,21 @@ class _Pnp:
 class Localizer:
     """Turns camera frames into `AbsoluteFix`es with a `Matcher` (see the module docstring)."""
 
-    def __init__(self, matcher, config: LocalizerConfig | None = None, search: "RelocalizerConfig | None" = None) -> None:
+    def __init__(self, matcher, config: LocalizerConfig | None = None, search: "RelocalizerConfig | None" = None,
+                 *, gate_prior: bool = True) -> None:
+        """`search`: the relocalizer's settings (None: its defaults). `gate_prior` False skips
+        the gate of the fix against the prior (the relocalizer's refine, whose prior is only a
+        candidate: it gates against the search's prior itself, see matcher.relocalize)."""
         if not callable(getattr(matcher, "match", None)):
             raise ConfigError(
                 f"localizer.matcher: expected an object with a match(img0, img1) method, got {type(matcher).__name__}"
             )
         if config is not None and not isinstance(config, LocalizerConfig):
             raise ConfigError(f"localizer.config: expected a LocalizerConfig, got {type(config).__name__}")
+        if not isinstance(gate_prior, bool):
+            raise ConfigError(f"localizer.gate_prior: expected a bool, got {gate_prior!r}")
         self.matcher = matcher
+        self.gate_prior = gate_prior
         self.config = config or LocalizerConfig()
         self.matcher_name = str(getattr(matcher, "name", type(matcher).__name__))
         self.cov_inflation, self.sigma_floor_m = self.config.fix_cov_terms(self.matcher_name)
@@ -598,13 +605,10 @@ class Localizer:
             raise _Reject(
                 RejectReason.IMPLAUSIBLE, f"PnP puts the camera at down = {pnp.position_ned[2]:.1f} m, on or below the ground"
             )
-        d = pnp.position_ned - camera_pose(camera, prior.position_ned, prior.attitude).position_ned
-        s = prior.cov_position + self._fix_covariance(pnp)
-        m = math.sqrt(float(d @ np.linalg.solve(s, d)))
-        if m > cfg.gate_sigma:
-            raise _Reject(
-                RejectReason.IMPLAUSIBLE, f"fix is {np.linalg.norm(d):.1f} m from the prior ({m:.1f} σ, gate {cfg.gate_sigma} σ)"
-            )
+        if self.gate_prior:
+            m, dist = prior_mahalanobis(pnp.position_ned, self._fix_covariance(pnp), camera, prior)
+            if m > cfg.gate_sigma:
+                raise _Reject(RejectReason.IMPLAUSIBLE, f"fix is {dist:.1f} m from the prior ({m:.1f} σ, gate {cfg.gate_sigma} σ)")
         dq = quat_multiply(quat_conjugate(prior.attitude), dcm_to_quat(pnp.r_cam_ned.T @ camera.r_cam_body))
         ang = math.degrees(float(np.linalg.norm(quat_to_rotvec(dq))))
         if ang > cfg.max_attitude_error_deg:
@@ -612,6 +616,15 @@ class Localizer:
 
 
 # -- helpers ------------------------------------------------------------------------------------
+def prior_mahalanobis(position_ned: np.ndarray, cov_position: np.ndarray, camera: PinholeCamera,
+                      prior: NavPrior) -> tuple[float, float]:
+    """(Mahalanobis distance, metres) of a camera-centre fix from the camera centre the prior
+    implies, under the fix's and the prior's covariances combined: the gate of every fix."""
+    d = np.asarray(position_ned, float) - camera_pose(camera, prior.position_ned, prior.attitude).position_ned
+    s = prior.cov_position + cov_position
+    return math.sqrt(float(d @ np.linalg.solve(s, d))), float(np.linalg.norm(d))
+
+
 def _check_inputs(frame, camera, prior, ortho) -> None:
     if not isinstance(frame, CameraFrame):
         raise MatcherError(f"localize.frame: expected a nav.messages.CameraFrame, got {type(frame).__name__}")

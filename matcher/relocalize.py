@@ -35,9 +35,13 @@ coarse that the frame no longer matches it, so the region is searched instead:
    best -> AMBIGUOUS (a repeated texture, or nothing distinctive: picking one would be a guess).
 4. Refine. The best candidate becomes a tight prior (σ `candidate_sigma_m`, the prior's
    attitude and height) and goes through the normal `Localizer` pipeline at full resolution
-   (crop centred on the candidate, match, homography, PnP, covariance). If it is rejected the
-   next candidate is tried (up to `refine_candidates`). The fix must also pass the
-   Mahalanobis gate against the original prior.
+   (crop centred on the candidate, match, homography, PnP, covariance). Its crop holds the
+   footprint ± 3σ, so the full-resolution match can land away from the candidate (a coarse
+   fit on a few cells was off: a Vienna frame over repeated flower beds had its candidate
+   64 m out, and the refine found the true place, 0.9 m off): such a fix is followed once,
+   the refine re-run centred where it landed, and taken only if it lands there again. If the
+   refine is rejected the next candidate is tried (up to `refine_candidates`). Every fix must
+   pass the Mahalanobis gate against the original prior.
 
 The fix's covariance is the refine's (PnP Jacobian, inflated, floored); the search only picks
 where to look.
@@ -70,6 +74,7 @@ from matcher.localizer import (
     _Trace,
     _usable_matches,
     ground_down_near,
+    prior_mahalanobis,
 )
 from nav.camera import PinholeCamera, camera_pose, image_to_ground
 from nav.errors import ConfigError
@@ -188,8 +193,10 @@ class Relocalizer:
         # The refine must never search again: its prior is the candidate, a few metres wide.
         # A search is one attempt, not a step of the frame sequence: the Localizer that dispatched
         # here applies the time-correlation factor to what comes back, so the refine does not.
+        # Its gate is against the candidate's tight prior, which is only where to look: the
+        # refine gates against the search's prior itself (`_refine_at`).
         self.localizer = Localizer(matcher, dataclasses.replace(localizer_config or LocalizerConfig(), relocalize=False,
-                                                                fix_correlation_time_s=0.0))
+                                                                fix_correlation_time_s=0.0), gate_prior=False)
         self.matcher = self.localizer.matcher
 
     def relocalize(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> AbsoluteFix | Rejection:
@@ -367,32 +374,53 @@ class Relocalizer:
 
     def _refine(self, frame, camera, prior: NavPrior, ortho, candidates: list[Candidate], grid: _Grid) -> Localization:
         """The normal localize path on a tight prior at each candidate, best first; the first fix
-        that also passes the gate against the original prior wins."""
-        cfg, lcfg = self.config, self.localizer.config
-        sigma = max(cfg.candidate_sigma_m, 3.0 * grid.gsd)
+        that passes the gate against the original prior wins."""
+        sigma = max(self.config.candidate_sigma_m, 3.0 * grid.gsd)
         first = None
-        for cand in candidates[: cfg.refine_candidates]:
-            if cand.score < cfg.min_candidate_inliers:
+        for cand in candidates[: self.config.refine_candidates]:
+            if cand.score < self.config.min_candidate_inliers:
                 break
-            cov = np.diag([sigma**2, sigma**2, prior.cov_position[2, 2]])
-            tight = NavPrior(np.r_[cand.position_ne, prior.position_ned[2]], prior.attitude, cov, prior.heading_sigma_rad,
-                             prior.ground_down)
-            loc = self.localizer.localize_detailed(frame, camera, tight, ortho)
+            loc = self._refine_at(frame, camera, prior, ortho, cand.position_ne, sigma, follow=True)
             if isinstance(loc.result, AbsoluteFix):
-                m = self._mahalanobis(loc.result, camera, prior)
-                if m <= lcfg.gate_sigma:
-                    return loc
-                loc = dataclasses.replace(loc, result=Rejection(
-                    frame.t, RejectReason.IMPLAUSIBLE, f"fix is {m:.1f} σ from the prior (gate {lcfg.gate_sigma} σ)",
-                    loc.result.n_matches, loc.result.n_inliers, loc.timings))
+                return loc
             first = first or loc
         return first
 
-    def _mahalanobis(self, fix: AbsoluteFix, camera: PinholeCamera, prior: NavPrior) -> float:
-        d = fix.position_ned - camera_pose(camera, prior.position_ned, prior.attitude).position_ned
-        s = prior.cov_position + fix.cov_position
-        return math.sqrt(float(d @ np.linalg.solve(s, d)))
+    def _refine_at(self, frame, camera, prior: NavPrior, ortho, position_ne: np.ndarray, sigma: float,
+                   follow: bool) -> Localization:
+        """One refine on a prior of σ `sigma` at `position_ne` (the prior's attitude and height).
+        Its crop holds the footprint ± 3σ, so the full-resolution match may land away from the
+        candidate (a coarse fit on a few cells put it there): a fix outside the tight prior's
+        gate is followed once — the refine re-run centred where it landed must land there
+        again (two crops, one place) — and every fix must pass the gate against `prior`."""
+        gate = self.localizer.config.gate_sigma
+        tight = NavPrior(np.r_[position_ne, prior.position_ned[2]], prior.attitude,
+                         np.diag([sigma**2, sigma**2, prior.cov_position[2, 2]]), prior.heading_sigma_rad, prior.ground_down)
+        loc = self.localizer.localize_detailed(frame, camera, tight, ortho)
+        fix = loc.result
+        if not isinstance(fix, AbsoluteFix):
+            return loc
+        m, dist = prior_mahalanobis(fix.position_ned, fix.cov_position, camera, prior)
+        if m > gate:
+            return _implausible(loc, f"fix is {dist:.1f} m from the prior ({m:.1f} σ, gate {gate} σ)")
+        m, dist = prior_mahalanobis(fix.position_ned, fix.cov_position, camera, tight)
+        if m <= gate:
+            return loc
+        if not follow:
+            return _implausible(loc, f"re-run where the first refine landed, the fix moved {dist:.1f} m again ({m:.1f} σ, gate {gate} σ)")
+        vehicle = loc.vehicle_position_ned if loc.vehicle_position_ned is not None else fix.position_ned
+        again = self._refine_at(frame, camera, prior, ortho, np.asarray(vehicle, float)[:2], sigma, follow=False)
+        if isinstance(again.result, AbsoluteFix):
+            return again
+        return _implausible(again, f"the refine landed {dist:.1f} m from the candidate and re-run there gave "
+                                   f"{again.result.reason.value}: {again.result.detail}")
 
+
+def _implausible(loc: Localization, detail: str) -> Localization:
+    """`loc` with its result replaced by an IMPLAUSIBLE rejection (matches and inliers kept)."""
+    r = loc.result
+    return dataclasses.replace(loc, result=Rejection(r.t, RejectReason.IMPLAUSIBLE, detail, r.n_matches, r.n_inliers,
+                                                     loc.timings))
 
 
 def _int_at_least(v, lo: int, name: str) -> int:

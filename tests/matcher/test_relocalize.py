@@ -241,6 +241,47 @@ def test_a_matcher_without_a_search_pass_searches_with_match(autzen):
         Relocalizer(bad).relocalize(rendered.frame, CAMERA, prior, autzen)
 
 
+def test_a_refine_that_lands_off_its_candidate_is_followed_and_confirmed(autzen, sift):
+    """A candidate is only where to look: the refine's crop holds the footprint ± 3σ, and a
+    full-resolution match that lands 40 m away (8σ of the candidate) is re-run centred there
+    and taken when it lands there again; without the follow it is rejected, and the gate
+    against the search's own prior still holds."""
+    ne, rpy = (-300.0, 150.0), (0.04, -0.03, 2.2)
+    rendered = _render(autzen, ne, rpy)
+    truth = rendered.pose.position_ned
+    prior = _far_prior(truth, rpy, _offset(400.0, 20.0), SIGMA_400)
+    reloc = Relocalizer(sift)
+    off = truth[:2] + _offset(40.0, 70.0)
+    out = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0, follow=True)
+    assert isinstance(out.result, AbsoluteFix), out.result
+    assert np.linalg.norm(out.result.position_ned[:2] - truth[:2]) < 5.0
+    crop = out.crop
+    centre = crop.pixel_to_ne[:2, :2] @ (np.array(crop.image.shape[1::-1]) / 2.0) + crop.pixel_to_ne[:2, 2]
+    assert np.linalg.norm(centre - off) > 30.0  # the fix is the second refine's, not the candidate's crop
+
+    once = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0, follow=False)
+    assert isinstance(once.result, Rejection) and once.result.reason == RejectReason.IMPLAUSIBLE, once.result
+    assert "moved" in once.result.detail and once.result.n_inliers >= 12
+
+    narrow = _far_prior(truth, rpy, _offset(400.0, 20.0), 20.0)  # 400 m off, claims 3σ = 60 m
+    gated = reloc._refine_at(rendered.frame, CAMERA, narrow, autzen, truth[:2], 5.0, follow=True)
+    assert isinstance(gated.result, Rejection) and "from the prior" in gated.result.detail, gated.result
+
+
+def test_the_localizers_prior_gate_can_be_left_to_the_caller(autzen, sift):
+    """`gate_prior=False` (the relocalizer's refine) keeps a good fix 40 m from a 5 m prior."""
+    ne, rpy = (-300.0, 150.0), (0.04, -0.03, 2.2)
+    rendered = _render(autzen, ne, rpy)
+    truth = rendered.pose.position_ned
+    prior = _far_prior(truth, rpy, _offset(40.0, 70.0), 5.0)
+    gated = Localizer(sift).localize(rendered.frame, CAMERA, prior, autzen)
+    assert isinstance(gated, Rejection) and gated.reason == RejectReason.IMPLAUSIBLE and "gate 5.0" in gated.detail
+    free = Localizer(sift, gate_prior=False).localize(rendered.frame, CAMERA, prior, autzen)
+    assert isinstance(free, AbsoluteFix) and np.linalg.norm(free.position_ned[:2] - truth[:2]) < 5.0
+    with pytest.raises(ConfigError, match="gate_prior"):
+        Localizer(sift, gate_prior="no")
+
+
 def test_relocalizer_is_deterministic(autzen, sift):
     ne, rpy = (250.0, -120.0), (0.02, 0.03, -2.5)
     rendered = _render(autzen, ne, rpy)
