@@ -608,7 +608,7 @@ class Localizer:
         if self.gate_prior:
             m, dist = prior_mahalanobis(pnp.position_ned, self._fix_covariance(pnp), camera, prior)
             if m > cfg.gate_sigma:
-                raise _Reject(RejectReason.IMPLAUSIBLE, f"fix is {dist:.1f} m from the prior ({m:.1f} σ, gate {cfg.gate_sigma} σ)")
+                raise _Reject(RejectReason.IMPLAUSIBLE, gate_detail(dist, m, cfg.gate_sigma))
         dq = quat_multiply(quat_conjugate(prior.attitude), dcm_to_quat(pnp.r_cam_ned.T @ camera.r_cam_body))
         ang = math.degrees(float(np.linalg.norm(quat_to_rotvec(dq))))
         if ang > cfg.max_attitude_error_deg:
@@ -621,8 +621,17 @@ def prior_mahalanobis(position_ned: np.ndarray, cov_position: np.ndarray, camera
     """(Mahalanobis distance, metres) of a camera-centre fix from the camera centre the prior
     implies, under the fix's and the prior's covariances combined: the gate of every fix."""
     d = np.asarray(position_ned, float) - camera_pose(camera, prior.position_ned, prior.attitude).position_ned
-    s = prior.cov_position + cov_position
-    return math.sqrt(float(d @ np.linalg.solve(s, d))), float(np.linalg.norm(d))
+    return mahalanobis(d, prior.cov_position + cov_position), float(np.linalg.norm(d))
+
+
+def mahalanobis(d: np.ndarray, cov: np.ndarray) -> float:
+    """sqrt(dᵀ cov⁻¹ d)."""
+    return math.sqrt(float(d @ np.linalg.solve(cov, d)))
+
+
+def gate_detail(dist_m: float, m: float, gate: float) -> str:
+    """The rejection detail of a fix outside the gate against its prior."""
+    return f"fix is {dist_m:.1f} m from the prior ({m:.1f} σ, gate {gate} σ)"
 
 
 def _check_inputs(frame, camera, prior, ortho) -> None:

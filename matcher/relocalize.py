@@ -39,7 +39,8 @@ coarse that the frame no longer matches it, so the region is searched instead:
    footprint ± 3σ, so the full-resolution match can land away from the candidate (a coarse
    fit on a few cells was off: a Vienna frame over repeated flower beds had its candidate
    64 m out, and the refine found the true place, 0.9 m off): such a fix is followed once,
-   the refine re-run centred where it landed, and taken only if it lands there again. If the
+   the refine re-run centred where it landed, and taken only if the second fix is within the
+   gate of the first (their covariances combined). If the
    refine is rejected the next candidate is tried (up to `refine_candidates`). Every fix must
    pass the Mahalanobis gate against the original prior.
 
@@ -73,7 +74,9 @@ from matcher.localizer import (
     _timed,
     _Trace,
     _usable_matches,
+    gate_detail,
     ground_down_near,
+    mahalanobis,
     prior_mahalanobis,
 )
 from nav.camera import PinholeCamera, camera_pose, image_to_ground
@@ -193,8 +196,8 @@ class Relocalizer:
         # The refine must never search again: its prior is the candidate, a few metres wide.
         # A search is one attempt, not a step of the frame sequence: the Localizer that dispatched
         # here applies the time-correlation factor to what comes back, so the refine does not.
-        # Its gate is against the candidate's tight prior, which is only where to look: the
-        # refine gates against the search's prior itself (`_refine_at`).
+        # Its own gate would be against the candidate's tight prior, which is only where to
+        # look: it is off, and the refine gates against the search's prior itself (`_refine_at`).
         self.localizer = Localizer(matcher, dataclasses.replace(localizer_config or LocalizerConfig(), relocalize=False,
                                                                 fix_correlation_time_s=0.0), gate_prior=False)
         self.matcher = self.localizer.matcher
@@ -373,54 +376,68 @@ class Relocalizer:
                           f"(ambiguity_ratio {cfg.ambiguity_ratio})")
 
     def _refine(self, frame, camera, prior: NavPrior, ortho, candidates: list[Candidate], grid: _Grid) -> Localization:
-        """The normal localize path on a tight prior at each candidate, best first; the first fix
-        that passes the gate against the original prior wins."""
+        """The normal localize path on a tight prior at each candidate, best first (followed
+        once where it lands off the candidate, `_refine_at`); the first fix that passes the
+        gate against the original prior wins."""
         sigma = max(self.config.candidate_sigma_m, 3.0 * grid.gsd)
         first = None
         for cand in candidates[: self.config.refine_candidates]:
             if cand.score < self.config.min_candidate_inliers:
                 break
-            loc = self._refine_at(frame, camera, prior, ortho, cand.position_ne, sigma, follow=True)
+            loc = self._refine_at(frame, camera, prior, ortho, cand.position_ne, sigma)
             if isinstance(loc.result, AbsoluteFix):
                 return loc
             first = first or loc
         return first
 
-    def _refine_at(self, frame, camera, prior: NavPrior, ortho, position_ne: np.ndarray, sigma: float,
-                   follow: bool) -> Localization:
-        """One refine on a prior of σ `sigma` at `position_ne` (the prior's attitude and height).
-        Its crop holds the footprint ± 3σ, so the full-resolution match may land away from the
-        candidate (a coarse fit on a few cells put it there): a fix outside the tight prior's
-        gate is followed once — the refine re-run centred where it landed must land there
-        again (two crops, one place) — and every fix must pass the gate against `prior`."""
+    def _refine_at(self, frame, camera, prior: NavPrior, ortho, position_ne: np.ndarray, sigma: float) -> Localization:
+        """The refine on a prior of σ `sigma` at `position_ne` (the prior's attitude and height).
+        Its crop holds the footprint ± (search_sigma·σ + crop margin), so the full-resolution
+        match may land away from the candidate (a coarse fit on a few cells put it off): a fix
+        outside the tight prior's gate is followed once — the refine re-run centred where it
+        landed must give a fix within the gate of the first (the two fixes' covariances: two
+        crops, one place). Every fix passes the gate against `prior`. The timings are summed
+        over the runs."""
         gate = self.localizer.config.gate_sigma
-        tight = NavPrior(np.r_[position_ne, prior.position_ned[2]], prior.attitude,
-                         np.diag([sigma**2, sigma**2, prior.cov_position[2, 2]]), prior.heading_sigma_rad, prior.ground_down)
+        tight = _tight_prior(prior, position_ne, sigma)
         loc = self.localizer.localize_detailed(frame, camera, tight, ortho)
         fix = loc.result
         if not isinstance(fix, AbsoluteFix):
             return loc
         m, dist = prior_mahalanobis(fix.position_ned, fix.cov_position, camera, prior)
         if m > gate:
-            return _implausible(loc, f"fix is {dist:.1f} m from the prior ({m:.1f} σ, gate {gate} σ)")
+            return _rejected(loc, RejectReason.IMPLAUSIBLE, gate_detail(dist, m, gate), loc.timings)
         m, dist = prior_mahalanobis(fix.position_ned, fix.cov_position, camera, tight)
         if m <= gate:
             return loc
-        if not follow:
-            return _implausible(loc, f"re-run where the first refine landed, the fix moved {dist:.1f} m again ({m:.1f} σ, gate {gate} σ)")
-        vehicle = loc.vehicle_position_ned if loc.vehicle_position_ned is not None else fix.position_ned
-        again = self._refine_at(frame, camera, prior, ortho, np.asarray(vehicle, float)[:2], sigma, follow=False)
-        if isinstance(again.result, AbsoluteFix):
-            return again
-        return _implausible(again, f"the refine landed {dist:.1f} m from the candidate and re-run there gave "
-                                   f"{again.result.reason.value}: {again.result.detail}")
+        again = self.localizer.localize_detailed(frame, camera, _tight_prior(prior, loc.vehicle_position_ned[:2], sigma), ortho)
+        timings = {k: loc.timings.get(k, 0.0) + again.timings.get(k, 0.0) for k in {**loc.timings, **again.timings}}
+        where = f"the refine landed {dist:.1f} m from the candidate ({m:.1f} σ); re-run centred there"
+        second = again.result
+        if not isinstance(second, AbsoluteFix):
+            return _rejected(again, second.reason, f"{where}: {second.detail}", timings)
+        d = second.position_ned - fix.position_ned
+        m2 = mahalanobis(d, fix.cov_position + second.cov_position)
+        if m2 > gate:
+            return _rejected(again, RejectReason.IMPLAUSIBLE, f"{where}, the fix moved {np.linalg.norm(d):.1f} m "
+                                                             f"({m2:.1f} σ of the two fixes, gate {gate} σ)", timings)
+        m, dist = prior_mahalanobis(second.position_ned, second.cov_position, camera, prior)
+        if m > gate:
+            return _rejected(again, RejectReason.IMPLAUSIBLE, gate_detail(dist, m, gate), timings)
+        return dataclasses.replace(again, timings=timings)
 
 
-def _implausible(loc: Localization, detail: str) -> Localization:
-    """`loc` with its result replaced by an IMPLAUSIBLE rejection (matches and inliers kept)."""
+def _tight_prior(prior: NavPrior, position_ne: np.ndarray, sigma: float) -> NavPrior:
+    """The refine's prior: σ `sigma` horizontally at `position_ne`, the prior's attitude and height."""
+    return NavPrior(np.r_[np.asarray(position_ne, float)[:2], prior.position_ned[2]], prior.attitude,
+                    np.diag([sigma**2, sigma**2, prior.cov_position[2, 2]]), prior.heading_sigma_rad, prior.ground_down)
+
+
+def _rejected(loc: Localization, reason: RejectReason, detail: str, timings: dict[str, float]) -> Localization:
+    """`loc` with its result replaced by a rejection (its matches and inliers kept) and `timings`."""
     r = loc.result
-    return dataclasses.replace(loc, result=Rejection(r.t, RejectReason.IMPLAUSIBLE, detail, r.n_matches, r.n_inliers,
-                                                     loc.timings))
+    return dataclasses.replace(loc, result=Rejection(r.t, reason, detail, r.n_matches, r.n_inliers, dict(timings)),
+                               timings=dict(timings))
 
 
 def _int_at_least(v, lo: int, name: str) -> int:

@@ -10,7 +10,7 @@ from matcher.litesam import LiteSAM, LiteSAMConfig, build_litesam
 from matcher.litesam.coarse import cell_mask, coarse_match, mutual_nearest, pad_with_ground_truth
 from matcher.litesam import fine
 from matcher.litesam.fine import gather_windows, subpixel_patch
-from matcher.litesam.taiformer import TAIFormer, apply_rope, rope_angles
+from matcher.litesam.taiformer import ConvFFN, TAIFormer, apply_rope, rope_angles
 from nav.errors import ConfigError, MatcherError
 
 torch.set_num_threads(1)
@@ -174,6 +174,34 @@ def test_rope_scores_depend_only_on_relative_position():
     s3 = qr[tok(2, 3)] @ kr[tok(3, 6)]  # other offset
     assert torch.allclose(s1, s2, atol=1e-3) and not torch.allclose(s1, s3, atol=1e-2)
     assert torch.allclose(qr.norm(dim=-1), q.norm().expand(42), atol=1e-4)  # a rotation
+
+
+@pytest.mark.parametrize("train", [False, True])
+def test_conv_ffn_on_the_aggregated_message_equals_fc1_on_the_upsampled_concat(train):
+    """fc1's message half on the 4x-aggregated grid, then upsampled, is fc1 on concat(x,
+    upsample(message)): same outputs and gradients (the FFN as written in the reference)."""
+    torch.manual_seed(3)
+    ffn = ConvFFN(16).train(train)
+    with torch.no_grad():
+        ffn.bn.running_mean.normal_()
+        ffn.bn.running_var.uniform_(0.5, 2.0)
+    x = torch.randn(2, 16, 12, 20, requires_grad=True)
+    msg = torch.randn(2, 16, 3, 5, requires_grad=True)
+
+    def reference(x, msg):
+        up = F.interpolate(msg, scale_factor=4, mode="bilinear", align_corners=False)
+        y = F.gelu(ffn.fc1(torch.cat([x, up], dim=1)))
+        return ffn.fc2(ffn.bn(y + ffn.dw(y)))
+
+    state = {k: v.clone() for k, v in ffn.bn.state_dict().items()}
+    got = ffn(x, msg, 4)
+    g_got = torch.autograd.grad(got.square().sum(), (x, msg, ffn.fc1.weight))
+    ffn.bn.load_state_dict(state)  # train mode updated the running statistics once
+    want = reference(x, msg)
+    g_want = torch.autograd.grad(want.square().sum(), (x, msg, ffn.fc1.weight))
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    for a, b in zip(g_got, g_want):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
 
 
 def test_taiformer_ignores_padding_content():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -252,20 +253,46 @@ def test_a_refine_that_lands_off_its_candidate_is_followed_and_confirmed(autzen,
     prior = _far_prior(truth, rpy, _offset(400.0, 20.0), SIGMA_400)
     reloc = Relocalizer(sift)
     off = truth[:2] + _offset(40.0, 70.0)
-    out = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0, follow=True)
+    out = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0)
     assert isinstance(out.result, AbsoluteFix), out.result
     assert np.linalg.norm(out.result.position_ned[:2] - truth[:2]) < 5.0
     crop = out.crop
     centre = crop.pixel_to_ne[:2, :2] @ (np.array(crop.image.shape[1::-1]) / 2.0) + crop.pixel_to_ne[:2, 2]
     assert np.linalg.norm(centre - off) > 30.0  # the fix is the second refine's, not the candidate's crop
+    once = Localizer(sift, gate_prior=False).localize_detailed(rendered.frame, CAMERA, _tight(prior, off), autzen)
+    assert out.timings["match"] > once.timings["match"]  # summed over the two runs
 
-    once = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0, follow=False)
-    assert isinstance(once.result, Rejection) and once.result.reason == RejectReason.IMPLAUSIBLE, once.result
-    assert "moved" in once.result.detail and once.result.n_inliers >= 12
+    # The second run must land where the first did: here it is sent 50 m on (a refine whose
+    # every run moves is no fix).
+    first = once.result
+    moved = _with_vehicle(once, first.position_ned[:2] + _offset(50.0, 160.0))
+    real = reloc.localizer.localize_detailed
+    calls = iter([moved, None])
+    reloc.localizer.localize_detailed = lambda *a: next(calls) or real(*a)
+    try:
+        rej = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0).result
+    finally:
+        del reloc.localizer.localize_detailed
+    assert isinstance(rej, Rejection) and rej.reason == RejectReason.IMPLAUSIBLE, rej
+    assert "re-run centred there, the fix moved" in rej.detail and "of the two fixes" in rej.detail
 
     narrow = _far_prior(truth, rpy, _offset(400.0, 20.0), 20.0)  # 400 m off, claims 3σ = 60 m
-    gated = reloc._refine_at(rendered.frame, CAMERA, narrow, autzen, truth[:2], 5.0, follow=True)
-    assert isinstance(gated.result, Rejection) and "from the prior" in gated.result.detail, gated.result
+    gated = reloc._refine_at(rendered.frame, CAMERA, narrow, autzen, truth[:2], 5.0)
+    assert isinstance(gated.result, Rejection) and gated.result.reason == RejectReason.IMPLAUSIBLE
+    assert "m from the prior (" in gated.result.detail, gated.result
+
+
+def _tight(prior, ne, sigma=5.0):
+    return NavPrior(np.r_[ne, prior.position_ned[2]], prior.attitude, np.diag([sigma**2, sigma**2, prior.cov_position[2, 2]]),
+                    prior.heading_sigma_rad)
+
+
+def _with_vehicle(loc, ne):
+    """`loc` claiming the vehicle (and camera) at `ne`: a first refine that landed there."""
+    fix = loc.result
+    pos = np.r_[ne, fix.position_ned[2]]
+    return dataclasses.replace(loc, result=dataclasses.replace(fix, position_ned=pos),
+                               vehicle_position_ned=np.r_[ne, loc.vehicle_position_ned[2]])
 
 
 def test_the_localizers_prior_gate_can_be_left_to_the_caller(autzen, sift):
