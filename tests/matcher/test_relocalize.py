@@ -275,6 +275,16 @@ def test_a_refine_that_lands_off_its_candidate_is_followed_and_confirmed(autzen,
         del reloc.localizer.localize_detailed
     assert isinstance(rej, Rejection) and rej.reason == RejectReason.IMPLAUSIBLE, rej
     assert "re-run centred there, the fix moved" in rej.detail and "of the two fixes" in rej.detail
+    # A first run that lands where the map ends: the re-run's own rejection, reason and all.
+    east = autzen.bounds_ne[3] + 200.0  # beyond the east edge, 2.5σ from the prior
+    calls = iter([_with_vehicle(once, np.array([prior.position_ned[0], east])), None])
+    reloc.localizer.localize_detailed = lambda *a: next(calls) or real(*a)
+    try:
+        rej = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0).result
+    finally:
+        del reloc.localizer.localize_detailed
+    assert isinstance(rej, Rejection) and rej.reason == RejectReason.OFF_MAP, rej
+    assert rej.detail.startswith("the refine landed") and "re-run centred there: only" in rej.detail
 
     narrow = _far_prior(truth, rpy, _offset(400.0, 20.0), 20.0)  # 400 m off, claims 3σ = 60 m
     gated = reloc._refine_at(rendered.frame, CAMERA, narrow, autzen, truth[:2], 5.0)
