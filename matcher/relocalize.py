@@ -36,13 +36,13 @@ coarse that the frame no longer matches it, so the region is searched instead:
 4. Refine. The best candidate becomes a tight prior (σ `candidate_sigma_m`, the prior's
    attitude and height) and goes through the normal `Localizer` pipeline at full resolution
    (crop centred on the candidate, match, homography, PnP, covariance). Its crop holds the
-   footprint ± 3σ, so the full-resolution match can land away from the candidate (a coarse
-   fit on a few cells was off: a Vienna frame over repeated flower beds had its candidate
-   64 m out, and the refine found the true place, 0.9 m off): such a fix is followed once,
-   the refine re-run centred where it landed, and taken only if the second fix is within the
-   gate of the first (their covariances combined). If the
-   refine is rejected the next candidate is tried (up to `refine_candidates`). Every fix must
-   pass the Mahalanobis gate against the original prior.
+   footprint ± (search_sigma·σ + crop margin), so the full-resolution match can land away from
+   the candidate (a coarse fit on a few cells was off: a Vienna frame over repeated flower
+   beds had its candidate 64 m out, and the refine found the true place, 0.9 m off): such a
+   fix is followed once, the refine re-run centred where it landed, and taken only if the
+   second fix is within the gate of the first (their covariances combined). If the refine is
+   rejected the next candidate is tried (up to `refine_candidates`). Every fix must pass the
+   Mahalanobis gate against the original prior.
 
 The fix's covariance is the refine's (PnP Jacobian, inflated, floored); the search only picks
 where to look.

@@ -77,7 +77,7 @@ class LiteSAMMatcher(Matcher):
 
     name = "litesam"
     search_point_error_px = float(STRIDE)  # coarse points are cell centres: up to half a cell off in each image
-    # The coarse level finds the place in a 128 px frame (AVL hard band, Autzen: 88 % hits, 4.7 s per
+    # The coarse level finds the place in a 128 px frame (AVL hard band, Autzen: 88 % hits, 4.5 s per
     # frame on 2 cores; at 192 px the map is 2.25x the pixels, the time with it)
     search_frame_px = 128
 
