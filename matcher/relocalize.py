@@ -158,7 +158,8 @@ class RelocalizationDetail:
     this detail without that back-reference);
     `windows` the scored windows, `n_skipped` the grid cells skipped (off the map or outside the
     ellipse), `candidates` best first (merged, at most `keep_candidates`), `search_gsd` m/px,
-    `area_m2` the searched area (scored windows' cores)."""
+    `area_m2` the searched area (scored windows' cores), `refine_runs` the refine's full-resolution
+    localize calls (more than one per candidate tried: a fix it followed, `Relocalizer._refine_at`)."""
 
     result: AbsoluteFix | Rejection
     localization: Localization
@@ -168,6 +169,7 @@ class RelocalizationDetail:
     search_gsd: float
     area_m2: float
     timings: dict[str, float] = field(default_factory=dict)
+    refine_runs: int = 0  # full-resolution localize calls of the refine (2 per candidate it followed)
 
 
 @dataclass(frozen=True)
@@ -211,7 +213,7 @@ class Relocalizer:
         _check_inputs(frame, camera, prior, ortho)
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
-        grid, windows, candidates, refine = None, [], [], None
+        grid, windows, candidates, refine, runs = None, [], [], None, 0
         try:
             with _timed(timings, "search_windows"):
                 grid = self.grid(camera, prior, ortho)
@@ -220,7 +222,7 @@ class Relocalizer:
                 candidates = _merge(self._score(frame, grid, windows, prior, ortho), self.config.ambiguity_distance_m)
             self._check_candidates(candidates)
             with _timed(timings, "refine"):
-                refine = self._refine(frame, camera, prior, ortho, candidates, grid)
+                refine, runs = self._refine(frame, camera, prior, ortho, candidates, grid)
             result = refine.result
             if isinstance(result, Rejection):
                 raise _Reject(result.reason, f"refining the best candidate: {result.detail}")
@@ -235,7 +237,7 @@ class Relocalizer:
         detail = RelocalizationDetail(
             result, Localization(result, dict(timings)), windows, grid.n_cells - len(windows) if grid else 0,
             candidates[: self.config.keep_candidates], grid.gsd if grid else math.nan,
-            len(windows) * float(np.prod(grid.core_m)) if grid else 0.0, dict(timings))
+            len(windows) * float(np.prod(grid.core_m)) if grid else 0.0, dict(timings), runs)
         # The Localization the Localizer hands out: the refine's diagnostics, all timings, the search.
         base = refine if refine is not None else detail.localization
         return dataclasses.replace(detail, localization=dataclasses.replace(base, result=result, timings=dict(timings), search=detail))
@@ -375,56 +377,59 @@ class Relocalizer:
                           f"{a.position_ne[1]:.0f} m and {b.score} at N {b.position_ne[0]:.0f} E {b.position_ne[1]:.0f} m "
                           f"(ambiguity_ratio {cfg.ambiguity_ratio})")
 
-    def _refine(self, frame, camera, prior: NavPrior, ortho, candidates: list[Candidate], grid: _Grid) -> Localization:
+    def _refine(self, frame, camera, prior: NavPrior, ortho, candidates: list[Candidate],
+                grid: _Grid) -> tuple[Localization, int]:
         """The normal localize path on a tight prior at each candidate, best first (followed
         once where it lands off the candidate, `_refine_at`); the first fix that passes the
-        gate against the original prior wins."""
+        gate against the original prior wins. Also returns the localize calls made."""
         sigma = max(self.config.candidate_sigma_m, 3.0 * grid.gsd)
-        first = None
+        first, runs = None, 0
         for cand in candidates[: self.config.refine_candidates]:
             if cand.score < self.config.min_candidate_inliers:
                 break
-            loc = self._refine_at(frame, camera, prior, ortho, cand.position_ne, sigma)
+            loc, n = self._refine_at(frame, camera, prior, ortho, cand.position_ne, sigma)
+            runs += n
             if isinstance(loc.result, AbsoluteFix):
-                return loc
+                return loc, runs
             first = first or loc
-        return first
+        return first, runs
 
-    def _refine_at(self, frame, camera, prior: NavPrior, ortho, position_ne: np.ndarray, sigma: float) -> Localization:
+    def _refine_at(self, frame, camera, prior: NavPrior, ortho, position_ne: np.ndarray,
+                   sigma: float) -> tuple[Localization, int]:
         """The refine on a prior of σ `sigma` at `position_ne` (the prior's attitude and height).
         Its crop holds the footprint ± (search_sigma·σ + crop margin), so the full-resolution
         match may land away from the candidate (a coarse fit on a few cells put it off): a fix
         outside the tight prior's gate is followed once — the refine re-run centred where it
         landed must give a fix within the gate of the first (the two fixes' covariances: two
         crops, one place). Every fix passes the gate against `prior`. The timings are summed
-        over the runs."""
+        over the runs; returns the result and the runs (1 or 2)."""
         gate = self.localizer.config.gate_sigma
         tight = _tight_prior(prior, position_ne, sigma)
         loc = self.localizer.localize_detailed(frame, camera, tight, ortho)
         fix = loc.result
         if not isinstance(fix, AbsoluteFix):
-            return loc
+            return loc, 1
         m, dist = prior_mahalanobis(fix.position_ned, fix.cov_position, camera, prior)
         if m > gate:
-            return _rejected(loc, RejectReason.IMPLAUSIBLE, gate_detail(dist, m, gate), loc.timings)
+            return _rejected(loc, RejectReason.IMPLAUSIBLE, gate_detail(dist, m, gate), loc.timings), 1
         m, dist = prior_mahalanobis(fix.position_ned, fix.cov_position, camera, tight)
         if m <= gate:
-            return loc
+            return loc, 1
         again = self.localizer.localize_detailed(frame, camera, _tight_prior(prior, loc.vehicle_position_ned[:2], sigma), ortho)
         timings = {k: loc.timings.get(k, 0.0) + again.timings.get(k, 0.0) for k in {**loc.timings, **again.timings}}
         where = f"the refine landed {dist:.1f} m from the candidate ({m:.1f} σ); re-run centred there"
         second = again.result
         if not isinstance(second, AbsoluteFix):
-            return _rejected(again, second.reason, f"{where}: {second.detail}", timings)
+            return _rejected(again, second.reason, f"{where}: {second.detail}", timings), 2
         d = second.position_ned - fix.position_ned
         m2 = mahalanobis(d, fix.cov_position + second.cov_position)
         if m2 > gate:
             return _rejected(again, RejectReason.IMPLAUSIBLE, f"{where}, the fix moved {np.linalg.norm(d):.1f} m "
-                                                             f"({m2:.1f} σ of the two fixes, gate {gate} σ)", timings)
+                                                             f"({m2:.1f} σ of the two fixes, gate {gate} σ)", timings), 2
         m, dist = prior_mahalanobis(second.position_ned, second.cov_position, camera, prior)
         if m > gate:
-            return _rejected(again, RejectReason.IMPLAUSIBLE, gate_detail(dist, m, gate), timings)
-        return dataclasses.replace(again, timings=timings)
+            return _rejected(again, RejectReason.IMPLAUSIBLE, gate_detail(dist, m, gate), timings), 2
+        return dataclasses.replace(again, timings=timings), 2
 
 
 def _tight_prior(prior: NavPrior, position_ne: np.ndarray, sigma: float) -> NavPrior:

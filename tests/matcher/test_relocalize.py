@@ -148,6 +148,7 @@ def test_400m_prior_is_relocalized_within_5m_with_sift(autzen, sift, ne, rpy, be
     best = search.candidates[0]
     assert np.linalg.norm(best.position_ne - truth[:2]) < 3.0 * search.search_gsd + 5.0
     assert {"search_windows", "search_match", "refine", "total"} <= set(out.timings)
+    assert search.refine_runs == 1  # the candidate was good: no follow
     if bearing == 200.0:
         assert not autzen.contains(*prior.position_ned[:2]) and search.n_skipped > 0
 
@@ -253,7 +254,8 @@ def test_a_refine_that_lands_off_its_candidate_is_followed_and_confirmed(autzen,
     prior = _far_prior(truth, rpy, _offset(400.0, 20.0), SIGMA_400)
     reloc = Relocalizer(sift)
     off = truth[:2] + _offset(40.0, 70.0)
-    out = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0)
+    out, runs = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0)
+    assert runs == 2
     assert isinstance(out.result, AbsoluteFix), out.result
     assert np.linalg.norm(out.result.position_ned[:2] - truth[:2]) < 5.0
     crop = out.crop
@@ -270,7 +272,7 @@ def test_a_refine_that_lands_off_its_candidate_is_followed_and_confirmed(autzen,
     calls = iter([moved, None])
     reloc.localizer.localize_detailed = lambda *a: next(calls) or real(*a)
     try:
-        rej = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0).result
+        rej = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0)[0].result
     finally:
         del reloc.localizer.localize_detailed
     assert isinstance(rej, Rejection) and rej.reason == RejectReason.IMPLAUSIBLE, rej
@@ -280,14 +282,15 @@ def test_a_refine_that_lands_off_its_candidate_is_followed_and_confirmed(autzen,
     calls = iter([_with_vehicle(once, np.array([prior.position_ned[0], east])), None])
     reloc.localizer.localize_detailed = lambda *a: next(calls) or real(*a)
     try:
-        rej = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0).result
+        rej = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0)[0].result
     finally:
         del reloc.localizer.localize_detailed
     assert isinstance(rej, Rejection) and rej.reason == RejectReason.OFF_MAP, rej
     assert rej.detail.startswith("the refine landed") and "re-run centred there: only" in rej.detail
 
     narrow = _far_prior(truth, rpy, _offset(400.0, 20.0), 20.0)  # 400 m off, claims 3σ = 60 m
-    gated = reloc._refine_at(rendered.frame, CAMERA, narrow, autzen, truth[:2], 5.0)
+    gated, runs = reloc._refine_at(rendered.frame, CAMERA, narrow, autzen, truth[:2], 5.0)
+    assert runs == 1
     assert isinstance(gated.result, Rejection) and gated.result.reason == RejectReason.IMPLAUSIBLE
     assert "m from the prior (" in gated.result.detail, gated.result
 
