@@ -267,24 +267,13 @@ def test_a_refine_that_lands_off_its_candidate_is_followed_and_confirmed(autzen,
     # The second run must land where the first did: here it is sent 50 m on (a refine whose
     # every run moves is no fix).
     first = once.result
-    moved = _with_vehicle(once, first.position_ned[:2] + _offset(50.0, 160.0))
-    real = reloc.localizer.localize_detailed
-    calls = iter([moved, None])
-    reloc.localizer.localize_detailed = lambda *a: next(calls) or real(*a)
-    try:
-        rej = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0)[0].result
-    finally:
-        del reloc.localizer.localize_detailed
+    rej = _refine_after(reloc, _with_vehicle(once, first.position_ned[:2] + _offset(50.0, 160.0)),
+                        rendered.frame, prior, autzen, off)
     assert isinstance(rej, Rejection) and rej.reason == RejectReason.IMPLAUSIBLE, rej
     assert "re-run centred there, the fix moved" in rej.detail and "of the two fixes" in rej.detail
     # A first run that lands where the map ends: the re-run's own rejection, reason and all.
     east = autzen.bounds_ne[3] + 200.0  # beyond the east edge, 2.5σ from the prior
-    calls = iter([_with_vehicle(once, np.array([prior.position_ned[0], east])), None])
-    reloc.localizer.localize_detailed = lambda *a: next(calls) or real(*a)
-    try:
-        rej = reloc._refine_at(rendered.frame, CAMERA, prior, autzen, off, 5.0)[0].result
-    finally:
-        del reloc.localizer.localize_detailed
+    rej = _refine_after(reloc, _with_vehicle(once, np.array([prior.position_ned[0], east])), rendered.frame, prior, autzen, off)
     assert isinstance(rej, Rejection) and rej.reason == RejectReason.OFF_MAP, rej
     assert rej.detail.startswith("the refine landed") and "re-run centred there: only" in rej.detail
 
@@ -298,6 +287,17 @@ def test_a_refine_that_lands_off_its_candidate_is_followed_and_confirmed(autzen,
 def _tight(prior, ne, sigma=5.0):
     return NavPrior(np.r_[ne, prior.position_ned[2]], prior.attitude, np.diag([sigma**2, sigma**2, prior.cov_position[2, 2]]),
                     prior.heading_sigma_rad)
+
+
+def _refine_after(reloc, first, frame, prior, ortho, at):
+    """`reloc._refine_at`'s result when its first localize call returns `first` (the re-run is real)."""
+    real = reloc.localizer.localize_detailed
+    calls = iter([first, None])
+    reloc.localizer.localize_detailed = lambda *a: next(calls) or real(*a)
+    try:
+        return reloc._refine_at(frame, CAMERA, prior, ortho, at, 5.0)[0].result
+    finally:
+        del reloc.localizer.localize_detailed
 
 
 def _with_vehicle(loc, ne):
