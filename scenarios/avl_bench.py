@@ -145,6 +145,7 @@ class FrameResult:
     reason: str  # "" for a fix
     searched: bool
     windows: int
+    refine_runs: int = 0  # full-resolution refine calls of a search (2: the refine followed a fix off its candidate)
 
 
 # -- frames -------------------------------------------------------------------------------------
@@ -294,7 +295,8 @@ def localize_all(m, name: str, frames: list[AvlFrame], priors: list[AvlPrior], o
             reason = str(r.reason.value)
         out.append(FrameResult(name, p.band, p.frame, p.offset_m, BANDS[p.band][1], err_h, err_v, r.n_matches,
                                r.n_inliers, seconds, cpu, reason, res.search is not None,
-                               len(res.search.windows) if res.search is not None else 0))
+                               len(res.search.windows) if res.search is not None else 0,
+                               res.search.refine_runs if res.search is not None else 0))
         if on_step is not None:
             on_step()
     return out

@@ -79,6 +79,7 @@ def test_tiny_bench_writes_table_json_and_plot(tmp_path, vienna):
     assert all(by[("sift", b, i)] == by[("orb", b, i)] for b in ("near", "hard") for i in range(2))
     for r in recs:
         assert (r["error_h_m"] is None) == bool(r["reason"])
+        assert r["refine_runs"] == 0 if not r["searched"] else r["refine_runs"] >= (0 if r["reason"] else 1)
     table = report["table"]
     assert "hit@30" in table and "RMSE@30" in table and "litesam          unavailable" in table
     assert "against search radius" in table
