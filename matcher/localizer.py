@@ -605,10 +605,9 @@ class Localizer:
             raise _Reject(
                 RejectReason.IMPLAUSIBLE, f"PnP puts the camera at down = {pnp.position_ned[2]:.1f} m, on or below the ground"
             )
-        if self.gate_prior:
-            m, dist = prior_mahalanobis(pnp.position_ned, self._fix_covariance(pnp), camera, prior)
-            if m > cfg.gate_sigma:
-                raise _Reject(RejectReason.IMPLAUSIBLE, gate_detail(dist, m, cfg.gate_sigma))
+        why = outside_gate(pnp.position_ned, self._fix_covariance(pnp), camera, prior, cfg.gate_sigma) if self.gate_prior else None
+        if why:
+            raise _Reject(RejectReason.IMPLAUSIBLE, why)
         dq = quat_multiply(quat_conjugate(prior.attitude), dcm_to_quat(pnp.r_cam_ned.T @ camera.r_cam_body))
         ang = math.degrees(float(np.linalg.norm(quat_to_rotvec(dq))))
         if ang > cfg.max_attitude_error_deg:
@@ -629,9 +628,11 @@ def mahalanobis(d: np.ndarray, cov: np.ndarray) -> float:
     return math.sqrt(float(d @ np.linalg.solve(cov, d)))
 
 
-def gate_detail(dist_m: float, m: float, gate: float) -> str:
-    """The rejection detail of a fix outside the gate against its prior."""
-    return f"fix is {dist_m:.1f} m from the prior ({m:.1f} σ, gate {gate} σ)"
+def outside_gate(position_ned: np.ndarray, cov_position: np.ndarray, camera: PinholeCamera, prior: NavPrior,
+                 gate: float) -> str | None:
+    """Why a fix fails the `gate`-σ gate against its prior (`prior_mahalanobis`), or None if it passes."""
+    m, dist = prior_mahalanobis(position_ned, cov_position, camera, prior)
+    return f"fix is {dist:.1f} m from the prior ({m:.1f} σ, gate {gate} σ)" if m > gate else None
 
 
 def _check_inputs(frame, camera, prior, ortho) -> None:

@@ -74,9 +74,9 @@ from matcher.localizer import (
     _timed,
     _Trace,
     _usable_matches,
-    gate_detail,
     ground_down_near,
     mahalanobis,
+    outside_gate,
     prior_mahalanobis,
 )
 from nav.camera import PinholeCamera, camera_pose, image_to_ground
@@ -409,9 +409,8 @@ class Relocalizer:
         fix = loc.result
         if not isinstance(fix, AbsoluteFix):
             return loc, 1
-        m, dist = prior_mahalanobis(fix.position_ned, fix.cov_position, camera, prior)
-        if m > gate:
-            return _rejected(loc, RejectReason.IMPLAUSIBLE, gate_detail(dist, m, gate), loc.timings), 1
+        if why := outside_gate(fix.position_ned, fix.cov_position, camera, prior, gate):
+            return _rejected(loc, RejectReason.IMPLAUSIBLE, why, loc.timings), 1
         m, dist = prior_mahalanobis(fix.position_ned, fix.cov_position, camera, tight)
         if m <= gate:
             return loc, 1
@@ -426,9 +425,8 @@ class Relocalizer:
         if m2 > gate:
             return _rejected(again, RejectReason.IMPLAUSIBLE, f"{where}, the fix moved {np.linalg.norm(d):.1f} m "
                                                              f"({m2:.1f} σ of the two fixes, gate {gate} σ)", timings), 2
-        m, dist = prior_mahalanobis(second.position_ned, second.cov_position, camera, prior)
-        if m > gate:
-            return _rejected(again, RejectReason.IMPLAUSIBLE, gate_detail(dist, m, gate), timings), 2
+        if why := outside_gate(second.position_ned, second.cov_position, camera, prior, gate):
+            return _rejected(again, RejectReason.IMPLAUSIBLE, why, timings), 2
         return dataclasses.replace(again, timings=timings), 2
 
 
