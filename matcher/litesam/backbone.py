@@ -12,6 +12,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from matcher.litesam.fused_ops import conv_relu
+
 
 def _fuse_conv_bn(kernel: torch.Tensor, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
     """Fold BN (eval statistics) into a preceding bias-free conv: W' = W*s, b' = beta - mu*s."""
@@ -41,7 +43,8 @@ class MobileOneBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.fused is not None:
-            return F.relu(self.fused(x))
+            c = self.fused
+            return conv_relu(x, c.weight, c.bias, padding=c.padding, stride=c.stride, groups=c.groups)
         out = sum(b(x) for b in self.branches)
         if self.scale is not None:
             out = out + self.scale(x)

@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from matcher.litesam.fused_ops import conv_add
+
 
 def rope_angles(rows: int, cols: int, dim: int, scale: tuple[float, float] = (1.0, 1.0),
                 device: torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -41,13 +43,15 @@ def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.T
 
 
 class ConvFFN(nn.Module):
-    """FFN on concat(x, message): 1x1 (2d -> d), GELU, y + dw3x3(y), BN, 1x1 (d -> d).
+    """x + FFN(concat(x, message)): 1x1 (2d -> d), GELU, y + dw3x3(y), BN, 1x1 (d -> d).
 
-    The message is the aggregated-grid result upsampled bilinearly; a 1x1 conv commutes with
-    that upsampling (both linear, the interpolation weights sum to 1), so fc1's message half
-    runs on the aggregated grid (agg² fewer pixels) and no concat is built: the same function
-    (tested against the concat form), ~4 % off a 768 px search window's coarse pass on 2 AMD
-    EPYC cores (0.95 -> 0.91 s)."""
+    The message is the aggregated-grid result upsampled bilinearly; a 1x1 conv (and its bias:
+    the interpolation weights sum to 1) commutes with that upsampling, so fc1's message half
+    runs on the aggregated grid (agg² fewer pixels) and no concat is built (~4 % off a 768 px
+    search window). In eval the BN folds into fc2 and the `y +` into the depthwise kernel's
+    centre tap, and fc1's and fc2's adds fuse into their convolutions (`fused_ops`): the same
+    function (tested against the plain form); with the backbone's fused ReLUs ~15-20 % off a
+    768 px search window on 2 AMD EPYC cores (interleaved A/B against the unfused code)."""
 
     def __init__(self, d: int) -> None:
         super().__init__()
@@ -57,11 +61,26 @@ class ConvFFN(nn.Module):
         self.fc2 = nn.Conv2d(d, d, 1)
 
     def forward(self, x: torch.Tensor, message: torch.Tensor, agg: int) -> torch.Tensor:
-        """`x` (N, d, H, W); `message` (N, d, H/agg, W/agg), upsampled by `agg` as the input's second half."""
+        """`x` (N, d, H, W); `message` (N, d, H/agg, W/agg), upsampled by `agg` as the input's second half.
+        Returns x + FFN (the residual included, so eval can fuse it)."""
         w_x, w_m = self.fc1.weight.split(x.shape[1], dim=1)
-        m = F.interpolate(F.conv2d(message, w_m), scale_factor=agg, mode="bilinear", align_corners=False)
-        y = F.gelu(F.conv2d(x, w_x, self.fc1.bias) + m)
-        return self.fc2(self.bn(y + self.dw(y)))
+        m = F.interpolate(F.conv2d(message, w_m, self.fc1.bias), scale_factor=agg, mode="bilinear", align_corners=False)
+        y = F.gelu(conv_add(x, w_x, None, m))
+        if self.training:  # BN on batch statistics: nothing to fold
+            return x + self.fc2(self.bn(y + self.dw(y)))
+        dw_w, (w2, b2) = self._eval_kernels()
+        z = F.conv2d(y, dw_w, self.dw.bias, padding=1, groups=y.shape[1])  # y + dw(y)
+        return conv_add(z, w2, b2, x)
+
+    def _eval_kernels(self) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """(depthwise kernel with the identity in its centre tap, (fc2 weight, bias) with BN folded in);
+        recomputed per call (a few hundred kB) so loaded weights are never stale."""
+        dw_w = self.dw.weight.clone()
+        dw_w[:, 0, 1, 1] += 1.0
+        bn = self.bn
+        s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        w2 = self.fc2.weight[:, :, 0, 0]
+        return dw_w, ((w2 * s).unsqueeze(-1).unsqueeze(-1), self.fc2.bias + w2 @ (bn.bias - bn.running_mean * s))
 
 
 class TAIFormerLayer(nn.Module):
@@ -93,7 +112,7 @@ class TAIFormerLayer(nn.Module):
         att = F.scaled_dot_product_attention(split(q), split(k), split(v))  # scale 1/sqrt(d/heads)
         g = self.merge(att.transpose(1, 2).flatten(2)).transpose(1, 2).reshape(n, d, ha, wa)
         u = F.silu(self.ctm_dw(q_map)) * F.silu(g)
-        return x + self.ffn(x, self.ctm_proj(u), self.agg)
+        return self.ffn(x, self.ctm_proj(u), self.agg)
 
 
 class TAIFormer(nn.Module):

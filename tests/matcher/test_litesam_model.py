@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from matcher.litesam import LiteSAM, LiteSAMConfig, build_litesam
 from matcher.litesam.coarse import cell_mask, coarse_match, mutual_nearest, pad_with_ground_truth
-from matcher.litesam import fine
+from matcher.litesam import fine, fused_ops
 from matcher.litesam.fine import gather_windows, subpixel_patch
 from matcher.litesam.taiformer import ConvFFN, TAIFormer, apply_rope, rope_angles
 from nav.errors import ConfigError, MatcherError
@@ -191,7 +191,7 @@ def test_conv_ffn_on_the_aggregated_message_equals_fc1_on_the_upsampled_concat(t
     def reference(x, msg):
         up = F.interpolate(msg, scale_factor=4, mode="bilinear", align_corners=False)
         y = F.gelu(ffn.fc1(torch.cat([x, up], dim=1)))
-        return ffn.fc2(ffn.bn(y + ffn.dw(y)))
+        return x + ffn.fc2(ffn.bn(y + ffn.dw(y)))
 
     state = {k: v.clone() for k, v in ffn.bn.state_dict().items()}
     got = ffn(x, msg, 4)
@@ -202,6 +202,59 @@ def test_conv_ffn_on_the_aggregated_message_equals_fc1_on_the_upsampled_concat(t
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
     for a, b in zip(g_got, g_want):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_fused_inference_ops_equal_the_plain_ops():
+    """Eval under inference mode takes the oneDNN fused convolutions and the folded FFN kernels
+    (BN into fc2, the identity into the depthwise tap): same outputs as the plain ops, also on a
+    sliced (non-contiguous) channels-last input like the TAIFormer's valid region."""
+    torch.manual_seed(4)
+    ffn = ConvFFN(32).eval()
+    with torch.no_grad():
+        ffn.bn.running_mean.normal_()
+        ffn.bn.running_var.uniform_(0.5, 2.0)
+        ffn.bn.weight.uniform_(0.5, 1.5)
+        ffn.bn.bias.normal_()
+    x = torch.randn(1, 32, 20, 24).contiguous(memory_format=torch.channels_last)[..., :16, :20]
+    msg = torch.randn(1, 32, 4, 5)
+    with torch.inference_mode():
+        assert fused_ops.fusable(x)
+        got = ffn(x, msg, 4)
+        with fused_ops.reference_ops():
+            assert not fused_ops.fusable(x)
+            plain = ffn(x, msg, 4)
+    up = F.interpolate(msg, scale_factor=4, mode="bilinear", align_corners=False)
+    with torch.no_grad():
+        y = F.gelu(ffn.fc1(torch.cat([x, up], dim=1)))
+        want = x + ffn.fc2(ffn.bn(y + ffn.dw(y)))
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(plain, want, rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(got, x, atol=1e-2)  # the FFN did something
+    w, b = torch.randn(48, 32, 3, 3), torch.randn(48)
+    with torch.inference_mode():
+        r = fused_ops.conv_relu(x, w, b, padding=1, stride=2)
+    torch.testing.assert_close(r, F.relu(F.conv2d(x, w, b, 2, 1)), rtol=1e-4, atol=1e-4)
+    assert (r == 0).any() and (r > 0).any()
+    assert not fused_ops.fusable(torch.randn(2, requires_grad=True) * 1)  # autograd: plain ops
+    with torch.inference_mode():
+        assert not fused_ops.fusable(x.double())
+
+
+def test_model_coarse_level_is_the_same_with_fused_ops():
+    """A whole reparameterized forward (backbone ReLUs and TAIFormer adds fused) gives the plain
+    ops' coarse confidences and matches (trained weights: real matches on a textured pair)."""
+    model = build_litesam(None)
+    g = torch.Generator().manual_seed(8)
+    base = F.avg_pool2d(torch.rand(1, 1, 288, 288, generator=g), 5, 1, 2)
+    img0, img1 = base[..., 16:144, 32:192].contiguous(), base[..., :256, :256].contiguous()
+    batch = {"image0": img0, "image1": img1}
+    with torch.inference_mode():
+        got = model(batch, coarse_only=True)
+        with fused_ops.reference_ops():
+            want = model(batch, coarse_only=True)
+    torch.testing.assert_close(got["conf_matrix"], want["conf_matrix"], rtol=1e-3, atol=1e-4)
+    assert len(want["i_ids"]) > 0
+    assert torch.equal(got["i_ids"], want["i_ids"]) and torch.equal(got["j_ids"], want["j_ids"])
 
 
 def test_taiformer_ignores_padding_content():
