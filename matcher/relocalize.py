@@ -16,7 +16,9 @@ coarse that the frame no longer matches it, so the region is searched instead:
    ("cores") are window minus footprint, so every camera position in a core sees its whole
    footprint inside that core's window; cores that miss the prior's ±nσ ellipse, and windows
    whose on-map area is below `min_footprint_on_map` of one frame footprint (no frame could see
-   enough map there), are skipped. Cost: windows ≈ ellipse area ∩ map / core area, each one
+   enough map there), are skipped; a core the ellipse only partly covers is cut to the bounding
+   box of its part inside, and its window with it (camera positions outside ±nσ are not
+   searched anyway: ~1/3 fewer pixels on a 600 m disc on the map). Cost: windows ≈ ellipse area ∩ map / core area, each one
    matcher call on at most a `window_px`² window (trimmed to its on-map rows and columns) and
    the shrunk frame — linear in the searched area (2-D: quadratic in the search radius) until
    the map edge caps it.
@@ -128,13 +130,15 @@ class RelocalizerConfig:
 @dataclass(frozen=True)
 class SearchWindow:
     """One window of the search grid: centre (N, E m), image-up heading (rad), GSD (m/px),
-    size (width, height px), and the share of its pixels on the map."""
+    size (width, height px), the share of its pixels on the map, and the ground area of its core
+    (the camera positions it stands for, m²)."""
 
     center_ne: np.ndarray
     heading: float
     gsd: float
     size: tuple[int, int]
     on_map: float
+    core_m2: float
 
 
 @dataclass(frozen=True)
@@ -174,13 +178,16 @@ class RelocalizationDetail:
 
 @dataclass(frozen=True)
 class _Grid:
-    """The search layout: footprint, GSD, window size (px), core size (m), windows and cores."""
+    """The search layout: footprint, GSD, full window size (px), core size (m), and the kept
+    cores trimmed to the ellipse (centres and half sizes)."""
 
     foot: Footprint
     gsd: float
     size: tuple[int, int]
     core_m: np.ndarray
-    centers_local: np.ndarray  # (K, 2) core centres, (right, forward) m from the prior nadir
+    centers_local: np.ndarray  # (K, 2) trimmed core centres, (right, forward) m from the prior nadir
+    halves_local: np.ndarray  # (K, 2) their half sizes (m), at most core_m / 2
+    extent_m: np.ndarray  # (right, forward) footprint + 2 crop margins: a window is core + this
     n_cells: int
     centre_ground_ne: np.ndarray  # where the frame centre's ray meets the ground under the prior
     footprint_m2: float  # ground area of the frame under the prior pose
@@ -237,7 +244,7 @@ class Relocalizer:
         detail = RelocalizationDetail(
             result, Localization(result, dict(timings)), windows, grid.n_cells - len(windows) if grid else 0,
             candidates[: self.config.keep_candidates], grid.gsd if grid else math.nan,
-            len(windows) * float(np.prod(grid.core_m)) if grid else 0.0, dict(timings), runs)
+            sum(w.core_m2 for w in windows), dict(timings), runs)
         # The Localization the Localizer hands out: the refine's diagnostics, all timings, the search.
         base = refine if refine is not None else detail.localization
         return dataclasses.replace(detail, localization=dataclasses.replace(base, result=result, timings=dict(timings), search=detail))
@@ -283,12 +290,14 @@ class Relocalizer:
         ii, jj = np.meshgrid(np.arange(-n[0], n[0] + 1), np.arange(-n[1], n[1] + 1), indexing="ij")
         centers = np.c_[ii.ravel(), jj.ravel()] * core
         keep = np.array([_box_meets_ellipse(c, core / 2, cov, k) for c in centers])
+        trimmed = [_trim_to_ellipse(c, core / 2, cov, k) for c in centers[keep]]
         pose = camera_pose(camera, prior.position_ned, prior.attitude)
         w, h = camera.width, camera.height
         ground = image_to_ground(camera, pose, np.array([[w / 2, h / 2], [0, 0], [w, 0], [w, h], [0, h]], float), down)
         x, y = ground[1:, 0], ground[1:, 1]
         area = 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
-        return _Grid(foot, gsd, size, core, centers[keep], len(centers), ground[0], area)
+        return _Grid(foot, gsd, size, core, np.array([c for c, _ in trimmed]).reshape(-1, 2),
+                     np.array([h for _, h in trimmed]).reshape(-1, 2), extent, len(centers), ground[0], area)
 
     def _windows(self, grid: _Grid, ortho: OrthoMap) -> list[SearchWindow]:
         """The grid's windows with enough map in them. The on-map share is the exact overlap of
@@ -297,19 +306,20 @@ class Relocalizer:
         cfg = self.config
         foot = grid.foot
         offset = (foot.lo + foot.hi) / 2  # footprint centre relative to the nadir
-        w, h = grid.size
-        box = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
         map_poly = np.array([[0, 0], [ortho.width_px, 0], [ortho.width_px, ortho.height_px], [0, ortho.height_px]], np.float32)
         need_m2 = cfg.min_footprint_on_map * grid.footprint_m2
         windows = []
-        for c in grid.centers_local:
+        for c, half in zip(grid.centers_local, grid.halves_local):
             center = foot.to_ne(c + offset)
-            to_map = ortho.ne_to_pixel @ ortho.crop_transform(center, foot.heading, grid.gsd, grid.size)
+            # the trimmed core plus the footprint extent, never more than the full window
+            w, h = (min(full, int(math.ceil(m / grid.gsd - 1e-9))) for full, m in zip(grid.size, 2.0 * half + grid.extent_m))
+            to_map = ortho.ne_to_pixel @ ortho.crop_transform(center, foot.heading, grid.gsd, (w, h))
+            box = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
             poly = (box @ to_map[:2, :2].T + to_map[:2, 2]).astype(np.float32)
             overlap_px, _ = cv2.intersectConvexConvex(poly, map_poly)
             on_map = float(overlap_px) / max(abs(float(np.linalg.det(to_map[:2, :2]))) * w * h, 1e-12)
             if on_map * w * h * grid.gsd**2 >= need_m2:
-                windows.append(SearchWindow(center, foot.heading, grid.gsd, grid.size, min(on_map, 1.0)))
+                windows.append(SearchWindow(center, foot.heading, grid.gsd, (w, h), min(on_map, 1.0), 4.0 * float(np.prod(half))))
         if not windows:
             n0, n1, e0, e1 = ortho.bounds_ne
             raise _Reject(RejectReason.OFF_MAP, f"the prior's ±{self.localizer.config.search_sigma:g}σ region does not "
@@ -508,6 +518,26 @@ def _merge(candidates: list[Candidate], distance_m: float) -> list[Candidate]:
         if all(np.linalg.norm(c.position_ne - k.position_ne) >= distance_m for k in kept):
             kept.append(c)
     return kept
+
+
+def _trim_to_ellipse(center: np.ndarray, half: np.ndarray, cov: np.ndarray, k: float,
+                     sides: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """(centre, half sizes) of the bounding box of box ∩ {xᵀ cov⁻¹ x ≤ k²}, within the box:
+    the part of a search core the prior's ±kσ ellipse covers. Conservative (the ellipse as a
+    circumscribed `sides`-gon, ~1e-4 larger); the whole box when the prior is degenerate or the
+    two only touch."""
+    w, v = np.linalg.eigh(cov)
+    if w.min() <= 1e-12 * max(w.max(), 1e-300):
+        return center, half
+    t = np.linspace(0.0, 2.0 * math.pi, sides, endpoint=False)
+    ring = np.c_[np.cos(t), np.sin(t)] * (k / math.cos(math.pi / sides)) * np.sqrt(w) @ v.T
+    box = center + half * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
+    area, poly = cv2.intersectConvexConvex(cv2.convexHull(box.astype(np.float32)), cv2.convexHull(ring.astype(np.float32)))
+    if poly is None or area <= 0.0:
+        return center, half
+    p = poly.reshape(-1, 2).astype(float)
+    lo, hi = np.maximum(p.min(axis=0), center - half), np.minimum(p.max(axis=0), center + half)
+    return (lo + hi) / 2.0, (hi - lo) / 2.0
 
 
 def _box_meets_ellipse(center: np.ndarray, half: np.ndarray, cov: np.ndarray, k: float) -> bool:

@@ -12,7 +12,8 @@ import matcher
 from matcher import Localizer, LocalizerConfig, NavPrior, Rejection
 from matcher.localizer import RejectReason
 from matcher.localizer import _Reject
-from matcher.relocalize import Relocalizer, RelocalizerConfig, _box_meets_ellipse, _on_map_box, _similarity_inliers
+from matcher.relocalize import (Relocalizer, RelocalizerConfig, _box_meets_ellipse, _on_map_box, _similarity_inliers,
+                                _trim_to_ellipse)
 from nav.camera import PinholeCamera, camera_pose, image_to_ground
 from nav.errors import ConfigError, MatcherError
 from nav.messages import AbsoluteFix, CameraFrame
@@ -61,8 +62,8 @@ def test_windows_cover_the_uncertainty_region_and_skip_off_map(autzen, sift):
     prior = NavPrior([n0 + 100.0, e0 + 80.0, -AGL], quat_from_euler(*rpy), np.diag([200.0**2, 90.0**2, 25.0]))
     windows, skipped = reloc.plan(CAMERA, prior, autzen)
     assert windows and skipped > 0
-    area = np.prod(windows[0].size) * windows[0].gsd**2
-    assert all(w.on_map * area >= reloc.config.min_footprint_on_map * grid_footprint(autzen, prior) for w in windows)
+    need = reloc.config.min_footprint_on_map * grid_footprint(autzen, prior)
+    assert all(w.on_map * np.prod(w.size) * w.gsd**2 >= need for w in windows)
     grid = reloc.grid(CAMERA, prior, autzen)
     assert len(windows) + skipped == grid.n_cells
 
@@ -120,6 +121,34 @@ def test_box_meets_ellipse_matches_brute_force(seed):
             assert exact
         elif exact:  # exact says yes, grid says no: only possible by a hair
             assert d2.min() <= 9.0 * 1.2
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_cores_are_trimmed_to_the_ellipse(seed):
+    """The trimmed core holds every point of core ∩ ellipse (so coverage is kept) and is not
+    much larger than their bounding box; a core inside the ellipse is left whole."""
+    rng = np.random.default_rng(seed)
+    trimmed_some = False
+    for _ in range(60):
+        a = rng.normal(size=(2, 2))
+        cov = a @ a.T + 0.05 * np.eye(2)
+        center, half = rng.uniform(-4, 4, 2), rng.uniform(0.1, 1.5, 2)
+        if not _box_meets_ellipse(center, half, cov, 3.0):
+            continue
+        g = np.stack(np.meshgrid(np.linspace(-1, 1, 161), np.linspace(-1, 1, 161)), -1).reshape(-1, 2) * half + center
+        inside = g[np.einsum("ij,jk,ik->i", g, np.linalg.inv(cov), g) <= 9.0]
+        c, h = _trim_to_ellipse(center, half, cov, 3.0)
+        assert np.all(h <= half + 1e-9) and np.all(np.abs(c - center) <= half - h + 1e-9)  # within the core
+        if len(inside) == 0:
+            continue
+        assert np.all(np.abs(inside - c) <= h + 1e-6)
+        step = 2 * half / 160
+        assert np.all(c - h >= inside.min(axis=0) - step - 1e-3) and np.all(c + h <= inside.max(axis=0) + step + 1e-3)
+        trimmed_some |= bool(np.any(h < 0.9 * half))
+    assert trimmed_some
+    c, h = _trim_to_ellipse(np.zeros(2), np.array([0.5, 0.5]), np.eye(2), 3.0)
+    np.testing.assert_allclose(h, [0.5, 0.5], atol=1e-6)
+    np.testing.assert_allclose(c, [0.0, 0.0], atol=1e-6)
 
 
 # -- relocalization ---------------------------------------------------------------------------
