@@ -18,8 +18,9 @@ coarse that the frame no longer matches it, so the region is searched instead:
    whose on-map area is below `min_footprint_on_map` of one frame footprint (no frame could see
    enough map there), are skipped; a core the ellipse only partly covers is cut to the bounding
    box of its part inside, and its window with it (camera positions outside ±nσ are not
-   searched anyway: ~1/3 fewer pixels on a 600 m disc on the map). Cost: windows ≈ ellipse area ∩ map / core area, each one
-   matcher call on at most a `window_px`² window (trimmed to its on-map rows and columns) and
+   searched anyway; 12 % fewer window pixels for 600 m 3σ priors on Autzen, whose edges already
+   clip most of such a disc). Cost: windows ≈ ellipse area ∩ map / core area, each one matcher
+   call on at most a `window_px`² window (trimmed to its on-map rows and columns) and
    the shrunk frame — linear in the searched area (2-D: quadratic in the search radius) until
    the map edge caps it.
 2. Scores. Each window is matched against the shrunk frame with the localizer's own matcher
