@@ -12,7 +12,7 @@ coarse that the frame no longer matches it, so the region is searched instead:
    the map or the frame, and never coarser than `max_search_gsd_ratio` x the map's GSD, so a
    frame from high up keeps more pixels: beyond ~3x the texture frame and map share is gone;
    at 150 m AGL a 128 px frame at 4.5x found only one of two identical copies of a place).
-   Windows of `window_px` (at least twice the footprint) are laid on a grid whose cells
+   Windows of (at most) `window_px` (at least twice the footprint) are laid on a grid whose cells
    ("cores") are window minus footprint, so every camera position in a core sees its whole
    footprint inside that core's window; cores that miss the prior's ±nσ ellipse, and windows
    whose on-map area is below `min_footprint_on_map` of one frame footprint (no frame could see
@@ -245,7 +245,7 @@ class Relocalizer:
         detail = RelocalizationDetail(
             result, Localization(result, dict(timings)), windows, grid.n_cells - len(windows) if grid else 0,
             candidates[: self.config.keep_candidates], grid.gsd if grid else math.nan,
-            sum(w.core_m2 for w in windows), dict(timings), runs)
+            sum((w.core_m2 for w in windows), 0.0), dict(timings), runs)
         # The Localization the Localizer hands out: the refine's diagnostics, all timings, the search.
         base = refine if refine is not None else detail.localization
         return dataclasses.replace(detail, localization=dataclasses.replace(base, result=result, timings=dict(timings), search=detail))
@@ -525,20 +525,33 @@ def _trim_to_ellipse(center: np.ndarray, half: np.ndarray, cov: np.ndarray, k: f
                      sides: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """(centre, half sizes) of the bounding box of box ∩ {xᵀ cov⁻¹ x ≤ k²}, within the box:
     the part of a search core the prior's ±kσ ellipse covers. Conservative (the ellipse as a
-    circumscribed `sides`-gon, ~1e-4 larger); the whole box when the prior is degenerate or the
-    two only touch."""
+    circumscribed `sides`-gon, ~1e-4 larger, clipped to the box in float64); the whole box when
+    the prior is degenerate or the two do not overlap."""
     w, v = np.linalg.eigh(cov)
     if w.min() <= 1e-12 * max(w.max(), 1e-300):
         return center, half
     t = np.linspace(0.0, 2.0 * math.pi, sides, endpoint=False)
-    ring = np.c_[np.cos(t), np.sin(t)] * (k / math.cos(math.pi / sides)) * np.sqrt(w) @ v.T
-    box = center + half * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
-    area, poly = cv2.intersectConvexConvex(cv2.convexHull(box.astype(np.float32)), cv2.convexHull(ring.astype(np.float32)))
-    if poly is None or area <= 0.0:
-        return center, half
-    p = poly.reshape(-1, 2).astype(float)
-    lo, hi = np.maximum(p.min(axis=0), center - half), np.minimum(p.max(axis=0), center + half)
-    return (lo + hi) / 2.0, (hi - lo) / 2.0
+    p = np.c_[np.cos(t), np.sin(t)] * (k / math.cos(math.pi / sides)) * np.sqrt(w) @ v.T - center
+    for axis in (0, 1):  # Sutherland-Hodgman against the box's four sides, box-centred
+        for sign in (1.0, -1.0):
+            p = _clip_half_plane(p, axis, sign, half[axis])
+            if len(p) == 0:
+                return center, half
+    lo, hi = np.maximum(p.min(axis=0), -half), np.minimum(p.max(axis=0), half)
+    return center + (lo + hi) / 2.0, (hi - lo) / 2.0
+
+
+def _clip_half_plane(poly: np.ndarray, axis: int, sign: float, limit: float) -> np.ndarray:
+    """The part of a closed polygon (N, 2) with sign * x[axis] <= limit."""
+    d = sign * poly[:, axis] - limit  # <= 0 inside
+    nxt = np.roll(np.arange(len(poly)), -1)
+    out = []
+    for i, j in zip(range(len(poly)), nxt):
+        if d[i] <= 0:
+            out.append(poly[i])
+        if (d[i] <= 0) != (d[j] <= 0):  # the edge crosses the line
+            out.append(poly[i] + (poly[j] - poly[i]) * (d[i] / (d[i] - d[j])))
+    return np.array(out).reshape(-1, 2)
 
 
 def _box_meets_ellipse(center: np.ndarray, half: np.ndarray, cov: np.ndarray, k: float) -> bool:

@@ -9,8 +9,8 @@ The function is the same (the tests compare against the separate ops); only roun
 can differ.
 
 The fused call is taken only where it is known to work: CPU, fp32 tensors, no autograd (the
-op has no backward), no autocast, oneDNN present. Everywhere else (training, CUDA, bf16) the
-plain ops run. `reference_ops()` forces the plain ops (tests; bisecting a numeric question).
+op has no backward), no autocast, oneDNN present and enabled (`torch.backends.mkldnn.flags`).
+Everywhere else (training, CUDA, bf16) the plain ops run. `reference_ops()` forces the plain ops (tests; bisecting a numeric question).
 """
 
 from __future__ import annotations
@@ -41,7 +41,8 @@ def _pointwise():
 
 def fusable(*tensors: torch.Tensor) -> bool:
     """True where the oneDNN fused convolution can run on these tensors (see the module docstring)."""
-    return (_state["enabled"] and torch.backends.mkldnn.is_available() and _pointwise() is not None
+    return (_state["enabled"] and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled
+            and _pointwise() is not None
             and not torch.is_grad_enabled() and not torch.is_autocast_enabled("cpu")
             and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors))
 

@@ -9,12 +9,15 @@ position encodings so attention sees relative position; cross layers carry none.
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from matcher.litesam.fused_ops import conv_add
+
+ROPE_CACHE_SIZE = 64  # RoPE tables kept (least recently used dropped; ≤ 1.2 MB each at a 768 px window)
 
 
 def rope_angles(rows: int, cols: int, dim: int, scale: tuple[float, float] = (1.0, 1.0),
@@ -66,7 +69,7 @@ class ConvFFN(nn.Module):
         w_x, w_m = self.fc1.weight.split(x.shape[1], dim=1)
         m = F.interpolate(F.conv2d(message, w_m, self.fc1.bias), scale_factor=agg, mode="bilinear", align_corners=False)
         y = F.gelu(conv_add(x, w_x, None, m))
-        if self.training:  # BN on batch statistics: nothing to fold
+        if self.bn.training:  # BN on batch statistics: nothing to fold
             return x + self.fc2(self.bn(y + self.dw(y)))
         dw_w, (w2, b2) = self._eval_kernels()
         z = F.conv2d(y, dw_w, self.dw.bias, padding=1, groups=y.shape[1])  # y + dw(y)
@@ -129,7 +132,8 @@ class TAIFormer(nn.Module):
         self.agg, self.d, self.rope_scale = agg, d, rope_scale
         self.layers = nn.ModuleList(TAIFormerLayer(d, heads, agg) for _ in range(layers))
         self.kinds = ["self" if i % 2 == 0 else "cross" for i in range(layers)]
-        self._rope_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+        # grid sizes seen (search windows trimmed to the map or the prior's ellipse vary): bounded
+        self._rope_cache: OrderedDict[tuple, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -139,8 +143,12 @@ class TAIFormer(nn.Module):
 
     def _rope(self, rows: int, cols: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
         key = (rows, cols, str(device), self.rope_scale)
-        if key not in self._rope_cache:
+        if key in self._rope_cache:
+            self._rope_cache.move_to_end(key)
+        else:
             self._rope_cache[key] = rope_angles(rows, cols, self.d, self.rope_scale, device)
+            if len(self._rope_cache) > ROPE_CACHE_SIZE:
+                self._rope_cache.popitem(last=False)
         return self._rope_cache[key]
 
     def forward(self, f0: torch.Tensor, f1: torch.Tensor, valid0: tuple[int, int] | None = None,

@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from matcher.litesam import LiteSAM, LiteSAMConfig, build_litesam
 from matcher.litesam.coarse import cell_mask, coarse_match, mutual_nearest, pad_with_ground_truth
-from matcher.litesam import fine, fused_ops
+from matcher.litesam import fine, fused_ops, taiformer
 from matcher.litesam.fine import gather_windows, subpixel_patch
 from matcher.litesam.taiformer import ConvFFN, TAIFormer, apply_rope, rope_angles
 from nav.errors import ConfigError, MatcherError
@@ -247,14 +247,29 @@ def test_model_coarse_level_is_the_same_with_fused_ops():
     g = torch.Generator().manual_seed(8)
     base = F.avg_pool2d(torch.rand(1, 1, 288, 288, generator=g), 5, 1, 2)
     img0, img1 = base[..., 16:144, 32:192].contiguous(), base[..., :256, :256].contiguous()
-    batch = {"image0": img0, "image1": img1}
-    with torch.inference_mode():
-        got = model(batch, coarse_only=True)
-        with fused_ops.reference_ops():
-            want = model(batch, coarse_only=True)
-    torch.testing.assert_close(got["conf_matrix"], want["conf_matrix"], rtol=1e-3, atol=1e-4)
-    assert len(want["i_ids"]) > 0
-    assert torch.equal(got["i_ids"], want["i_ids"]) and torch.equal(got["j_ids"], want["j_ids"])
+    sizes = {"image0": img0, "image1": img1}
+    # equal shapes and valid regions: the batched self layers on sliced (non-contiguous) maps
+    same = {"image0": base[..., 16:272, 16:272].contiguous(), "image1": base[..., :256, :256].contiguous(),
+            "valid0": (224, 192), "valid1": (224, 192)}
+    for pair in (sizes, same):
+        with torch.inference_mode():
+            got = model(pair, coarse_only=True)
+            with fused_ops.reference_ops():
+                want = model(pair, coarse_only=True)
+        torch.testing.assert_close(got["conf_matrix"], want["conf_matrix"], rtol=1e-3, atol=1e-4)
+        assert len(want["i_ids"]) > 0
+        assert torch.equal(got["i_ids"], want["i_ids"]) and torch.equal(got["j_ids"], want["j_ids"])
+
+
+def test_rope_tables_are_cached_with_a_bound():
+    tf = TAIFormer(layers=2)
+    first = tf._rope(3, 4, torch.device("cpu"))
+    assert tf._rope(3, 4, torch.device("cpu")) is first
+    for rows in range(1, taiformer.ROPE_CACHE_SIZE + 10):
+        tf._rope(rows, 5, torch.device("cpu"))
+    assert len(tf._rope_cache) == taiformer.ROPE_CACHE_SIZE
+    assert tf._rope(3, 4, torch.device("cpu")) is not first  # dropped, rebuilt
+    torch.testing.assert_close(tf._rope(3, 4, torch.device("cpu")), first)
 
 
 def test_taiformer_ignores_padding_content():

@@ -66,6 +66,8 @@ def test_windows_cover_the_uncertainty_region_and_skip_off_map(autzen, sift):
     assert all(w.on_map * np.prod(w.size) * w.gsd**2 >= need for w in windows)
     grid = reloc.grid(CAMERA, prior, autzen)
     assert len(windows) + skipped == grid.n_cells
+    assert all(w.size[0] <= grid.size[0] and w.size[1] <= grid.size[1] for w in windows)
+    assert any(np.prod(w.size) < np.prod(grid.size) for w in windows)  # cores cut to the ellipse
 
     rng = np.random.default_rng(1)
     u = rng.uniform(-1, 1, (3000, 2))
@@ -149,6 +151,11 @@ def test_cores_are_trimmed_to_the_ellipse(seed):
     c, h = _trim_to_ellipse(np.zeros(2), np.array([0.5, 0.5]), np.eye(2), 3.0)
     np.testing.assert_allclose(h, [0.5, 0.5], atol=1e-6)
     np.testing.assert_allclose(c, [0.0, 0.0], atol=1e-6)
+    box = (np.array([10.0, 0.0]), np.array([1.0, 1.0]))
+    for cov in (np.eye(2), np.diag([4.0, 0.0])):  # no overlap; a degenerate prior: the box is kept
+        c, h = _trim_to_ellipse(*box, cov, 3.0)
+        np.testing.assert_array_equal(c, box[0])
+        np.testing.assert_array_equal(h, box[1])
 
 
 # -- relocalization ---------------------------------------------------------------------------
