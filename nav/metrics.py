@@ -123,6 +123,13 @@ def reconvergence_time(t, estimate, truth, resume_t: float, threshold_m: float) 
     return float(ta[above[-1] + 1] - resume_t)
 
 
+def horizontal_sigma(cov: np.ndarray) -> float:
+    """1σ (m) along the least certain horizontal direction of a position covariance (its
+    top-left 2x2 block): how far off a horizontal position may be, one number for gates, crop
+    sizes and relocalization triggers (the localizer and the estimator share it; no GTSAM here)."""
+    return float(np.sqrt(max(float(np.linalg.eigvalsh(np.asarray(cov, float)[:2, :2])[-1]), 0.0)))
+
+
 def nees(errors, covariances) -> np.ndarray:
     """Per-epoch e' P^-1 e for (N, k) errors and (N, k, k) covariances."""
     e = np.asarray(errors, float)

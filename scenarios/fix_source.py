@@ -33,8 +33,9 @@ from matcher.localizer import Localizer, NavPrior, Rejection
 from matcher.overlay import draw_matches
 from nav.camera import PinholeCamera, camera_pose
 from nav.errors import ConfigError
-from nav.estimators import Estimator, horizontal_sigma, horizontal_widening
+from nav.estimators import Estimator, horizontal_widening
 from nav.messages import AbsoluteFix, CameraFrame, EstimatorStatus, NavEstimate, TruthState
+from nav.metrics import horizontal_sigma
 from nav.orthomap import OrthoMap
 from nav.rng import rng_for
 from nav.validate import non_negative, positive

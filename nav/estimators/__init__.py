@@ -19,7 +19,8 @@ from nav.estimators.base import (
     Relocalization,
 )
 from nav.estimators.ekf import EkfEstimator
-from nav.estimators.fusion import horizontal_sigma, horizontal_widening
+from nav.estimators.fusion import horizontal_widening
+from nav.metrics import horizontal_sigma
 from nav.estimators.gtsam_estimator import GtsamConfig, GtsamEstimator
 from nav.estimators.strapdown import earth_rate_ned
 

@@ -39,6 +39,7 @@ from nav.estimators.initialization import GpsAligner, InitialState, from_prior
 from nav.estimators.measurements import Checked, Innovation, Rejected, check, gate_threshold, innovation, kind_of
 from nav.estimators.strapdown import Mechanization, NominalState
 from nav.messages import EstimatorStatus, NavEstimate
+from nav.metrics import horizontal_sigma
 from nav.rotation import dcm_to_quat
 
 _EPS_T = 1e-9
@@ -412,11 +413,6 @@ def _safe_time(m) -> float:
     except (TypeError, ValueError, AttributeError):
         return math.nan
     return t
-
-
-def horizontal_sigma(p: np.ndarray) -> float:
-    """1-sigma of the largest axis of the horizontal error ellipse."""
-    return float(np.sqrt(max(np.linalg.eigvalsh(p[:2, :2])[-1], 0.0)))
 
 
 def horizontal_widening(p_h: np.ndarray, sigma: float) -> np.ndarray | None:

@@ -13,6 +13,7 @@ from nav.metrics import (
     denial_growth,
     error_stats,
     hit_rate,
+    horizontal_sigma,
     monte_carlo_nees,
     nees,
     reconvergence_time,
@@ -149,3 +150,11 @@ def test_tum_from_estimates_and_errors(tmp_path):
         read_tum(bad)
     with pytest.raises(LogError, match="no such"):
         read_tum(tmp_path / "missing.tum")
+
+
+def test_horizontal_sigma_is_the_ellipse_semi_major_axis():
+    a = 0.7
+    r = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    cov = r @ np.diag([30.0**2, 4.0**2, 100.0**2]) @ r.T  # vertical larger: not part of it
+    assert horizontal_sigma(cov) == pytest.approx(30.0)
+    assert horizontal_sigma(np.diag([-1e-12, -1e-12])) == 0.0  # round-off below zero is clamped
