@@ -252,12 +252,14 @@ def save_checkpoint(path: Path, state: dict) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path) -> dict:
+def load_checkpoint(path: str | Path, *, mmap: bool = False) -> dict:
+    """A training checkpoint's state dict (validated format). `mmap` maps the tensors from the
+    file instead of reading them (`lineage` needs only the small metadata of each ancestor)."""
     path = Path(path)
     if not path.is_file():
         raise WeightsError(f"training checkpoint not found: {path}")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
     except Exception as exc:  # torch raises many kinds on a corrupt file
         raise WeightsError(f"{path}: not a readable training checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(state, dict) or state.get("format") != CKPT_FORMAT:
@@ -566,7 +568,7 @@ def lineage(state: dict, max_depth: int = 16) -> list[dict]:
         if not path.is_file():
             chain.append({"out_dir": None, "init_missing": init})
             break
-        state = load_checkpoint(path)
+        state = load_checkpoint(path, mmap=True)
     return chain
 
 
