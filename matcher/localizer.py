@@ -60,6 +60,7 @@ import numpy as np
 from nav.camera import PinholeCamera, camera_pose, image_to_ground
 from nav.errors import ConfigError, MatcherError
 from nav.messages import AbsoluteFix, CameraFrame, NavEstimate
+from nav.metrics import horizontal_sigma
 from nav.orthomap import Crop, OrthoMap
 from nav.rotation import dcm_to_quat, euler_from_quat, quat_conjugate, quat_multiply, quat_to_rotvec
 from nav.validate import as_covariance, as_vector, non_negative, positive
@@ -439,7 +440,7 @@ class Localizer:
             foot = self.footprint(camera, prior, ground_down_near(prior, ortho))
         except _Reject:
             return False
-        extent = foot.hi - foot.lo + 2 * (self.config.search_sigma * horizontal_sigma(prior) + self.config.crop_margin_m)
+        extent = foot.hi - foot.lo + 2 * (self.config.search_sigma * horizontal_sigma(prior.cov_position) + self.config.crop_margin_m)
         return float(extent.max()) / self.config.max_crop_px > max(foot.frame_gsd, ortho.gsd) * (1 + 1e-9)
 
     # -- pipeline ---------------------------------------------------------------------------
@@ -505,7 +506,7 @@ class Localizer:
         along the frame's, at the frame's nadir GSD unless the map or `max_crop_px` forbid."""
         cfg = self.config
         foot = self.footprint(camera, prior, ground_down)
-        extent = foot.hi - foot.lo + 2 * (cfg.search_sigma * horizontal_sigma(prior) + cfg.crop_margin_m)  # (width, height), m
+        extent = foot.hi - foot.lo + 2 * (cfg.search_sigma * horizontal_sigma(prior.cov_position) + cfg.crop_margin_m)  # (width, height), m
         gsd = max(foot.frame_gsd, ortho.gsd, float(extent.max()) / cfg.max_crop_px)
         size = (int(math.ceil(extent[0] / gsd)), int(math.ceil(extent[1] / gsd)))
         center = foot.to_ne((foot.lo + foot.hi) / 2)
@@ -660,11 +661,6 @@ def _off_map_note(prior: NavPrior, ortho: OrthoMap) -> str:
     if ortho.contains(n, e):
         return ""
     return f"; the prior position (N {n:.1f}, E {e:.1f}) m is outside the map {ortho.name!r} {_fmt_bounds(ortho)}"
-
-
-def horizontal_sigma(prior: NavPrior) -> float:
-    """1σ of the prior's horizontal position along its least certain direction (m)."""
-    return math.sqrt(max(float(np.linalg.eigvalsh(prior.cov_position[:2, :2]).max()), 0.0))
 
 
 def ground_down_near(prior: NavPrior, ortho: OrthoMap) -> float:
