@@ -3,14 +3,15 @@
 Why: on a relocalization search window (768 px map, 96 x 96 coarse cells) the passes after
 each convolution — the backbone's ReLUs, the TAIFormer's residual and message adds — are
 memory-bound; oneDNN applies them while the convolution's output is still in cache (the
-post-ops PyTorch's own compiler uses on CPU). With the FFN's folds (`ConvFFN`) a window's
-coarse pass is ~15-20 % faster on 2 AMD EPYC cores.
-The function is the same (the tests compare against the separate ops); only rounding order
-can differ.
+post-ops PyTorch's own compiler uses on CPU). With the FFN's folds (`ConvFFN`) a 768 px
+window's coarse pass was ~15-20 % faster in an interleaved A/B on 2 AMD EPYC cores; whole AVL
+hard frames, with the ellipse-trimmed windows, ~13 % less CPU. The function is the same (the
+tests compare against the separate ops); only rounding order can differ.
 
 The fused call is taken only where it is known to work: CPU, fp32 tensors, no autograd (the
 op has no backward), no autocast, oneDNN present and enabled (`torch.backends.mkldnn.flags`).
-Everywhere else (training, CUDA, bf16) the plain ops run. `reference_ops()` forces the plain ops (tests; bisecting a numeric question).
+Everywhere else (training, CUDA, bf16) the plain ops run. `reference_ops()` forces the plain
+ops (tests; bisecting a numeric question).
 """
 
 from __future__ import annotations

@@ -54,7 +54,7 @@ class ConvFFN(nn.Module):
     search window). In eval the BN folds into fc2 and the `y +` into the depthwise kernel's
     centre tap, and fc1's and fc2's adds fuse into their convolutions (`fused_ops`): the same
     function (tested against the plain form); with the backbone's fused ReLUs ~15-20 % off a
-    768 px search window on 2 AMD EPYC cores (interleaved A/B against the unfused code)."""
+    768 px search window's coarse pass on 2 AMD EPYC cores (interleaved A/B, `fused_ops`)."""
 
     def __init__(self, d: int) -> None:
         super().__init__()
