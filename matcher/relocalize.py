@@ -179,15 +179,14 @@ class RelocalizationDetail:
 
 @dataclass(frozen=True)
 class _Grid:
-    """The search layout: footprint, GSD, full window size (px), core size (m), and the kept
-    cores trimmed to the ellipse (centres and half sizes)."""
+    """The search layout: footprint, GSD, full window size (px), and the kept cores trimmed to
+    the ellipse (centres and half sizes)."""
 
     foot: Footprint
     gsd: float
     size: tuple[int, int]
-    core_m: np.ndarray
     centers_local: np.ndarray  # (K, 2) trimmed core centres, (right, forward) m from the prior nadir
-    halves_local: np.ndarray  # (K, 2) their half sizes (m), at most core_m / 2
+    halves_local: np.ndarray  # (K, 2) their half sizes (m), at most half a full core (window - extent)
     extent_m: np.ndarray  # (right, forward) footprint + 2 crop margins: a window is core + this
     n_cells: int
     centre_ground_ne: np.ndarray  # where the frame centre's ray meets the ground under the prior
@@ -297,7 +296,7 @@ class Relocalizer:
         ground = image_to_ground(camera, pose, np.array([[w / 2, h / 2], [0, 0], [w, 0], [w, h], [0, h]], float), down)
         x, y = ground[1:, 0], ground[1:, 1]
         area = 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
-        return _Grid(foot, gsd, size, core, np.array([c for c, _ in trimmed]).reshape(-1, 2),
+        return _Grid(foot, gsd, size, np.array([c for c, _ in trimmed]).reshape(-1, 2),
                      np.array([h for _, h in trimmed]).reshape(-1, 2), extent, len(centers), ground[0], area)
 
     def _windows(self, grid: _Grid, ortho: OrthoMap) -> list[SearchWindow]:
@@ -530,6 +529,9 @@ def _trim_to_ellipse(center: np.ndarray, half: np.ndarray, cov: np.ndarray, k: f
     w, v = np.linalg.eigh(cov)
     if w.min() <= 1e-12 * max(w.max(), 1e-300):
         return center, half
+    corners = center + half * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
+    if np.all(np.einsum("ij,jk,ik->i", corners, (v / w) @ v.T, corners) <= k * k):
+        return center, half  # inside the ellipse (convex): nothing to cut; most cells of a large prior
     t = np.linspace(0.0, 2.0 * math.pi, sides, endpoint=False)
     p = np.c_[np.cos(t), np.sin(t)] * (k / math.cos(math.pi / sides)) * np.sqrt(w) @ v.T - center
     for axis in (0, 1):  # Sutherland-Hodgman against the box's four sides, box-centred
@@ -542,16 +544,16 @@ def _trim_to_ellipse(center: np.ndarray, half: np.ndarray, cov: np.ndarray, k: f
 
 
 def _clip_half_plane(poly: np.ndarray, axis: int, sign: float, limit: float) -> np.ndarray:
-    """The part of a closed polygon (N, 2) with sign * x[axis] <= limit."""
+    """The part of a closed polygon (N, 2) with sign * x[axis] <= limit: each vertex inside,
+    then where its edge to the next vertex crosses the line (in order; vectorized, as the trim
+    runs for every kept grid cell, thousands for a prior `max_windows` then refuses)."""
     d = sign * poly[:, axis] - limit  # <= 0 inside
-    nxt = np.roll(np.arange(len(poly)), -1)
-    out = []
-    for i, j in zip(range(len(poly)), nxt):
-        if d[i] <= 0:
-            out.append(poly[i])
-        if (d[i] <= 0) != (d[j] <= 0):  # the edge crosses the line
-            out.append(poly[i] + (poly[j] - poly[i]) * (d[i] / (d[i] - d[j])))
-    return np.array(out).reshape(-1, 2)
+    inside = d <= 0
+    d_next, p_next = np.roll(d, -1), np.roll(poly, -1, axis=0)
+    cross = inside != (d_next <= 0)
+    t = d / np.where(cross, d - d_next, 1.0)
+    seq = np.stack([poly, poly + (p_next - poly) * t[:, None]], axis=1).reshape(-1, 2)
+    return seq[np.stack([inside, cross], axis=1).ravel()]
 
 
 def _box_meets_ellipse(center: np.ndarray, half: np.ndarray, cov: np.ndarray, k: float) -> bool:
