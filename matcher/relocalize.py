@@ -94,6 +94,7 @@ class RelocalizerConfig:
     """Search settings (units in the names); see the module docstring for the steps."""
 
     search_frame_px: int | None = None  # long side of the shrunk frame at the search GSD (None: the matcher's own)
+    retry_frame_px: int | None = 192  # no candidate -> search once more with this frame size (if finer); None: never
     max_search_gsd_ratio: float = 3.0  # ... but the search GSD at most this times the map's
     window_px: int = 768  # search window side (grown to twice the footprint if smaller)
     min_footprint_on_map: float = 0.25  # skip windows with less map than this share of a footprint
@@ -108,8 +109,9 @@ class RelocalizerConfig:
     rotation_margin_deg: float = 10.0  # candidate rotation within ±(nσ heading + this)
 
     def __post_init__(self) -> None:
-        if self.search_frame_px is not None:
-            _int_at_least(self.search_frame_px, 32, "relocalizer.search_frame_px")
+        for name in ("search_frame_px", "retry_frame_px"):
+            if getattr(self, name) is not None:
+                _int_at_least(getattr(self, name), 32, f"relocalizer.{name}")
         for name, lo in (("window_px", 64), ("max_windows", 1), ("min_candidate_inliers", 6),
                          ("keep_candidates", 1), ("refine_candidates", 1)):
             _int_at_least(getattr(self, name), lo, f"relocalizer.{name}")
@@ -164,7 +166,9 @@ class RelocalizationDetail:
     `windows` the scored windows, `n_skipped` the grid cells skipped (off the map or outside the
     ellipse), `candidates` best first (merged, at most `keep_candidates`), `search_gsd` m/px,
     `area_m2` the searched area (scored windows' cores), `refine_runs` the refine's full-resolution
-    localize calls (more than one per candidate tried: a fix it followed, `Relocalizer._refine_at`)."""
+    localize calls (more than one per candidate tried: a fix it followed, `Relocalizer._refine_at`);
+    windows, candidates and GSD are those of the last search pass (`passes`: 2 after a retry with
+    the larger `retry_frame_px` frame), timings summed over the passes."""
 
     result: AbsoluteFix | Rejection
     localization: Localization
@@ -175,6 +179,19 @@ class RelocalizationDetail:
     area_m2: float
     timings: dict[str, float] = field(default_factory=dict)
     refine_runs: int = 0  # full-resolution localize calls of the refine (2 per candidate it followed)
+    search_frame_px: int = 0  # the search frame's long side of the pass that decided (0: no pass ran)
+    passes: int = 0  # search passes run (2 where the first found no candidate and `retry_frame_px` ran)
+
+
+@dataclass
+class _SearchState:
+    """What the search passes left for the refine and the report (the last pass's layout)."""
+
+    grid: _Grid | None = None
+    windows: list[SearchWindow] = field(default_factory=list)
+    candidates: list[Candidate] = field(default_factory=list)
+    passes: int = 0
+    frame_px: int = 0
 
 
 @dataclass(frozen=True)
@@ -220,31 +237,27 @@ class Relocalizer:
         _check_inputs(frame, camera, prior, ortho)
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
-        grid, windows, candidates, refine, runs = None, [], [], None, 0
+        st, refine, runs = _SearchState(), None, 0
         try:
-            with _timed(timings, "search_windows"):
-                grid = self.grid(camera, prior, ortho)
-                windows = self._windows(grid, ortho)
-            with _timed(timings, "search_match"):
-                candidates = _merge(self._score(frame, grid, windows, prior, ortho), self.config.ambiguity_distance_m)
-            self._check_candidates(candidates)
+            self._search(frame, camera, prior, ortho, timings, st)
             with _timed(timings, "refine"):
-                refine, runs = self._refine(frame, camera, prior, ortho, candidates, grid)
+                refine, runs = self._refine(frame, camera, prior, ortho, st.candidates, st.grid)
             result = refine.result
             if isinstance(result, Rejection):
                 raise _Reject(result.reason, f"refining the best candidate: {result.detail}")
         except _Reject as rej:
-            best = candidates[0] if candidates else None
+            best = st.candidates[0] if st.candidates else None
             result = Rejection(frame.t, rej.reason, rej.detail, best.n_matches if best else 0, best.score if best else 0)
         timings["total"] = time.perf_counter() - t0
         if refine is not None:
             timings.update({f"refine_{k}": v for k, v in refine.timings.items()})
         if isinstance(result, Rejection):
             result = dataclasses.replace(result, timings=dict(timings))
+        grid = st.grid
         detail = RelocalizationDetail(
-            result, Localization(result, dict(timings)), windows, grid.n_cells - len(windows) if grid else 0,
-            candidates[: self.config.keep_candidates], grid.gsd if grid else math.nan,
-            sum((w.core_m2 for w in windows), 0.0), dict(timings), runs)
+            result, Localization(result, dict(timings)), st.windows, grid.n_cells - len(st.windows) if grid else 0,
+            st.candidates[: self.config.keep_candidates], grid.gsd if grid else math.nan,
+            sum((w.core_m2 for w in st.windows), 0.0), dict(timings), runs, st.frame_px, st.passes)
         # The Localization the Localizer hands out: the refine's diagnostics, all timings, the search.
         base = refine if refine is not None else detail.localization
         return dataclasses.replace(detail, localization=dataclasses.replace(base, result=result, timings=dict(timings), search=detail))
@@ -262,14 +275,54 @@ class Relocalizer:
         return windows, grid.n_cells - len(windows)
 
     # -- steps ------------------------------------------------------------------------------
-    def grid(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> _Grid:
-        """The window grid over the prior's ±nσ ellipse (before the map is consulted)."""
+    def _search(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap,
+                timings: dict[str, float], st: _SearchState) -> None:
+        """The search passes: windows, scores, candidate checks; a pass that finds no candidate
+        is followed by one with the larger `retry_frame_px` frame (a finer search GSD: under
+        clouds and haze a 128 px frame keeps too little texture for LiteSAM's coarse level).
+        Fills `st` (the last pass whose windows were laid), adds to `timings`; raises _Reject."""
+        first_rej: _Reject | None = None
+        for frame_px in self._frame_sizes():
+            t0, stage = time.perf_counter(), "search_windows"
+            try:
+                grid = self.grid(camera, prior, ortho, frame_px)
+                if first_rej is not None and grid.gsd >= st.grid.gsd * (1.0 - 1e-9):
+                    raise first_rej  # the same GSD as the first pass (already the map's or the frame's)
+                windows = self._windows(grid, ortho)
+                st.grid, st.windows, st.candidates = grid, windows, []
+                _add_time(timings, stage, t0)
+                t0, stage = time.perf_counter(), "search_match"
+                st.candidates = _merge(self._score(frame, grid, windows, prior, ortho), self.config.ambiguity_distance_m)
+                st.passes, st.frame_px = st.passes + 1, frame_px
+                self._check_candidates(st.candidates)
+                return
+            except _Reject as rej:
+                if first_rej is None and rej.reason is RejectReason.NO_CANDIDATE:
+                    first_rej = rej
+                    continue
+                if first_rej is None or rej is first_rej:
+                    raise
+                raise _Reject(rej.reason, f"{first_rej.detail} with a {self._frame_sizes()[0]} px search frame; "
+                                          f"with {frame_px} px: {rej.detail}") from None
+            finally:
+                _add_time(timings, stage, t0)
+        if first_rej is not None:
+            raise first_rej
+
+    def _frame_sizes(self) -> list[int]:
+        """The search frame's long side per pass: the first, then `retry_frame_px` where it is larger."""
+        first, retry = search_frame_px(self.config, self.matcher), self.config.retry_frame_px
+        return [first] + ([retry] if retry is not None and retry > first else [])
+
+    def grid(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap, frame_px: int | None = None) -> _Grid:
+        """The window grid over the prior's ±nσ ellipse (before the map is consulted) for a
+        search frame of long side `frame_px` (default: the first pass's)."""
         cfg, lcfg = self.config, self.localizer.config
         down = ground_down_near(prior, ortho)
         foot = self.localizer.footprint(camera, prior, down)
         extent = foot.hi - foot.lo + 2 * lcfg.crop_margin_m  # (right, forward) m
         long_m = max(camera.width, camera.height) * foot.frame_gsd
-        frame_px = search_frame_px(cfg, self.matcher)
+        frame_px = frame_px or search_frame_px(cfg, self.matcher)
         gsd = max(ortho.gsd, foot.frame_gsd, min(long_m / frame_px, cfg.max_search_gsd_ratio * ortho.gsd))
         window_m = np.maximum(cfg.window_px * gsd, 2.0 * extent)
         size = (int(math.ceil(window_m[0] / gsd)), int(math.ceil(window_m[1] / gsd)))
@@ -438,6 +491,11 @@ class Relocalizer:
         if why := outside_gate(second.position_ned, second.cov_position, camera, prior, gate):
             return _rejected(again, RejectReason.IMPLAUSIBLE, why, timings), 2
         return dataclasses.replace(again, timings=timings), 2
+
+
+def _add_time(timings: dict[str, float], stage: str, t0: float) -> None:
+    """Add the seconds since `t0` to `timings[stage]` (stages recur across search passes)."""
+    timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
 
 
 def _tight_prior(prior: NavPrior, position_ne: np.ndarray, sigma: float) -> NavPrior:

@@ -146,6 +146,7 @@ class FrameResult:
     searched: bool
     windows: int
     refine_runs: int = 0  # full-resolution refine calls of a search (2: the refine followed a fix off its candidate)
+    search_passes: int = 0  # 2: the first search found no candidate and the retry frame size searched again
 
 
 # -- frames -------------------------------------------------------------------------------------
@@ -296,7 +297,8 @@ def localize_all(m, name: str, frames: list[AvlFrame], priors: list[AvlPrior], o
         out.append(FrameResult(name, p.band, p.frame, p.offset_m, BANDS[p.band][1], err_h, err_v, r.n_matches,
                                r.n_inliers, seconds, cpu, reason, res.search is not None,
                                len(res.search.windows) if res.search is not None else 0,
-                               res.search.refine_runs if res.search is not None else 0))
+                               res.search.refine_runs if res.search is not None else 0,
+                               res.search.passes if res.search is not None else 0))
         if on_step is not None:
             on_step()
     return out
@@ -322,6 +324,7 @@ def summarize(results: list[FrameResult], band: str) -> dict:
         "t_median_s": float(np.median(t)), "t_p95_s": float(np.percentile(t, 95)),
         "cpu_median_s": float(np.median([r.cpu_seconds for r in rs])),
         "searched": float(np.mean([r.searched for r in rs])),
+        "retried": float(np.mean([r.search_passes > 1 for r in rs])),
         "median_windows": float(np.median(wins)) if wins else 0.0, "rejections": reasons,
     }
 
@@ -431,7 +434,7 @@ def format_table(report: dict) -> str:
                f"held-out strip N {s['holdout_north_m'][0]:.0f}..{s['holdout_north_m'][1]:.0f} m, {s['agl_m']:g} m AGL, "
                f"effects {s['effects']}") + f", seed {s['seed']}")
     cols = f"{'matcher':<17}{'band':<9}{'offset m':>9}{'hit@5':>7}{'hit@10':>7}{'hit@30':>7}{'RMSE@30':>8}{'wrong':>6}" \
-           f"{'matches':>8}{'t med s':>8}{'t p95 s':>8}{'cpu med':>8}{'search':>7}{'windows':>8}"
+           f"{'matches':>8}{'t med s':>8}{'t p95 s':>8}{'cpu med':>8}{'search':>7}{'retry':>6}{'windows':>8}"
     lines = [head, cols]
     for r in report["rows"]:
         if "error" in r:
@@ -441,7 +444,7 @@ def format_table(report: dict) -> str:
         lines.append(f"{r['matcher']:<17}{r['band']:<9}{r['offset_m'][0]:>4.0f}-{r['offset_m'][1]:<4.0f}"
                      f"{100 * r['hit5']:>7.1f}{100 * r['hit10']:>7.1f}{100 * r['hit30']:>7.1f}{rmse:>8}"
                      f"{100 * r['wrong_fix']:>6.1f}{r['median_matches']:>8.0f}{r['t_median_s']:>8.2f}{r['t_p95_s']:>8.2f}"
-                     f"{r['cpu_median_s']:>8.2f}{100 * r['searched']:>6.0f}%"
+                     f"{r['cpu_median_s']:>8.2f}{100 * r['searched']:>6.0f}%{100 * r.get('retried', 0.0):>5.0f}%"
                      f"{r['median_windows']:>8.0f}")
     ok = [r for r in report["rows"] if "error" not in r]
     if ok:
@@ -456,7 +459,8 @@ def format_table(report: dict) -> str:
             lines.append(f"{radius:>9.0f}" + "".join(f"{c:>22}" for c in cells))
     lines.append("hit@X: share of frames with a fix within X m (no fix = miss); wrong: fixes more than 30 m off; "
                  "t: wall time per frame; cpu: process CPU time per frame (all threads); "
-                 "search: share of frames searched (the rest: one crop); windows: median search windows of those")
+                 "search: share of frames searched (the rest: one crop); retry: share searched again with the larger "
+                 "retry frame after no candidate; windows: median search windows of those (of the last pass)")
     return "\n".join(lines)
 
 

@@ -40,6 +40,8 @@ def avl_bench(
     search_frame_px: int | None = typer.Option(None, "--search-frame-px",
                                                help="frame long side at the search GSD (default: each matcher's own, 128 LiteSAM, 192 others)"),
     window_px: int = typer.Option(768, "--window-px", help="search window side, px"),
+    retry_frame_px: int = typer.Option(192, "--retry-frame-px", min=0,
+                                       help="no candidate -> search again with this frame long side (if larger; 0: never)"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
 ) -> None:
     """Hit rate within 5/10/30 m, RMSE@30, matches and time per frame per prior-offset band (paper Table 4 form)."""
@@ -52,7 +54,8 @@ def avl_bench(
         cfg = AvlConfig(frames=frames, bands=tuple(b.strip() for b in bands.split(",") if b.strip()), agl_m=agl,
                         max_tilt_deg=max_tilt, effects=effects, heading_sigma_deg=heading_sigma,
                         altitude_sigma_m=altitude_sigma, seed=seed, localizer=LocalizerConfig(max_crop_px=max_crop_px),
-                        relocalizer=RelocalizerConfig(search_frame_px=search_frame_px, window_px=window_px))
+                        relocalizer=RelocalizerConfig(search_frame_px=search_frame_px, window_px=window_px,
+                                                                    retry_frame_px=retry_frame_px or None))
         if plot_path is None and json_path is not None:
             plot_path = json_path.with_suffix(".png")
         report = run_avl_bench(map_name, names, cfg, frames_dir=frames_dir, litesam_weights=litesam_weights,

@@ -260,6 +260,62 @@ def test_search_resolution_is_the_matchers_unless_configured(autzen, sift):
         Relocalizer(bad).grid(CAMERA, prior, autzen)
 
 
+class _NeedsPixels:
+    """A matcher whose search pass finds nothing in a frame shrunk below 160 px (like LiteSAM's
+    coarse level under clouds at 128 px) and is SIFT otherwise."""
+
+    search_frame_px = 128
+
+    def __init__(self, sift):
+        self.sift, self.search_sizes = sift, []
+
+    def match(self, a, b):
+        return self.sift.match(a, b)
+
+    def search_match(self, a, b):
+        self.search_sizes.append(max(a.shape))
+        if max(a.shape) < 160:
+            return matcher.Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+        return self.sift.match(a, b)
+
+
+def test_no_candidate_is_searched_again_with_the_larger_retry_frame(autzen, sift):
+    ne, rpy = (-300.0, 150.0), (0.04, -0.03, 2.2)
+    rendered = _render(autzen, ne, rpy, agl=75.0)  # at 150 m the 3x-map GSD cap already makes the frame 192 px
+    truth = rendered.pose.position_ned
+    prior = _far_prior(truth, rpy, _offset(400.0, 20.0), SIGMA_400)
+    m = _NeedsPixels(sift)
+    out = Relocalizer(m).relocalize_detailed(rendered.frame, CAMERA, prior, autzen)
+    assert isinstance(out.result, AbsoluteFix), out.result
+    assert np.linalg.norm(out.result.position_ned[:2] - truth[:2]) < 5.0
+    assert out.passes == 2 and out.search_frame_px == 192 and sorted(set(m.search_sizes)) == [128, 192]
+    first = Relocalizer(m).grid(CAMERA, prior, autzen)
+    assert out.search_gsd == pytest.approx(first.gsd * 128 / 192)  # the windows reported are the retry's
+    n_first = len(Relocalizer(m).plan(CAMERA, prior, autzen)[0])
+    assert len(m.search_sizes) == n_first + len(out.windows)  # each pass scored its own windows once
+    # Off: the first pass's rejection stands.
+    off = Relocalizer(m, RelocalizerConfig(retry_frame_px=None)).relocalize_detailed(rendered.frame, CAMERA, prior, autzen)
+    assert isinstance(off.result, Rejection) and off.result.reason == RejectReason.NO_CANDIDATE
+    assert off.passes == 1 and off.search_frame_px == 128 and "px search frame" not in off.result.detail
+    # Both passes empty: one rejection naming both frame sizes, times summed over the passes.
+    blank = CameraFrame(2.0, np.full((480, 640), 128, np.uint8))
+    both = Relocalizer(m).relocalize_detailed(blank, CAMERA, prior, autzen)
+    assert both.result.reason == RejectReason.NO_CANDIDATE and both.passes == 2
+    assert "128 px search frame" in both.result.detail and "with 192 px" in both.result.detail
+    assert both.timings["search_match"] > 0 and both.timings["total"] >= both.timings["search_match"]
+
+
+def test_no_retry_where_it_would_not_search_finer(autzen, sift):
+    blank = CameraFrame(2.0, np.full((480, 640), 128, np.uint8))
+    prior = NavPrior([-300.0, 150.0, -AGL], quat_from_euler(0, 0, 0.3), np.diag([SIGMA_400**2, SIGMA_400**2, 25.0]))
+    # SIFT searches at 192 px already; a GSD capped at the map's is the same at 128 and 192 px.
+    assert Relocalizer(sift).relocalize_detailed(blank, CAMERA, prior, autzen).passes == 1
+    capped = Relocalizer(_NeedsPixels(sift), RelocalizerConfig(max_search_gsd_ratio=1.0))
+    assert capped.grid(CAMERA, prior, autzen).gsd == pytest.approx(autzen.gsd)
+    out = capped.relocalize_detailed(blank, CAMERA, prior, autzen)
+    assert out.passes == 1 and out.result.reason == RejectReason.NO_CANDIDATE and "192 px" not in out.result.detail
+
+
 def test_a_matcher_without_a_search_pass_searches_with_match(autzen):
     class Plain:  # the Localizer takes any object with match()
         def __init__(self):
@@ -426,6 +482,7 @@ def test_dispatch_only_when_the_region_outgrows_a_crop(autzen, sift):
     ("field", "value"),
     [("window_px", 10), ("search_frame_px", 16.5), ("ambiguity_ratio", 1.5), ("ambiguity_distance_m", 0.0),
      ("max_scale_ratio", 0.9), ("refine_candidates", 0), ("min_footprint_on_map", -0.1), ("max_search_gsd_ratio", 0.5),
+     ("retry_frame_px", 16), ("retry_frame_px", 192.0),
      ("max_search_gsd_ratio", True)],
 )
 def test_bad_relocalizer_config_names_the_field(field, value):
