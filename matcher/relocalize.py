@@ -36,6 +36,12 @@ coarse that the frame no longer matches it, so the region is searched instead:
    the same place seen from an overlapping window and is merged into it. No candidate with
    `min_candidate_inliers` -> NO_CANDIDATE; a second place scoring ≥ `ambiguity_ratio` of the
    best -> AMBIGUOUS (a repeated texture, or nothing distinctive: picking one would be a guess).
+   NO_CANDIDATE is retried once: steps 1-3 again with a `retry_frame_px` (192) frame where that
+   searches finer. LiteSAM's 128 px coarse pass is fast but keeps too little texture when
+   clouds, haze and blur come together (Vienna hard band, sim's "harsh" preset: 54 % hits at
+   128 px, 96 % at 192 px, SIFT 90 %); only frames that found nothing pay (~2.25x the window
+   pixels of the first pass on top of it). AMBIGUOUS is never retried (a finer look at a
+   repeated texture is still two places).
 4. Refine. The best candidate becomes a tight prior (σ `candidate_sigma_m`, the prior's
    attitude and height) and goes through the normal `Localizer` pipeline at full resolution
    (crop centred on the candidate, match, homography, PnP, covariance). Its crop holds the
