@@ -104,7 +104,7 @@ class RelocalizerConfig:
     max_search_gsd_ratio: float = 3.0  # ... but the search GSD at most this times the map's
     window_px: int = 768  # search window side (grown to twice the footprint if smaller)
     min_footprint_on_map: float = 0.25  # skip windows with less map than this share of a footprint
-    max_windows: int = 400  # more -> SEARCH_TOO_LARGE (bounds the cost of a huge prior)
+    max_windows: int = 400  # more -> SEARCH_TOO_LARGE (bounds the cost of a huge prior; per search pass)
     min_candidate_inliers: int = 12  # best window's fit inliers below this -> NO_CANDIDATE
     ambiguity_ratio: float = 0.8  # second place scoring ≥ this fraction of the best -> AMBIGUOUS
     ambiguity_distance_m: float = 30.0  # candidates closer than this are the same place
@@ -173,8 +173,8 @@ class RelocalizationDetail:
     ellipse), `candidates` best first (merged, at most `keep_candidates`), `search_gsd` m/px,
     `area_m2` the searched area (scored windows' cores), `refine_runs` the refine's full-resolution
     localize calls (more than one per candidate tried: a fix it followed, `Relocalizer._refine_at`);
-    windows, candidates and GSD are those of the last search pass (`passes`: 2 after a retry with
-    the larger `retry_frame_px` frame), timings summed over the passes."""
+    windows, candidates and GSD are those of the last search pass whose windows were laid out
+    (`passes`: 2 after a retry with the larger `retry_frame_px` frame), timings summed over the passes."""
 
     result: AbsoluteFix | Rejection
     localization: Localization
@@ -269,7 +269,8 @@ class Relocalizer:
         return dataclasses.replace(detail, localization=dataclasses.replace(base, result=result, timings=dict(timings), search=detail))
 
     def plan(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> tuple[list[SearchWindow], int]:
-        """The windows a search would score and how many grid cells it skips (no matching).
+        """The windows a search's first pass would score and how many grid cells it skips (no
+        matching; a pass that finds no candidate is followed by the `retry_frame_px` grid's).
         Raises OrthonavError on bad arguments; a prior that cannot be searched (off the map,
         degenerate geometry, too many windows) gives no windows."""
         _check_prior_inputs(camera, prior, ortho)
@@ -291,22 +292,28 @@ class Relocalizer:
         for frame_px in self._frame_sizes():
             t0, stage = time.perf_counter(), "search_windows"
             try:
-                grid = self.grid(camera, prior, ortho, frame_px)
-                if first_rej is not None and grid.gsd >= st.grid.gsd * (1.0 - 1e-9):
-                    raise first_rej  # the same GSD as the first pass (already the map's or the frame's)
-                windows = self._windows(grid, ortho)
-                st.grid, st.windows, st.candidates = grid, windows, []
+                try:
+                    grid = self.grid(camera, prior, ortho, frame_px)
+                    if first_rej is not None and grid.gsd >= st.grid.gsd * (1.0 - 1e-9):
+                        raise first_rej  # the same GSD as the first pass (already the map's or the frame's)
+                    windows = self._windows(grid, ortho)
+                except (_Reject, ConfigError) as exc:
+                    if first_rej is None or exc is first_rej:
+                        raise
+                    # The region was searched and nothing found: a retry that cannot be laid out
+                    # (too many windows at the finer GSD, windows over 8192 px) changes nothing.
+                    raise _Reject(first_rej.reason, f"{first_rej.detail}; the {frame_px} px retry was not run: {exc}") from None
+                st.grid, st.windows, st.candidates, st.passes, st.frame_px = grid, windows, [], st.passes + 1, frame_px
                 _add_time(timings, stage, t0)
                 t0, stage = time.perf_counter(), "search_match"
                 st.candidates = _merge(self._score(frame, grid, windows, prior, ortho), self.config.ambiguity_distance_m)
-                st.passes, st.frame_px = st.passes + 1, frame_px
                 self._check_candidates(st.candidates)
                 return
             except _Reject as rej:
                 if first_rej is None and rej.reason is RejectReason.NO_CANDIDATE:
                     first_rej = rej
                     continue
-                if first_rej is None or rej is first_rej:
+                if first_rej is None or stage == "search_windows":
                     raise
                 raise _Reject(rej.reason, f"{first_rej.detail} with a {self._frame_sizes()[0]} px search frame; "
                                           f"with {frame_px} px: {rej.detail}") from None

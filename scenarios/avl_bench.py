@@ -11,7 +11,8 @@ is kept only if the frame's whole ground footprint, grown by the resampling supp
 pyramid level it is rendered from, lies in the strip (and on the map). The
 default 75 m AGL gives an 87 m x 65 m footprint (108 m diagonal) for the 640x480, 60° camera:
 it fits Vienna's 125 m strip (500 m x 125 m) at any heading. Camera effects: a `sim.effects`
-preset, or "random" (seeded `random_effects` per frame, the eval-matcher convention). Or real
+preset, "random" (seeded `random_effects` per frame, the eval-matcher convention) or an
+`EffectsConfig` of one's own (every frame; `benchmarks/avl_effects_ablation.py`). Or real
 frames with truth from a folder (`load_frame_folder`).
 
 Priors. For frame i and band [lo, hi]: offset distance uniform in [lo, hi], direction uniform,
@@ -56,7 +57,7 @@ from nav.rng import rng_for
 from nav.rotation import quat_from_euler, quat_multiply
 from nav.validate import non_negative, positive
 from sim.camera import CameraConfig, CameraRenderer
-from sim.effects import EFFECT_PRESETS, effects_preset, random_effects
+from sim.effects import EFFECT_PRESETS, EffectsConfig, effects_preset, random_effects
 
 MATCHERS = ("litesam", "litesam-opt", "aliked-lightglue", "sift", "orb")
 # name -> prior offset band (m). "near" is not in the paper: it times the one-crop path (radius 50 m).
@@ -74,7 +75,7 @@ class AvlConfig:
     bands: tuple[str, ...] = ("near", "easy", "moderate", "hard")
     agl_m: float = 75.0
     max_tilt_deg: float = 3.0
-    effects: str = "random"  # a sim.effects preset name, or "random"
+    effects: str | EffectsConfig = "random"  # a sim.effects preset name, "random", or an EffectsConfig (every frame)
     heading_sigma_deg: float = 5.0
     altitude_sigma_m: float = 5.0
     holdout_fraction: float = 0.25
@@ -96,8 +97,10 @@ class AvlConfig:
             non_negative(getattr(self, name), f"avl.{name}", ConfigError)
         if self.max_tilt_deg >= 45.0:
             raise ConfigError(f"avl.max_tilt_deg: expected a near-nadir tilt below 45 deg, got {self.max_tilt_deg}")
-        if self.effects != "random" and self.effects not in EFFECT_PRESETS:
-            raise ConfigError(f"avl.effects: expected 'random' or a preset from {sorted(EFFECT_PRESETS)}, got {self.effects!r}")
+        if not isinstance(self.effects, EffectsConfig) and (
+                not isinstance(self.effects, str) or (self.effects != "random" and self.effects not in EFFECT_PRESETS)):
+            raise ConfigError(f"avl.effects: expected 'random', a preset from {sorted(EFFECT_PRESETS)} or an EffectsConfig, "
+                              f"got {self.effects!r}")
         if not 0.0 < self.holdout_fraction <= 1.0:
             raise ConfigError(f"avl.holdout_fraction: expected a fraction in (0, 1], got {self.holdout_fraction}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
@@ -155,6 +158,13 @@ def heldout_north(ortho: OrthoMap, fraction: float) -> tuple[float, float]:
     return ortho.bounds_ne[0], holdout_split_north(ortho, fraction)
 
 
+def frame_effects(effects: str | EffectsConfig, rng: np.random.Generator) -> EffectsConfig:
+    """One frame's effects: drawn from `rng` for "random", else the preset or the config itself."""
+    if isinstance(effects, EffectsConfig):
+        return effects
+    return random_effects(rng) if effects == "random" else effects_preset(effects)
+
+
 def render_frames(ortho: OrthoMap, cfg: AvlConfig, max_draws_per_frame: int = 200) -> list[AvlFrame]:
     """`cfg.frames` frames whose footprint lies in the held-out strip (see the module docstring)."""
     cam = cfg.camera
@@ -189,7 +199,7 @@ def render_frames(ortho: OrthoMap, cfg: AvlConfig, max_draws_per_frame: int = 20
                 and np.all(ortho.contains(corners[:, 0], corners[:, 1]))):
             continue
         fx_rng = np.random.default_rng(fx_seed)
-        fx = random_effects(fx_rng) if cfg.effects == "random" else effects_preset(cfg.effects)
+        fx = frame_effects(cfg.effects, fx_rng)
         rendered = renderer.render(vehicle, att, float(len(frames)))
         image, valid = rendered.frame.image, rendered.frame.valid
         if fx.active:
@@ -352,8 +362,9 @@ def run_avl_bench(map_name: str | Path, matchers=MATCHERS, cfg: AvlConfig | None
     else:
         camera, frames = cfg.camera, render_frames(ortho, cfg)
     priors = draw_priors(frames, cfg)
+    fx_label = cfg.effects if isinstance(cfg.effects, str) else "custom"
     log(f"avl-bench: {len(frames)} frames x {len(cfg.bands)} bands over {ortho.name!r} "
-        f"({'frames from ' + str(frames_dir) if frames_dir else f'held-out strip, {cfg.agl_m:g} m AGL, effects {cfg.effects}'}), "
+        f"({'frames from ' + str(frames_dir) if frames_dir else f'held-out strip, {cfg.agl_m:g} m AGL, effects {fx_label}'}), "
         f"prepared in {time.perf_counter() - t0:.1f} s")
     results: list[FrameResult] = []
     rows: list[dict] = []
@@ -376,6 +387,8 @@ def run_avl_bench(map_name: str | Path, matchers=MATCHERS, cfg: AvlConfig | None
                 **{k: v for k, v in asdict(cfg).items() if k not in ("camera", "bands", "localizer", "relocalizer")},
                 "localizer": asdict(cfg.localizer), "relocalizer": asdict(cfg.relocalizer),
                 "litesam_weights": litesam_weights, "threads": threads, "matchers": names}
+    if isinstance(cfg.effects, EffectsConfig):  # a label for the table, the whole config beside it
+        settings["effects"], settings["effects_config"] = "custom", asdict(cfg.effects)
     report = {"settings": settings, "rows": rows, "frames": [_record(r) for r in results]}
     report["table"] = format_table(report)
     if json_path is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import numpy as np
 import pytest
@@ -305,6 +306,38 @@ def test_no_candidate_is_searched_again_with_the_larger_retry_frame(autzen, sift
     assert both.timings["search_match"] > 0 and both.timings["total"] >= both.timings["search_match"]
 
 
+class _Slow(_NeedsPixels):
+    def search_match(self, a, b):
+        time.sleep(0.01)
+        return super().search_match(a, b)
+
+
+def test_retry_times_add_up_and_only_no_candidate_is_retried(autzen, sift):
+    blank = CameraFrame(2.0, np.full((480, 640), 128, np.uint8))
+    prior = NavPrior([-300.0, 150.0, -75.0], quat_from_euler(0, 0, 0.3), np.diag([SIGMA_400**2, SIGMA_400**2, 25.0]))
+    m = _Slow(sift)
+    out = Relocalizer(m).relocalize_detailed(blank, CAMERA, prior, autzen)
+    assert out.passes == 2 and len(m.search_sizes) > len(out.windows)
+    assert out.timings["search_match"] >= 0.01 * len(m.search_sizes)  # both passes' matching, not the last one's
+    # A retry that cannot be laid out (too many windows at the finer GSD) leaves the first pass's reason.
+    n_first = len(Relocalizer(m).plan(CAMERA, prior, autzen)[0])
+    assert len(out.windows) > n_first
+    capped = Relocalizer(m, RelocalizerConfig(max_windows=n_first)).relocalize_detailed(blank, CAMERA, prior, autzen)
+    assert capped.result.reason == RejectReason.NO_CANDIDATE and "192 px retry was not run" in capped.result.detail
+    assert capped.passes == 1 and capped.search_frame_px == 128 and len(capped.windows) == n_first
+
+    class Ambiguous(Relocalizer):
+        checks = 0
+
+        def _check_candidates(self, candidates):
+            Ambiguous.checks += 1
+            raise _Reject(RejectReason.AMBIGUOUS, "two places")
+
+    amb = Ambiguous(_NeedsPixels(sift)).relocalize_detailed(blank, CAMERA, prior, autzen)
+    assert amb.result.reason == RejectReason.AMBIGUOUS and amb.result.detail == "two places"
+    assert Ambiguous.checks == 1 and amb.passes == 1  # a repeated texture is no resolution problem
+
+
 def test_no_retry_where_it_would_not_search_finer(autzen, sift):
     blank = CameraFrame(2.0, np.full((480, 640), 128, np.uint8))
     prior = NavPrior([-300.0, 150.0, -AGL], quat_from_euler(0, 0, 0.3), np.diag([SIGMA_400**2, SIGMA_400**2, 25.0]))
@@ -482,7 +515,7 @@ def test_dispatch_only_when_the_region_outgrows_a_crop(autzen, sift):
     ("field", "value"),
     [("window_px", 10), ("search_frame_px", 16.5), ("ambiguity_ratio", 1.5), ("ambiguity_distance_m", 0.0),
      ("max_scale_ratio", 0.9), ("refine_candidates", 0), ("min_footprint_on_map", -0.1), ("max_search_gsd_ratio", 0.5),
-     ("retry_frame_px", 16), ("retry_frame_px", 192.0),
+     ("retry_frame_px", 16), ("retry_frame_px", 192.0), ("retry_frame_px", True),
      ("max_search_gsd_ratio", True)],
 )
 def test_bad_relocalizer_config_names_the_field(field, value):

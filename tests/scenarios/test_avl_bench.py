@@ -4,6 +4,7 @@ JSON and plot, unavailable matchers as rows, real-frame folders, the CLI command
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 
@@ -136,6 +137,8 @@ def test_bad_settings_name_the_field(vienna):
         AvlConfig(bands=("extreme",))
     with pytest.raises(ConfigError, match=r"avl\.effects"):
         AvlConfig(effects="fog")
+    with pytest.raises(ConfigError, match=r"avl\.effects"):
+        AvlConfig(effects=["harsh"])
     with pytest.raises(ConfigError, match=r"avl\.frames"):
         AvlConfig(frames=0)
     with pytest.raises(ConfigError, match=r"avl\.matchers: unknown matcher 'surf'"):
@@ -143,3 +146,34 @@ def test_bad_settings_name_the_field(vienna):
     # 250 m AGL: a 290 m wide footprint cannot fit Vienna's 125 m held-out strip.
     with pytest.raises(ConfigError, match=r"avl\.agl_m: only 0 of 2 frames fit"):
         render_frames(vienna, AvlConfig(frames=2, agl_m=250.0), max_draws_per_frame=10)
+
+
+def test_effects_of_ones_own_render_like_the_preset_they_copy(vienna):
+    from sim.effects import Clouds, effects_preset
+
+    harsh = effects_preset("harsh")
+    a = render_frames(vienna, AvlConfig(frames=2, effects="harsh"))
+    b = render_frames(vienna, AvlConfig(frames=2, effects=harsh))
+    assert all(np.array_equal(x.frame.image, y.frame.image) for x, y in zip(a, b))
+    clear = dataclasses.replace(harsh, clouds=Clouds(coverage=0.0))
+    c = render_frames(vienna, AvlConfig(frames=2, effects=clear))
+    assert all(np.array_equal(x.vehicle_ned, y.vehicle_ned) for x, y in zip(a, c))  # same draws, other effects
+    assert not any(np.array_equal(x.frame.image, y.frame.image) for x, y in zip(a, c))
+    rep = run_avl_bench("vienna", ["orb"], AvlConfig(frames=1, bands=("near",), effects=clear), log=lambda m: None)
+    assert rep["settings"]["effects"] == "custom" and rep["settings"]["effects_config"]["clouds"]["coverage"] == 0.0
+    json.dumps(rep["settings"])  # the report stays JSON
+
+
+def test_effects_ablation_variants_take_out_one_effect_at_a_time():
+    from benchmarks.avl_effects_ablation import variants
+    from sim.effects import EffectsConfig, effects_preset
+
+    harsh, off = effects_preset("harsh"), EffectsConfig()
+    v = variants("harsh")
+    names = [f.name for f in dataclasses.fields(EffectsConfig) if getattr(harsh, f.name) != getattr(off, f.name)]
+    assert v["harsh"] == harsh and len(v) == 1 + 2 * len(names) and "clouds" in names
+    for n in names:
+        assert getattr(v[f"harsh - {n}"], n) == getattr(off, n) and getattr(v[f"{n} only"], n) == getattr(harsh, n)
+        others = [m for m in names if m != n]
+        assert all(getattr(v[f"harsh - {n}"], m) == getattr(harsh, m) for m in others)
+        assert all(getattr(v[f"{n} only"], m) == getattr(off, m) for m in others)
