@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.machine import machine_info  # noqa: E402
 from matcher.relocalize import RelocalizerConfig  # noqa: E402
 from scenarios.avl_bench import AvlConfig, run_avl_bench  # noqa: E402
+from nav.errors import OrthonavError  # noqa: E402
 from sim.effects import EffectsConfig, effects_preset  # noqa: E402
 
 EFFECTS = [f.name for f in dataclasses.fields(EffectsConfig)]
@@ -48,7 +49,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
-    todo = variants(args.preset)
+    try:
+        todo = variants(args.preset)
+    except OrthonavError as exc:
+        ap.error(str(exc))
     if args.only:
         names = [n.strip() for n in args.only.split(",")]
         unknown = [n for n in names if n not in todo]
@@ -59,8 +63,11 @@ def main(argv: list[str] | None = None) -> dict:
     rows = []
     print(f"{'effects':<22}{'matcher':<14}{'hit@30':>7}{'t med s':>8}  rejections")
     for name, fx in todo.items():
-        cfg = AvlConfig(frames=args.frames, bands=(args.band,), effects=fx, relocalizer=reloc)
-        rep = run_avl_bench(args.map, args.matchers.split(","), cfg, threads=args.threads, log=lambda m: None)
+        try:
+            cfg = AvlConfig(frames=args.frames, bands=(args.band,), effects=fx, relocalizer=reloc)
+            rep = run_avl_bench(args.map, args.matchers.split(","), cfg, threads=args.threads, log=lambda m: None)
+        except OrthonavError as exc:
+            ap.error(str(exc))
         for r in rep["rows"]:
             rows.append({"effects": name, **r})
             if "error" in r:
