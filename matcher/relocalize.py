@@ -37,11 +37,11 @@ coarse that the frame no longer matches it, so the region is searched instead:
    `min_candidate_inliers` -> NO_CANDIDATE; a second place scoring ≥ `ambiguity_ratio` of the
    best -> AMBIGUOUS (a repeated texture, or nothing distinctive: picking one would be a guess).
    NO_CANDIDATE is retried once: steps 1-3 again with a `retry_frame_px` (192) frame where that
-   searches finer. LiteSAM's 128 px coarse pass is fast but keeps too little texture when
-   clouds, haze and blur come together (Vienna hard band, sim's "harsh" preset: 54 % hits at
-   128 px, 96 % at 192 px, SIFT 90 %); only frames that found nothing pay (~2.25x the window
-   pixels of the first pass on top of it). AMBIGUOUS is never retried (a finer look at a
-   repeated texture is still two places).
+   searches finer. LiteSAM's 128 px coarse pass is fast but keeps too little texture around
+   clouds (Vienna hard band, sim's "harsh" preset: 54 % hits at 128 px, 96 % at 192 px, SIFT
+   90 %; the same preset without its clouds 100 % at 128 px); only frames that found nothing
+   pay (~2.25x the window pixels of the first pass on top of it). AMBIGUOUS is never retried
+   (a finer look at a repeated texture is still two places).
 4. Refine. The best candidate becomes a tight prior (σ `candidate_sigma_m`, the prior's
    attitude and height) and goes through the normal `Localizer` pipeline at full resolution
    (crop centred on the candidate, match, homography, PnP, covariance). Its crop holds the
@@ -285,8 +285,8 @@ class Relocalizer:
     def _search(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap,
                 timings: dict[str, float], st: _SearchState) -> None:
         """The search passes: windows, scores, candidate checks; a pass that finds no candidate
-        is followed by one with the larger `retry_frame_px` frame (a finer search GSD: under
-        clouds and haze a 128 px frame keeps too little texture for LiteSAM's coarse level).
+        is followed by one with the larger `retry_frame_px` frame (a finer search GSD: around
+        clouds a 128 px frame keeps too little texture for LiteSAM's coarse level).
         Fills `st` (the last pass whose windows were laid), adds to `timings`; raises _Reject."""
         first_rej: _Reject | None = None
         for frame_px in self._frame_sizes():

@@ -79,7 +79,7 @@ class LiteSAMMatcher(Matcher):
     search_point_error_px = float(STRIDE)  # coarse points are cell centres: up to half a cell off in each image
     # The coarse level finds the place in a 128 px frame (AVL hard band, Autzen: 88 % hits, 4.5 s per
     # frame on 2 cores; at 192 px the map is 2.25x the pixels, the time with it); a search that finds
-    # nothing is retried at 192 px (`RelocalizerConfig.retry_frame_px`: clouds + haze need the pixels)
+    # nothing is retried at 192 px (`RelocalizerConfig.retry_frame_px`: around clouds it needs the pixels)
     search_frame_px = 128
 
     def __init__(self, weights: str | Path | None = None, mode: str = "full", precision: str = "fp32",
