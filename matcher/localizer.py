@@ -289,11 +289,12 @@ class _Trace:
 
 @contextlib.contextmanager
 def _timed(timings: dict[str, float], stage: str):
+    """Add the block's seconds to `timings[stage]` (a stage may recur: the search's passes)."""
     t0 = time.perf_counter()
     try:
         yield
     finally:
-        timings[stage] = time.perf_counter() - t0
+        timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
 
 
 @dataclass(frozen=True)

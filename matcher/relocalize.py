@@ -288,10 +288,9 @@ class Relocalizer:
         is followed by one with the larger `retry_frame_px` frame (a finer search GSD: around
         clouds a 128 px frame keeps too little texture for LiteSAM's coarse level).
         Fills `st` (the last pass whose windows were laid), adds to `timings`; raises _Reject."""
-        first_rej: _Reject | None = None
-        for frame_px in self._frame_sizes():
-            t0, stage = time.perf_counter(), "search_windows"
-            try:
+        sizes, first_rej = self._frame_sizes(), None
+        for frame_px in sizes:
+            with _timed(timings, "search_windows"):
                 try:
                     grid = self.grid(camera, prior, ortho, frame_px)
                     if first_rej is not None and grid.gsd >= st.grid.gsd * (1.0 - 1e-9):
@@ -303,24 +302,20 @@ class Relocalizer:
                     # The region was searched and nothing found: a retry that cannot be laid out
                     # (too many windows at the finer GSD, windows over 8192 px) changes nothing.
                     raise _Reject(first_rej.reason, f"{first_rej.detail}; the {frame_px} px retry was not run: {exc}") from None
-                st.grid, st.windows, st.candidates, st.passes, st.frame_px = grid, windows, [], st.passes + 1, frame_px
-                _add_time(timings, stage, t0)
-                t0, stage = time.perf_counter(), "search_match"
-                st.candidates = _merge(self._score(frame, grid, windows, prior, ortho), self.config.ambiguity_distance_m)
+            st.grid, st.windows, st.candidates, st.passes, st.frame_px = grid, windows, [], st.passes + 1, frame_px
+            try:
+                with _timed(timings, "search_match"):
+                    st.candidates = _merge(self._score(frame, grid, windows, prior, ortho), self.config.ambiguity_distance_m)
                 self._check_candidates(st.candidates)
                 return
             except _Reject as rej:
-                if first_rej is None and rej.reason is RejectReason.NO_CANDIDATE:
-                    first_rej = rej
-                    continue
-                if first_rej is None or stage == "search_windows":
+                if first_rej is not None:
+                    raise _Reject(rej.reason, f"{first_rej.detail} with a {sizes[0]} px search frame; "
+                                              f"with {frame_px} px: {rej.detail}") from None
+                if rej.reason is not RejectReason.NO_CANDIDATE:
                     raise
-                raise _Reject(rej.reason, f"{first_rej.detail} with a {self._frame_sizes()[0]} px search frame; "
-                                          f"with {frame_px} px: {rej.detail}") from None
-            finally:
-                _add_time(timings, stage, t0)
-        if first_rej is not None:
-            raise first_rej
+                first_rej = rej
+        raise first_rej  # the last pass found no candidate (a pass with one returns, any other rejection raised)
 
     def _frame_sizes(self) -> list[int]:
         """The search frame's long side per pass: the first, then `retry_frame_px` where it is larger."""
@@ -504,11 +499,6 @@ class Relocalizer:
         if why := outside_gate(second.position_ned, second.cov_position, camera, prior, gate):
             return _rejected(again, RejectReason.IMPLAUSIBLE, why, timings), 2
         return dataclasses.replace(again, timings=timings), 2
-
-
-def _add_time(timings: dict[str, float], stage: str, t0: float) -> None:
-    """Add the seconds since `t0` to `timings[stage]` (stages recur across search passes)."""
-    timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
 
 
 def _tight_prior(prior: NavPrior, position_ne: np.ndarray, sigma: float) -> NavPrior:

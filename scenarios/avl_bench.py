@@ -388,7 +388,7 @@ def run_avl_bench(map_name: str | Path, matchers=MATCHERS, cfg: AvlConfig | None
                 "localizer": asdict(cfg.localizer), "relocalizer": asdict(cfg.relocalizer),
                 "litesam_weights": litesam_weights, "threads": threads, "matchers": names}
     if isinstance(cfg.effects, EffectsConfig):  # a label for the table, the whole config beside it
-        settings["effects"], settings["effects_config"] = "custom", asdict(cfg.effects)
+        settings["effects"], settings["effects_config"] = fx_label, asdict(cfg.effects)
     report = {"settings": settings, "rows": rows, "frames": [_record(r) for r in results]}
     report["table"] = format_table(report)
     if json_path is not None:
