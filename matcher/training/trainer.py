@@ -33,7 +33,7 @@ import torch
 from matcher.litesam.coarse import similarity
 from matcher.litesam.inference import LiteSAMMatcher, _bf16_supported
 from matcher.litesam.model import DEFAULT_CONFIG, LiteSAM, LiteSAMConfig
-from matcher.litesam.weights import file_sha256, load_weights, save_weights
+from matcher.litesam.weights import file_sha256, load_weights, save_weights, verify_checksum
 from matcher.training.config import LossConfig, OptimConfig, TrainingConfig, config_from_dict
 from matcher.training.data import PairSampler, difficulty, load_maps, pairs_to_batch
 from matcher.training.evaluate import EvalPair, heldout_pairs, score_matcher
@@ -333,6 +333,7 @@ class Trainer:
         self._steps = StepBatches(self.train_data, cfg.train.seed, cfg.optim.batch_size)
         self.maps = maps
         self._val_pairs: list[EvalPair] | None = None
+        self.init_weights: dict | None = None  # a weights-file init: its sha256 and lineage (`weights_provenance`)
 
         self.model = self._init_model().to(self.device, memory_format=torch.channels_last).train()
         self.ema = EMA(self.model, cfg.optim.ema_decay)
@@ -364,7 +365,11 @@ class Trainer:
         # A deploy file (the shipped weights) trains in its folded form: each backbone block is
         # one conv + bias, the same function the file describes, so training continues exactly
         # where it stopped (the multi-branch over-parameterization is not recovered).
-        return load_weights(LiteSAM(DEFAULT_CONFIG), path)
+        model = load_weights(LiteSAM(DEFAULT_CONFIG), path)
+        # Read now: the file may be replaced by this very run's export (the shipped weights are
+        # fine-tuned in place), and its sidecar's lineage with it.
+        self.init_weights = weights_provenance(path, "training start")
+        return model
 
     def _resume(self) -> None:
         path = self.out_dir / "last.pt"
@@ -379,6 +384,8 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         self.step, self.pairs_seen, self.wall_s = int(state["step"]), int(state["pairs_seen"]), float(state["wall_s"])
         self.sessions, self.history, self.best = list(state["sessions"]), list(state["history"]), state.get("best")
+        # a checkpoint from before init provenance was recorded: the file as it is now
+        self.init_weights = state.get("init_weights") or (self.init_weights and {**self.init_weights, "read_at": "resume"})
         self.log(f"resumed {path} at step {self.step} ({self.pairs_seen} pairs, {self.wall_s / 3600:.2f} h)")
 
     # -- state ---------------------------------------------------------------------------------
@@ -389,7 +396,7 @@ class Trainer:
             "config": self.cfg.to_dict(), "model_config": self.model.config.to_dict(),
             "model": self.model.state_dict(), "ema": self.ema.state_dict(),
             "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-            "torch_rng": torch.get_rng_state(), "code": git_commit(),
+            "torch_rng": torch.get_rng_state(), "code": git_commit(), "init_weights": self.init_weights,
         }
 
     def checkpoint(self) -> Path:
@@ -550,11 +557,26 @@ def load_state(model: LiteSAM, state: dict) -> LiteSAM:
     return model
 
 
+def weights_provenance(path: str | Path, read_at: str) -> dict:
+    """What a weights file used as `train.init` says of its own training: its sha256 and the
+    lineage in its sidecar (exported weights have one; a file without it has an unknown past).
+    `read_at` says when it was read ("training start", or "export" for a checkpoint from before
+    this was recorded, where the file may have changed since the run started)."""
+    path = Path(path)
+    verify_checksum(path)  # the sidecar, where there is one, is readable and describes this file
+    sidecar = path.with_suffix(".json")
+    meta = json.loads(sidecar.read_text()) if sidecar.is_file() else None
+    lineage_ = meta.get("lineage") if isinstance(meta, dict) else None
+    return {"weights": str(path), "sha256": file_sha256(path), "read_at": read_at, "lineage_known": isinstance(lineage_, list),
+            "lineage": list(lineage_) if isinstance(lineage_, list) else []}
+
+
 def lineage(state: dict, max_depth: int = 16) -> list[dict]:
     """The runs a checkpoint descends from through `train.init` (itself first): each one's step,
     pairs seen, optimizer wall time and hardware, so shipped weights state their whole training
-    (a curriculum is several runs). An init that is a deploy file, or a checkpoint no longer
-    on disk, ends the chain with what is known of it."""
+    (a curriculum is several runs). An init that is a weights file (the shipped weights
+    fine-tuned) adds that file's sha256 and the lineage its sidecar stated when the run started;
+    a checkpoint no longer on disk ends the chain with what is known of it."""
     chain: list[dict] = []
     while state is not None and len(chain) < max_depth:
         cfg = state["config"]
@@ -563,7 +585,15 @@ def lineage(state: dict, max_depth: int = 16) -> list[dict]:
                       "init": cfg["train"]["init"]})
         init = cfg["train"]["init"]
         path = Path(init)  # resolved as Trainer._init_model resolves it
-        if init == "random" or path.suffix != ".pt":
+        if init == "random":
+            break
+        if path.suffix != ".pt":  # a weights file: its provenance as read when the run started
+            src = state.get("init_weights") or (weights_provenance(path, "export") if path.is_file() else None)
+            if src is None:
+                chain.append({"out_dir": None, "init_missing": init})
+            else:
+                chain.append({"out_dir": None, **{k: v for k, v in src.items() if k != "lineage"}})
+                chain.extend(src["lineage"])
             break
         if not path.is_file():
             chain.append({"out_dir": None, "init_missing": init})

@@ -181,6 +181,28 @@ def test_training_continues_from_deploy_weights(one_step, tmp_path):
     assert sc["step"] == 1 and build_litesam(tmp_path / "again.safetensors").is_reparameterized
 
 
+def test_fine_tuning_shipped_weights_keeps_their_lineage(one_step, tmp_path):
+    """Weights fine-tuned from an exported file state that file's sha256 and its own lineage, and
+    keep them when the fine-tune's export replaces the very file it started from (the shipped
+    weights are fine-tuned in place); a file without a sidecar has an unknown past and says so."""
+    from matcher.training.trainer import lineage
+
+    shipped = tmp_path / "shipped.safetensors"
+    first = export_weights(one_step[0] / "last.pt", shipped, fp16=False, check_pairs=1)
+    Trainer(_cfg(init=str(shipped)), tmp_path / "ft").run(max_steps=1)
+    sc = export_weights(tmp_path / "ft" / "last.pt", shipped, fp16=False, check_pairs=1)  # in place
+    head = {"out_dir": None, "weights": str(shipped), "sha256": first["sha256"], "read_at": "training start",
+            "lineage_known": True}
+    assert sc["lineage"][1] == head and sc["lineage"][2:] == first["lineage"]
+    assert sc["pairs_seen_total"] == 2 and sc["sha256"] != first["sha256"]
+    assert lineage(load_checkpoint(tmp_path / "ft" / "last.pt"))[1:] == [head, *first["lineage"]]  # file replaced
+    bare = tmp_path / "bare.safetensors"
+    bare.write_bytes(shipped.read_bytes())
+    Trainer(_cfg(init=str(bare)), tmp_path / "ft2").run(max_steps=1)
+    chain = lineage(load_checkpoint(tmp_path / "ft2" / "last.pt"))
+    assert chain[1]["lineage_known"] is False and len(chain) == 2 and chain[1]["sha256"] == sc["sha256"]
+
+
 def test_train_state_export_continues_multibranch(one_step, tmp_path):
     """`train_state=True` keeps the branches, so a later run continues the same train-time model."""
     path = tmp_path / "wip.safetensors"
