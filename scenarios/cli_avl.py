@@ -55,7 +55,7 @@ def avl_bench(
                         max_tilt_deg=max_tilt, effects=effects, heading_sigma_deg=heading_sigma,
                         altitude_sigma_m=altitude_sigma, seed=seed, localizer=LocalizerConfig(max_crop_px=max_crop_px),
                         relocalizer=RelocalizerConfig(search_frame_px=search_frame_px, window_px=window_px,
-                                                                    retry_frame_px=retry_frame_px or None))
+                                                      retry_frame_px=retry_frame_px or None))
         if plot_path is None and json_path is not None:
             plot_path = json_path.with_suffix(".png")
         report = run_avl_bench(map_name, names, cfg, frames_dir=frames_dir, litesam_weights=litesam_weights,
