@@ -34,8 +34,16 @@ coarse that the frame no longer matches it, so the region is searched instead:
    `rotation_margin_deg` are dropped.
 3. Candidates. Scores are sorted; a candidate within `ambiguity_distance_m` of a better one is
    the same place seen from an overlapping window and is merged into it. No candidate with
-   `min_candidate_inliers` -> NO_CANDIDATE; a second place scoring ≥ `ambiguity_ratio` of the
-   best -> AMBIGUOUS (a repeated texture, or nothing distinctive: picking one would be a guess).
+   `min_candidate_inliers` -> NO_CANDIDATE. A second place scoring ≥ `ambiguity_ratio` of the
+   best is a tie the coarse scores cannot break: the places that tie (up to `resolve_candidates`)
+   are each refined at full resolution (step 4) and compared there, with the same ratio on the
+   refine's inliers; fixes within `ambiguity_distance_m` are one place. One place -> its fix;
+   two that still score alike, or none that refines -> AMBIGUOUS (a repeated texture, or nothing
+   distinctive: picking one would be a guess). The coarse scores are few and quantized (a
+   Vienna frame: 14 vs 12 coarse inliers, 317 vs 7 at full resolution; another over repeated
+   flower beds ranked the copy 64 m off first, 89 vs 84, and refined it to 80 inliers against
+   the true place's 455: the refine alone would have taken the copy). `resolve_candidates` 1
+   rejects a coarse tie as AMBIGUOUS outright (the cost of 2-3 full-resolution refines saved).
    NO_CANDIDATE is retried once: steps 1-3 again with a `retry_frame_px` (192) frame where that
    searches finer. LiteSAM's 128 px coarse pass is fast but keeps too little texture around
    clouds (Vienna hard band, sim's "harsh" preset: 54 % hits at 128 px, 96 % at 192 px, SIFT
@@ -110,6 +118,7 @@ class RelocalizerConfig:
     ambiguity_distance_m: float = 30.0  # candidates closer than this are the same place
     keep_candidates: int = 5  # candidates kept in the report (best first)
     refine_candidates: int = 2  # candidates tried at full resolution before giving up
+    resolve_candidates: int = 3  # a coarse tie: its places refined and compared at full resolution (1: reject it)
     candidate_sigma_m: float = 5.0  # 1σ horizontal of the refine prior (floor; ≥ 3 search pixels)
     max_scale_ratio: float = 1.5  # window/frame scale of a candidate fit within [1/r, r]
     rotation_margin_deg: float = 10.0  # candidate rotation within ±(nσ heading + this)
@@ -119,7 +128,7 @@ class RelocalizerConfig:
             if getattr(self, name) is not None:
                 _int_at_least(getattr(self, name), 32, f"relocalizer.{name}")
         for name, lo in (("window_px", 64), ("max_windows", 1), ("min_candidate_inliers", 6),
-                         ("keep_candidates", 1), ("refine_candidates", 1)):
+                         ("keep_candidates", 1), ("refine_candidates", 1), ("resolve_candidates", 1)):
             _int_at_least(getattr(self, name), lo, f"relocalizer.{name}")
         if self.window_px > 8192:
             raise ConfigError(f"relocalizer.window_px: expected at most 8192 (OrthoMap.crop's limit), got {self.window_px}")
@@ -187,6 +196,7 @@ class RelocalizationDetail:
     refine_runs: int = 0  # full-resolution localize calls of the refine (2 per candidate it followed)
     search_frame_px: int = 0  # the search frame's long side of the pass that decided (0: no pass ran)
     passes: int = 0  # search passes run (2 where the first found no candidate and `retry_frame_px` ran)
+    tied: int = 0  # coarse candidates that tied for first and were refined to break the tie (0: no tie)
 
 
 @dataclass
@@ -196,6 +206,7 @@ class _SearchState:
     grid: _Grid | None = None
     windows: list[SearchWindow] = field(default_factory=list)
     candidates: list[Candidate] = field(default_factory=list)
+    tied: list[Candidate] = field(default_factory=list)  # the places tied for first (the best alone: no tie)
     passes: int = 0
     frame_px: int = 0
 
@@ -246,11 +257,15 @@ class Relocalizer:
         st, refine, runs = _SearchState(), None, 0
         try:
             self._search(frame, camera, prior, ortho, timings, st)
+            tie = len(st.tied) > 1
             with _timed(timings, "refine"):
-                refine, runs = self._refine(frame, camera, prior, ortho, st.candidates, st.grid)
+                if tie:
+                    refine, runs = self._resolve(frame, camera, prior, ortho, st.tied, st.grid)
+                else:
+                    refine, runs = self._refine(frame, camera, prior, ortho, st.candidates, st.grid)
             result = refine.result
             if isinstance(result, Rejection):
-                raise _Reject(result.reason, f"refining the best candidate: {result.detail}")
+                raise _Reject(result.reason, result.detail if tie else f"refining the best candidate: {result.detail}")
         except _Reject as rej:
             best = st.candidates[0] if st.candidates else None
             result = Rejection(frame.t, rej.reason, rej.detail, best.n_matches if best else 0, best.score if best else 0)
@@ -263,7 +278,8 @@ class Relocalizer:
         detail = RelocalizationDetail(
             result, Localization(result, dict(timings)), st.windows, grid.n_cells - len(st.windows) if grid else 0,
             st.candidates[: self.config.keep_candidates], grid.gsd if grid else math.nan,
-            sum((w.core_m2 for w in st.windows), 0.0), dict(timings), runs, st.frame_px, st.passes)
+            sum((w.core_m2 for w in st.windows), 0.0), dict(timings), runs, st.frame_px, st.passes,
+            len(st.tied) if len(st.tied) > 1 else 0)
         # The Localization the Localizer hands out: the refine's diagnostics, all timings, the search.
         base = refine if refine is not None else detail.localization
         return dataclasses.replace(detail, localization=dataclasses.replace(base, result=result, timings=dict(timings), search=detail))
@@ -306,7 +322,7 @@ class Relocalizer:
             try:
                 with _timed(timings, "search_match"):
                     st.candidates = _merge(self._score(frame, grid, windows, prior, ortho), self.config.ambiguity_distance_m)
-                self._check_candidates(st.candidates)
+                st.tied = self._check_candidates(st.candidates)
                 return
             except _Reject as rej:
                 if first_rej is not None:
@@ -435,18 +451,47 @@ class Relocalizer:
             raise _Reject(RejectReason.MATCHER_ERROR, f"every search window failed: {errors[0]}")
         return sorted(out, key=lambda c: (-c.score, -c.n_matches, c.window))
 
-    def _check_candidates(self, candidates: list[Candidate]) -> None:
+    def _check_candidates(self, candidates: list[Candidate]) -> list[Candidate]:
+        """The places tied for first (score ≥ `ambiguity_ratio` of the best; at most
+        `resolve_candidates`), the best alone where none ties. Raises _Reject: NO_CANDIDATE, or
+        AMBIGUOUS for a tie where `resolve_candidates` is 1."""
         cfg = self.config
         if not candidates or candidates[0].score < cfg.min_candidate_inliers:
             best = f"best {candidates[0].score} inliers" if candidates else "no plausible fit in any window"
             raise _Reject(RejectReason.NO_CANDIDATE, f"no search window matched confidently ({best}; need {cfg.min_candidate_inliers})")
-        if len(candidates) > 1 and candidates[1].score >= cfg.ambiguity_ratio * candidates[0].score:
-            a, b = candidates[0], candidates[1]
-            d = float(np.linalg.norm(a.position_ne - b.position_ne))
-            raise _Reject(RejectReason.AMBIGUOUS,
-                          f"two places {d:.0f} m apart score alike: {a.score} inliers at N {a.position_ne[0]:.0f} E "
-                          f"{a.position_ne[1]:.0f} m and {b.score} at N {b.position_ne[0]:.0f} E {b.position_ne[1]:.0f} m "
-                          f"(ambiguity_ratio {cfg.ambiguity_ratio})")
+        tied = [c for c in candidates if c.score >= cfg.ambiguity_ratio * candidates[0].score]
+        if len(tied) > 1 and cfg.resolve_candidates == 1:
+            raise _Reject(RejectReason.AMBIGUOUS, _alike("", tied[0].position_ne, tied[0].score, tied[1].position_ne,
+                                                         tied[1].score, cfg.ambiguity_ratio))
+        return tied[: cfg.resolve_candidates]
+
+    def _resolve(self, frame, camera, prior: NavPrior, ortho, tied: list[Candidate],
+                 grid: _Grid) -> tuple[Localization, int]:
+        """A coarse tie broken at full resolution: every tied place refined (`_refine_at`), fixes
+        within `ambiguity_distance_m` one place (the one with most inliers stands for it), the
+        best place taken unless a second scores ≥ `ambiguity_ratio` of its inliers. Returns the
+        winner's Localization, or one whose result is AMBIGUOUS, and the localize calls made."""
+        cfg = self.config
+        sigma = max(cfg.candidate_sigma_m, 3.0 * grid.gsd)
+        fixes, runs, last = [], 0, None
+        for cand in tied:
+            last, n = self._refine_at(frame, camera, prior, ortho, cand.position_ne, sigma)
+            runs += n
+            if isinstance(last.result, AbsoluteFix):
+                fixes.append(last)
+        a, b = tied[0], tied[1]
+        coarse = _alike("at the search GSD ", a.position_ne, a.score, b.position_ne, b.score, cfg.ambiguity_ratio)
+        if not fixes:
+            return _rejected(last, RejectReason.AMBIGUOUS, f"{coarse}; none of the {len(tied)} refined at full resolution "
+                                                           f"(the last: {last.result.detail})", last.timings), runs
+        places = _merge(sorted(fixes, key=lambda loc: -loc.result.n_inliers), cfg.ambiguity_distance_m,
+                        lambda loc: loc.result.position_ned[:2])
+        if len(places) > 1 and places[1].result.n_inliers >= cfg.ambiguity_ratio * places[0].result.n_inliers:
+            fa, fb = places[0].result, places[1].result
+            fine = _alike("at full resolution ", fa.position_ned[:2], fa.n_inliers, fb.position_ned[:2], fb.n_inliers,
+                          cfg.ambiguity_ratio)
+            return _rejected(places[0], RejectReason.AMBIGUOUS, f"{coarse}; {fine}", places[0].timings), runs
+        return places[0], runs
 
     def _refine(self, frame, camera, prior: NavPrior, ortho, candidates: list[Candidate],
                 grid: _Grid) -> tuple[Localization, int]:
@@ -572,13 +617,21 @@ def _similarity_inliers(pts_small: np.ndarray, pts_crop: np.ndarray, threshold_p
     return np.vstack([a, [0.0, 0.0, 1.0]]), mask.ravel().astype(bool)
 
 
-def _merge(candidates: list[Candidate], distance_m: float) -> list[Candidate]:
-    """Non-maximum suppression: a candidate near a better one is the same place."""
-    kept: list[Candidate] = []
-    for c in candidates:
-        if all(np.linalg.norm(c.position_ne - k.position_ne) >= distance_m for k in kept):
+def _merge(items: list, distance_m: float, where=lambda c: c.position_ne) -> list:
+    """Non-maximum suppression over items best first: one near a better one (`where`: its north,
+    east in m) is the same place."""
+    kept: list = []
+    for c in items:
+        if all(np.linalg.norm(where(c) - where(k)) >= distance_m for k in kept):
             kept.append(c)
     return kept
+
+
+def _alike(where: str, a_ne: np.ndarray, a_score: int, b_ne: np.ndarray, b_score: int, ratio: float) -> str:
+    """The words of an AMBIGUOUS rejection: two places, how far apart, their inliers."""
+    d = float(np.linalg.norm(np.asarray(a_ne) - np.asarray(b_ne)))
+    return (f"{where}two places {d:.0f} m apart score alike: {a_score} inliers at N {a_ne[0]:.0f} E {a_ne[1]:.0f} m "
+            f"and {b_score} at N {b_ne[0]:.0f} E {b_ne[1]:.0f} m (ambiguity_ratio {ratio})")
 
 
 def _trim_to_ellipse(center: np.ndarray, half: np.ndarray, cov: np.ndarray, k: float,

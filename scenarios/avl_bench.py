@@ -150,6 +150,7 @@ class FrameResult:
     windows: int
     refine_runs: int = 0  # full-resolution refine calls of a search (2: the refine followed a fix off its candidate)
     search_passes: int = 0  # 2: the first search found no candidate and the retry frame size searched again
+    tied: int = 0  # places tied at the search GSD and refined to break the tie (0: none)
 
 
 # -- frames -------------------------------------------------------------------------------------
@@ -308,7 +309,8 @@ def localize_all(m, name: str, frames: list[AvlFrame], priors: list[AvlPrior], o
                                r.n_inliers, seconds, cpu, reason, res.search is not None,
                                len(res.search.windows) if res.search is not None else 0,
                                res.search.refine_runs if res.search is not None else 0,
-                               res.search.passes if res.search is not None else 0))
+                               res.search.passes if res.search is not None else 0,
+                               res.search.tied if res.search is not None else 0))
         if on_step is not None:
             on_step()
     return out
@@ -335,6 +337,7 @@ def summarize(results: list[FrameResult], band: str) -> dict:
         "cpu_median_s": float(np.median([r.cpu_seconds for r in rs])),
         "searched": float(np.mean([r.searched for r in rs])),
         "retried": float(np.mean([r.search_passes > 1 for r in rs])),
+        "tied": float(np.mean([r.tied > 1 for r in rs])),
         "median_windows": float(np.median(wins)) if wins else 0.0, "rejections": reasons,
     }
 
@@ -447,7 +450,7 @@ def format_table(report: dict) -> str:
                f"held-out strip N {s['holdout_north_m'][0]:.0f}..{s['holdout_north_m'][1]:.0f} m, {s['agl_m']:g} m AGL, "
                f"effects {s['effects']}") + f", seed {s['seed']}")
     cols = f"{'matcher':<17}{'band':<9}{'offset m':>9}{'hit@5':>7}{'hit@10':>7}{'hit@30':>7}{'RMSE@30':>8}{'wrong':>6}" \
-           f"{'matches':>8}{'t med s':>8}{'t p95 s':>8}{'cpu med':>8}{'search':>7}{'retry':>6}{'windows':>8}"
+           f"{'matches':>8}{'t med s':>8}{'t p95 s':>8}{'cpu med':>8}{'search':>7}{'retry':>6}{'tie':>5}{'windows':>8}"
     lines = [head, cols]
     for r in report["rows"]:
         if "error" in r:
@@ -458,7 +461,7 @@ def format_table(report: dict) -> str:
                      f"{100 * r['hit5']:>7.1f}{100 * r['hit10']:>7.1f}{100 * r['hit30']:>7.1f}{rmse:>8}"
                      f"{100 * r['wrong_fix']:>6.1f}{r['median_matches']:>8.0f}{r['t_median_s']:>8.2f}{r['t_p95_s']:>8.2f}"
                      f"{r['cpu_median_s']:>8.2f}{100 * r['searched']:>6.0f}%{100 * r.get('retried', 0.0):>5.0f}%"
-                     f"{r['median_windows']:>8.0f}")
+                     f"{100 * r.get('tied', 0.0):>4.0f}%{r['median_windows']:>8.0f}")
     ok = [r for r in report["rows"] if "error" not in r]
     if ok:
         names = list(dict.fromkeys(r["matcher"] for r in ok))
@@ -473,7 +476,8 @@ def format_table(report: dict) -> str:
     lines.append("hit@X: share of frames with a fix within X m (no fix = miss); wrong: fixes more than 30 m off; "
                  "t: wall time per frame; cpu: process CPU time per frame (all threads); "
                  "search: share of frames searched (the rest: one crop); retry: share searched again with the larger "
-                 "retry frame after no candidate; windows: median search windows of those (of the last pass)")
+                 "retry frame after no candidate; tie: share whose search found places that scored alike, refined "
+                 "to break the tie; windows: median search windows of those (of the last pass)")
     return "\n".join(lines)
 
 

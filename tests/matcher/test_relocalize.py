@@ -6,6 +6,7 @@ import dataclasses
 import math
 import time
 
+import cv2
 import numpy as np
 import pytest
 
@@ -458,27 +459,54 @@ def test_relocalizer_is_deterministic(autzen, sift):
     assert np.linalg.norm(a.position_ned[:2] - rendered.pose.position_ned[:2]) < 5.0
 
 
-def test_repeated_texture_is_ambiguous(autzen, sift):
-    """The west half of Autzen copied onto the east half: the frame is found twice, 473 m apart."""
+def _twin(autzen, blur_px: float = 0.0):
+    """Autzen with its west half copied onto the east half (Gaussian-blurred by `blur_px` map
+    pixels), a frame over the west copy and a prior midway between the copies (3σ 420 m: both
+    in the region); returns (twin map, frame, prior, truth NED, east shift of the copy in m)."""
     rgb = autzen.rgb.copy()
     half = rgb.shape[1] // 2
-    rgb[:, half : 2 * half] = rgb[:, :half]
+    rgb[:, half : 2 * half] = cv2.GaussianBlur(rgb[:, :half], (0, 0), blur_px) if blur_px > 0 else rgb[:, :half]
     twin = autzen.with_image(rgb)
     shift_e = float(np.linalg.norm(twin.px_to_ne([[half, 0]])[0] - twin.px_to_ne([[0, 0]])[0]))
     ne, rpy = (100.0, -250.0), (0.02, -0.02, 0.4)
     rendered = _render(twin, ne, rpy)
     truth = rendered.pose.position_ned
-    # Prior midway between the two copies, 3σ 420 m: both are in the region.
-    prior = _far_prior(truth, rpy, np.array([0.0, shift_e / 2]), 140.0)
-    result = Relocalizer(sift).relocalize_detailed(rendered.frame, CAMERA, prior, twin)
+    return twin, rendered.frame, _far_prior(truth, rpy, np.array([0.0, shift_e / 2]), 140.0), truth, shift_e
+
+
+def test_repeated_texture_is_ambiguous(autzen, sift):
+    """The frame is found twice, 473 m apart, and the two places still score alike at full resolution."""
+    twin, frame, prior, truth, shift_e = _twin(autzen)
+    result = Relocalizer(sift).relocalize_detailed(frame, CAMERA, prior, twin)
     rej = result.result
     assert isinstance(rej, Rejection) and rej.reason == RejectReason.AMBIGUOUS, rej
-    assert "score alike" in rej.detail
+    assert "at the search GSD two places" in rej.detail and "at full resolution two places 473 m apart score alike" in rej.detail
+    assert result.tied == 2 and result.refine_runs >= 2  # both places refined before giving up
     a, b = result.candidates[:2]
     assert abs(abs(a.position_ne[1] - b.position_ne[1]) - shift_e) < 10.0
+    # Without the full-resolution comparison the coarse tie is rejected as it stands, nothing refined.
+    coarse = Relocalizer(sift, RelocalizerConfig(resolve_candidates=1)).relocalize_detailed(frame, CAMERA, prior, twin)
+    assert coarse.result.reason == RejectReason.AMBIGUOUS and coarse.result.detail.startswith("two places 473 m apart")
+    assert coarse.tied == 0 and coarse.refine_runs == 0
     # The same frame and prior on the real map is not ambiguous.
-    fix = Relocalizer(sift).relocalize(rendered.frame, CAMERA, prior, autzen)
+    fix = Relocalizer(sift).relocalize(frame, CAMERA, prior, autzen)
     assert isinstance(fix, AbsoluteFix) and np.linalg.norm(fix.position_ned[:2] - truth[:2]) < 5.0
+
+
+def test_a_coarse_tie_is_broken_at_full_resolution(autzen, sift):
+    """A copy blurred by 1.5 map px still ties at the search GSD (SIFT: 187 vs 163 inliers, over
+    ambiguity_ratio 0.8) but not at the frame's: the true place is taken, after both refines."""
+    twin, frame, prior, truth, shift_e = _twin(autzen, blur_px=1.5)
+    result = Relocalizer(sift).relocalize_detailed(frame, CAMERA, prior, twin)
+    a, b = result.candidates[:2]
+    assert b.score >= 0.8 * a.score and abs(abs(a.position_ne[1] - b.position_ne[1]) - shift_e) < 10.0
+    fix = result.result
+    assert isinstance(fix, AbsoluteFix), fix
+    assert np.linalg.norm(fix.position_ned[:2] - truth[:2]) < 5.0
+    assert result.tied == 2 and result.refine_runs == 2
+    # resolve_candidates 1: the same tie is a rejection.
+    coarse = Relocalizer(sift, RelocalizerConfig(resolve_candidates=1)).relocalize(frame, CAMERA, prior, twin)
+    assert isinstance(coarse, Rejection) and coarse.reason == RejectReason.AMBIGUOUS
 
 
 def test_blank_frame_has_no_candidate(autzen, sift):
@@ -514,6 +542,7 @@ def test_dispatch_only_when_the_region_outgrows_a_crop(autzen, sift):
 @pytest.mark.parametrize(
     ("field", "value"),
     [("window_px", 10), ("search_frame_px", 16.5), ("ambiguity_ratio", 1.5), ("ambiguity_distance_m", 0.0),
+     ("resolve_candidates", 0),
      ("max_scale_ratio", 0.9), ("refine_candidates", 0), ("min_footprint_on_map", -0.1), ("max_search_gsd_ratio", 0.5),
      ("retry_frame_px", 16), ("retry_frame_px", 192.0), ("retry_frame_px", True),
      ("max_search_gsd_ratio", True)],
