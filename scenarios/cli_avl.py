@@ -42,6 +42,8 @@ def avl_bench(
     window_px: int = typer.Option(768, "--window-px", help="search window side, px"),
     retry_frame_px: int = typer.Option(192, "--retry-frame-px", min=0,
                                        help="no candidate -> search again with this frame long side (if larger; 0: never)"),
+    resolve_candidates: int = typer.Option(3, "--resolve-candidates", min=1,
+                                           help="places tied at the search GSD refined and compared at full resolution (1: reject the tie)"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
 ) -> None:
     """Hit rate within 5/10/30 m, RMSE@30, matches and time per frame per prior-offset band (paper Table 4 form)."""
@@ -55,7 +57,8 @@ def avl_bench(
                         max_tilt_deg=max_tilt, effects=effects, heading_sigma_deg=heading_sigma,
                         altitude_sigma_m=altitude_sigma, seed=seed, localizer=LocalizerConfig(max_crop_px=max_crop_px),
                         relocalizer=RelocalizerConfig(search_frame_px=search_frame_px, window_px=window_px,
-                                                      retry_frame_px=retry_frame_px or None))
+                                                      retry_frame_px=retry_frame_px or None,
+                                                      resolve_candidates=resolve_candidates))
         if plot_path is None and json_path is not None:
             plot_path = json_path.with_suffix(".png")
         report = run_avl_bench(map_name, names, cfg, frames_dir=frames_dir, litesam_weights=litesam_weights,

@@ -122,12 +122,14 @@ def test_cli_avl_bench(tmp_path):
     app.command("noop")(lambda: None)  # two commands: the name is needed, as under `orthonav`
     out = tmp_path / "cli.json"
     args = ["avl-bench", "--map", "vienna", "--matchers", "orb", "--frames", "1", "--bands", "near", "--json", str(out),
-            "--no-progress"]
+            "--no-progress", "--resolve-candidates", "1", "--retry-frame-px", "0"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     data = json.loads(out.read_text())
     assert "machine" in data and data["rows"][0]["matcher"] == "orb" and out.with_suffix(".png").is_file()
-    assert "hit@30" in result.output
+    assert "hit@30" in result.output and " tie " in result.output
+    reloc = data["settings"]["relocalizer"]
+    assert reloc["resolve_candidates"] == 1 and reloc["retry_frame_px"] is None
     bad = CliRunner().invoke(app, ["avl-bench", "--map", "vienna", "--bands", "extreme", "--no-progress"])
     assert bad.exit_code == 2 and "avl.bands" in bad.output
 
