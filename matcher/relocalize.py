@@ -38,12 +38,13 @@ coarse that the frame no longer matches it, so the region is searched instead:
    best is a tie the coarse scores cannot break: the places that tie (up to `resolve_candidates`)
    are each refined at full resolution (step 4) and compared there, with the same ratio on the
    refine's inliers; fixes within `ambiguity_distance_m` are one place. One place -> its fix;
-   two that still score alike, or none that refines -> AMBIGUOUS (a repeated texture, or nothing
-   distinctive: picking one would be a guess). The coarse scores are few and quantized (a
-   Vienna frame: 14 vs 12 coarse inliers, 317 vs 7 at full resolution; another over repeated
-   flower beds ranked the copy 64 m off first, 89 vs 84, and refined it to 80 inliers against
-   the true place's 455: the refine alone would have taken the copy). `resolve_candidates` 1
-   rejects a coarse tie as AMBIGUOUS outright (the cost of 2-3 full-resolution refines saved).
+   two that still score alike, none that refines, or a place the refine could not look at (off
+   the map, a matcher error) -> AMBIGUOUS (a repeated texture, or nothing distinctive: picking
+   one would be a guess). The coarse scores are few and quantized (avl-bench Vienna hard, seed 0,
+   frame 26: 14 vs 12 coarse inliers, 317 vs 7 at full resolution; seed 1, frame 2, over
+   repeated flower beds, ranked a copy 64 m off first, 89 vs 84, and its refine alone gives a
+   fix there with 80 inliers, against the true place's 455). `resolve_candidates` 1 rejects a
+   coarse tie as AMBIGUOUS outright (saving its up to 2 x resolve_candidates localize calls).
    NO_CANDIDATE is retried once: steps 1-3 again with a `retry_frame_px` (192) frame where that
    searches finer. LiteSAM's 128 px coarse pass is fast but keeps too little texture around
    clouds (Vienna hard band, sim's "harsh" preset: 54 % hits at 128 px, 96 % at 192 px, SIFT
@@ -58,8 +59,9 @@ coarse that the frame no longer matches it, so the region is searched instead:
    beds had its candidate 64 m out, and the refine found the true place, 0.9 m off): such a
    fix is followed once, the refine re-run centred where it landed, and taken only if the
    second fix is within the gate of the first (their covariances combined). If the refine is
-   rejected the next candidate is tried (up to `refine_candidates`). Every fix must pass the
-   Mahalanobis gate against the original prior.
+   rejected the next candidate is tried (up to `refine_candidates`; after a coarse tie the tied
+   places are the ones refined, step 3, and no other). Every fix must pass the Mahalanobis gate
+   against the original prior.
 
 The fix's covariance is the refine's (PnP Jacobian, inflated, floored); the search only picks
 where to look.
@@ -117,7 +119,7 @@ class RelocalizerConfig:
     ambiguity_ratio: float = 0.8  # second place scoring ≥ this fraction of the best -> AMBIGUOUS
     ambiguity_distance_m: float = 30.0  # candidates closer than this are the same place
     keep_candidates: int = 5  # candidates kept in the report (best first)
-    refine_candidates: int = 2  # candidates tried at full resolution before giving up
+    refine_candidates: int = 2  # candidates tried at full resolution before giving up (no tie; a tie: resolve_candidates)
     resolve_candidates: int = 3  # a coarse tie: its places refined and compared at full resolution (1: reject it)
     candidate_sigma_m: float = 5.0  # 1σ horizontal of the refine prior (floor; ≥ 3 search pixels)
     max_scale_ratio: float = 1.5  # window/frame scale of a candidate fit within [1/r, r]
@@ -196,7 +198,7 @@ class RelocalizationDetail:
     refine_runs: int = 0  # full-resolution localize calls of the refine (2 per candidate it followed)
     search_frame_px: int = 0  # the search frame's long side of the pass that decided (0: no pass ran)
     passes: int = 0  # search passes run (2 where the first found no candidate and `retry_frame_px` ran)
-    tied: int = 0  # coarse candidates that tied for first and were refined to break the tie (0: no tie)
+    tied: int = 0  # places tied at the search GSD that were refined to break the tie (0: none refined)
 
 
 @dataclass
@@ -467,38 +469,57 @@ class Relocalizer:
 
     def _resolve(self, frame, camera, prior: NavPrior, ortho, tied: list[Candidate],
                  grid: _Grid) -> tuple[Localization, int]:
-        """A coarse tie broken at full resolution: every tied place refined (`_refine_at`), fixes
+        """A coarse tie broken at full resolution: every tied place refined (`_refine_at`; a place
+        below `min_candidate_inliers` too: it is a rival, and its refine is the check), fixes
         within `ambiguity_distance_m` one place (the one with most inliers stands for it), the
-        best place taken unless a second scores ≥ `ambiguity_ratio` of its inliers. Returns the
-        winner's Localization, or one whose result is AMBIGUOUS, and the localize calls made."""
+        best place taken unless a second scores ≥ `ambiguity_ratio` of its inliers. A place whose
+        refine could not look (off the map, the matcher failed) is not ruled out: AMBIGUOUS. Returns
+        the winner's Localization (timings summed over every refine), or one whose result is
+        AMBIGUOUS, and the localize calls made."""
         cfg = self.config
-        sigma = max(cfg.candidate_sigma_m, 3.0 * grid.gsd)
-        fixes, runs, last = [], 0, None
+        sigma = self._refine_sigma(grid)
+        tried, runs = [], 0
         for cand in tied:
-            last, n = self._refine_at(frame, camera, prior, ortho, cand.position_ne, sigma)
+            loc, n = self._refine_at(frame, camera, prior, ortho, cand.position_ne, sigma)
+            tried.append((cand, loc))
             runs += n
-            if isinstance(last.result, AbsoluteFix):
-                fixes.append(last)
+        timings: dict[str, float] = {}
+        for _, loc in tried:
+            for k, v in loc.timings.items():
+                timings[k] = timings.get(k, 0.0) + v
         a, b = tied[0], tied[1]
         coarse = _alike("at the search GSD ", a.position_ne, a.score, b.position_ne, b.score, cfg.ambiguity_ratio)
+        unchecked = [(c, loc) for c, loc in tried if isinstance(loc.result, Rejection) and loc.result.reason in _UNCHECKED]
+        if unchecked:
+            c, loc = unchecked[0]
+            return _rejected(loc, RejectReason.AMBIGUOUS, f"{coarse}; the place at N {c.position_ne[0]:.0f} E "
+                                                          f"{c.position_ne[1]:.0f} m could not be checked at full "
+                                                          f"resolution ({loc.result.reason.value}: {loc.result.detail})",
+                             timings), runs
+        fixes = [loc for _, loc in tried if isinstance(loc.result, AbsoluteFix)]
         if not fixes:
-            return _rejected(last, RejectReason.AMBIGUOUS, f"{coarse}; none of the {len(tied)} refined at full resolution "
-                                                           f"(the last: {last.result.detail})", last.timings), runs
+            best = tried[0][1]
+            return _rejected(best, RejectReason.AMBIGUOUS, f"{coarse}; none of the {len(tied)} refined at full resolution "
+                                                           f"(the best: {best.result.detail})", timings), runs
         places = _merge(sorted(fixes, key=lambda loc: -loc.result.n_inliers), cfg.ambiguity_distance_m,
                         lambda loc: loc.result.position_ned[:2])
         if len(places) > 1 and places[1].result.n_inliers >= cfg.ambiguity_ratio * places[0].result.n_inliers:
             fa, fb = places[0].result, places[1].result
             fine = _alike("at full resolution ", fa.position_ned[:2], fa.n_inliers, fb.position_ned[:2], fb.n_inliers,
                           cfg.ambiguity_ratio)
-            return _rejected(places[0], RejectReason.AMBIGUOUS, f"{coarse}; {fine}", places[0].timings), runs
-        return places[0], runs
+            return _rejected(places[0], RejectReason.AMBIGUOUS, f"{coarse}; {fine}", timings), runs
+        return dataclasses.replace(places[0], timings=timings), runs
+
+    def _refine_sigma(self, grid: _Grid) -> float:
+        """The refine prior's 1σ: `candidate_sigma_m`, at least 3 search pixels."""
+        return max(self.config.candidate_sigma_m, 3.0 * grid.gsd)
 
     def _refine(self, frame, camera, prior: NavPrior, ortho, candidates: list[Candidate],
                 grid: _Grid) -> tuple[Localization, int]:
         """The normal localize path on a tight prior at each candidate, best first (followed
         once where it lands off the candidate, `_refine_at`); the first fix that passes the
         gate against the original prior wins. Also returns the localize calls made."""
-        sigma = max(self.config.candidate_sigma_m, 3.0 * grid.gsd)
+        sigma = self._refine_sigma(grid)
         first, runs = None, 0
         for cand in candidates[: self.config.refine_candidates]:
             if cand.score < self.config.min_candidate_inliers:
@@ -581,6 +602,9 @@ def _search_pass(m) -> tuple:
         raise ConfigError(f"{type(m).__name__}.search_point_error_px: expected a non-negative number of pixels, got {err!r}")
     return getattr(m, "search_match", m.match), float(err)
 
+
+# A tied place whose refine failed for these reasons was not looked at (so not ruled out).
+_UNCHECKED = (RejectReason.OFF_MAP, RejectReason.MATCHER_ERROR)
 
 # Trimmed windows are grown to whole multiples of this (LiteSAM matches whole 32 px blocks: a
 # ragged edge would lose up to 31 px of real map).

@@ -476,8 +476,8 @@ def format_table(report: dict) -> str:
     lines.append("hit@X: share of frames with a fix within X m (no fix = miss); wrong: fixes more than 30 m off; "
                  "t: wall time per frame; cpu: process CPU time per frame (all threads); "
                  "search: share of frames searched (the rest: one crop); retry: share searched again with the larger "
-                 "retry frame after no candidate; tie: share whose search found places that scored alike, refined "
-                 "to break the tie; windows: median search windows of those (of the last pass)")
+                 "retry frame after no candidate; tie: share whose search refined places that scored alike at the "
+                 "search GSD, the tie broken or not (none with resolve_candidates 1); windows: median search windows of those (of the last pass)")
     return "\n".join(lines)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -12,9 +13,8 @@ import pytest
 
 import matcher
 from matcher import Localizer, LocalizerConfig, NavPrior, Rejection
-from matcher.localizer import RejectReason
-from matcher.localizer import _Reject
-from matcher.relocalize import (Relocalizer, RelocalizerConfig, _box_meets_ellipse, _on_map_box, _similarity_inliers,
+from matcher.localizer import Localization, RejectReason, _Reject
+from matcher.relocalize import (Candidate, Relocalizer, RelocalizerConfig, _box_meets_ellipse, _on_map_box, _similarity_inliers,
                                 _trim_to_ellipse)
 from nav.camera import PinholeCamera, camera_pose, image_to_ground
 from nav.errors import ConfigError, MatcherError
@@ -481,7 +481,7 @@ def test_repeated_texture_is_ambiguous(autzen, sift):
     rej = result.result
     assert isinstance(rej, Rejection) and rej.reason == RejectReason.AMBIGUOUS, rej
     assert "at the search GSD two places" in rej.detail and "at full resolution two places 473 m apart score alike" in rej.detail
-    assert result.tied == 2 and result.refine_runs >= 2  # both places refined before giving up
+    assert result.tied == 2 and 2 <= result.refine_runs <= 4  # both places refined (each once, or twice: followed)
     a, b = result.candidates[:2]
     assert abs(abs(a.position_ne[1] - b.position_ne[1]) - shift_e) < 10.0
     # Without the full-resolution comparison the coarse tie is rejected as it stands, nothing refined.
@@ -507,6 +507,50 @@ def test_a_coarse_tie_is_broken_at_full_resolution(autzen, sift):
     # resolve_candidates 1: the same tie is a rejection.
     coarse = Relocalizer(sift, RelocalizerConfig(resolve_candidates=1)).relocalize(frame, CAMERA, prior, twin)
     assert isinstance(coarse, Rejection) and coarse.reason == RejectReason.AMBIGUOUS
+
+
+def _fix_at(ne, inliers):
+    fix = AbsoluteFix(1.0, np.array([ne[0], ne[1], -75.0]), np.diag([0.5, 0.5, 1.0]), 1.2, n_matches=inliers + 10,
+                      n_inliers=inliers)
+    return Localization(fix, {"match": 0.25})
+
+
+def _rejected_as(reason):
+    return Localization(Rejection(1.0, reason, f"{reason.value} here", 40, 7), {"match": 0.25})
+
+
+@pytest.mark.parametrize(
+    "refines, expect",
+    [
+        # the coarse ranking was wrong: the second place refines far better (seed-1 Vienna frame 2's pattern)
+        ([_fix_at((0, 64), 80), _fix_at((0, 0), 455)], (0.0, 0.0)),
+        # both refines land on one place: no tie left
+        ([_fix_at((0, 3), 295), _fix_at((0, 0), 282)], (0.0, 3.0)),
+        # the rival does not hold up at full resolution
+        ([_fix_at((0, 0), 317), _rejected_as(RejectReason.TOO_FEW_INLIERS)], (0.0, 0.0)),
+        ([_rejected_as(RejectReason.DEGENERATE_GEOMETRY), _fix_at((0, 300), 90)], (0.0, 300.0)),
+        # still alike at full resolution, none refines, a rival that could not be looked at: AMBIGUOUS
+        ([_fix_at((0, 0), 300), _fix_at((0, 400), 260)], "at full resolution two places 400 m apart score alike"),
+        ([_rejected_as(RejectReason.TOO_FEW_INLIERS), _rejected_as(RejectReason.TOO_FEW_MATCHES)],
+         "none of the 2 refined at full resolution (the best: too_few_inliers here)"),
+        ([_fix_at((0, 0), 400), _rejected_as(RejectReason.OFF_MAP)], "could not be checked at full resolution (off_map"),
+    ],
+)
+def test_the_tie_break_rule(sift, refines, expect):
+    """`_resolve` on two tied places with given full-resolution outcomes (the pipeline itself: the twin-map tests)."""
+    class Canned(Relocalizer):
+        def _refine_at(self, frame, camera, prior, ortho, position_ne, sigma):
+            return refines[int(position_ne[1] > 100)], 1
+
+    tied = [Candidate(np.array([0.0, 0.0]), 14, 30, 0, 0.0, 1.0), Candidate(np.array([0.0, 330.0]), 12, 20, 1, 0.0, 1.0)]
+    loc, runs = Canned(sift)._resolve(None, CAMERA, None, None, tied, SimpleNamespace(gsd=0.9))
+    assert runs == 2 and loc.timings["match"] == pytest.approx(0.5)  # both refines, their timings summed
+    if isinstance(expect, str):
+        assert isinstance(loc.result, Rejection) and loc.result.reason == RejectReason.AMBIGUOUS
+        assert loc.result.detail.startswith("at the search GSD two places 330 m apart score alike: 14 inliers")
+        assert expect in loc.result.detail, loc.result.detail
+    else:
+        assert isinstance(loc.result, AbsoluteFix) and tuple(loc.result.position_ned[:2]) == expect
 
 
 def test_blank_frame_has_no_candidate(autzen, sift):

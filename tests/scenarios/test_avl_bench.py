@@ -127,7 +127,8 @@ def test_cli_avl_bench(tmp_path):
     assert result.exit_code == 0, result.output
     data = json.loads(out.read_text())
     assert "machine" in data and data["rows"][0]["matcher"] == "orb" and out.with_suffix(".png").is_file()
-    assert "hit@30" in result.output and " tie " in result.output
+    header = next(line for line in result.output.splitlines() if line.startswith("matcher "))
+    assert "hit@30" in header and header.split()[-2:] == ["tie", "windows"]
     reloc = data["settings"]["relocalizer"]
     assert reloc["resolve_candidates"] == 1 and reloc["retry_frame_px"] is None
     bad = CliRunner().invoke(app, ["avl-bench", "--map", "vienna", "--bands", "extreme", "--no-progress"])
