@@ -116,7 +116,7 @@ class RelocalizerConfig:
     min_footprint_on_map: float = 0.25  # skip windows with less map than this share of a footprint
     max_windows: int = 400  # more -> SEARCH_TOO_LARGE (bounds the cost of a huge prior; per search pass)
     min_candidate_inliers: int = 12  # best window's fit inliers below this -> NO_CANDIDATE
-    ambiguity_ratio: float = 0.8  # second place scoring ≥ this fraction of the best -> AMBIGUOUS
+    ambiguity_ratio: float = 0.8  # second place scoring ≥ this fraction of the best: a tie (AMBIGUOUS if it holds at full resolution)
     ambiguity_distance_m: float = 30.0  # candidates closer than this are the same place
     keep_candidates: int = 5  # candidates kept in the report (best first)
     refine_candidates: int = 2  # candidates tried at full resolution before giving up (no tie; a tie: resolve_candidates)
