@@ -483,10 +483,7 @@ class Relocalizer:
             loc, n = self._refine_at(frame, camera, prior, ortho, cand.position_ne, sigma)
             tried.append((cand, loc))
             runs += n
-        timings: dict[str, float] = {}
-        for _, loc in tried:
-            for k, v in loc.timings.items():
-                timings[k] = timings.get(k, 0.0) + v
+        timings = _sum_timings(loc.timings for _, loc in tried)
         a, b = tied[0], tied[1]
         coarse = _alike("at the search GSD ", a.position_ne, a.score, b.position_ne, b.score, cfg.ambiguity_ratio)
         unchecked = [(c, loc) for c, loc in tried if isinstance(loc.result, Rejection) and loc.result.reason in _UNCHECKED]
@@ -552,7 +549,7 @@ class Relocalizer:
         if m <= gate:
             return loc, 1
         again = self.localizer.localize_detailed(frame, camera, _tight_prior(prior, loc.vehicle_position_ned[:2], sigma), ortho)
-        timings = {k: loc.timings.get(k, 0.0) + again.timings.get(k, 0.0) for k in {**loc.timings, **again.timings}}
+        timings = _sum_timings((loc.timings, again.timings))
         where = f"the refine landed {dist:.1f} m from the candidate ({m:.1f} σ); re-run centred there"
         second = again.result
         if not isinstance(second, AbsoluteFix):
@@ -571,6 +568,15 @@ def _tight_prior(prior: NavPrior, position_ne: np.ndarray, sigma: float) -> NavP
     """The refine's prior: σ `sigma` horizontally at `position_ne`, the prior's attitude and height."""
     return NavPrior(np.r_[np.asarray(position_ne, float)[:2], prior.position_ned[2]], prior.attitude,
                     np.diag([sigma**2, sigma**2, prior.cov_position[2, 2]]), prior.heading_sigma_rad, prior.ground_down)
+
+
+def _sum_timings(parts) -> dict[str, float]:
+    """Stage timings of several localize calls added stage by stage."""
+    out: dict[str, float] = {}
+    for timings in parts:
+        for k, v in timings.items():
+            out[k] = out.get(k, 0.0) + v
+    return out
 
 
 def _rejected(loc: Localization, reason: RejectReason, detail: str, timings: dict[str, float]) -> Localization:

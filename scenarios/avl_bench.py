@@ -305,12 +305,10 @@ def localize_all(m, name: str, frames: list[AvlFrame], priors: list[AvlPrior], o
         else:
             err_h = err_v = math.inf
             reason = str(r.reason.value)
+        s = res.search
+        search = (len(s.windows), s.refine_runs, s.passes, s.tied) if s is not None else (0, 0, 0, 0)
         out.append(FrameResult(name, p.band, p.frame, p.offset_m, BANDS[p.band][1], err_h, err_v, r.n_matches,
-                               r.n_inliers, seconds, cpu, reason, res.search is not None,
-                               len(res.search.windows) if res.search is not None else 0,
-                               res.search.refine_runs if res.search is not None else 0,
-                               res.search.passes if res.search is not None else 0,
-                               res.search.tied if res.search is not None else 0))
+                               r.n_inliers, seconds, cpu, reason, s is not None, *search))
         if on_step is not None:
             on_step()
     return out
@@ -477,7 +475,8 @@ def format_table(report: dict) -> str:
                  "t: wall time per frame; cpu: process CPU time per frame (all threads); "
                  "search: share of frames searched (the rest: one crop); retry: share searched again with the larger "
                  "retry frame after no candidate; tie: share whose search refined places that scored alike at the "
-                 "search GSD, the tie broken or not (none with resolve_candidates 1); windows: median search windows of those (of the last pass)")
+                 "search GSD, the tie broken or not (none with resolve_candidates 1); windows: median search windows "
+                 "of those (of the last pass)")
     return "\n".join(lines)
 
 
