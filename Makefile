@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test bench golden clean
+.PHONY: install demo test lint wheel-check bench docs golden clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -18,15 +18,27 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/orthonav demo --out runs/demo
 
-test: $(STAMP)
+test: lint $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q
+	.ci/wheel_check $(PY)
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+# Build the wheel, install it into a fresh venv outside the checkout, run the demo and the README example.
+wheel-check:
+	.ci/wheel_check $(PY)
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_sim.py --json runs/bench/bench_sim.json
+	$(BIN)/python -m benchmarks.bench_sim --json runs/bench/bench_sim.json
+
+# Regenerate docs/benchmarks, docs/scenarios.md, docs/training.md and README's figures from the results JSON.
+docs: $(STAMP)
+	$(BIN)/python -m benchmarks.make_docs
 
 # Re-record logs/flights/ (golden flights + metrics) after an intended estimator change.
 golden: $(STAMP)
-	$(BIN)/python -m scenarios.record_golden
+	$(BIN)/python -m orthonav.scenarios.record_golden
 
 clean:
 	rm -rf runs .pytest_cache

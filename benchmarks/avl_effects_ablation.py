@@ -5,7 +5,7 @@ The "harsh" preset broke LiteSAM's 128 px coarse search (Vienna hard band 54 % h
 this names the effect that did it, so the training mix (or the search frame) can be aimed at it.
 Same frames, priors and seeds as `orthonav avl-bench` (scenarios.avl_bench).
 
-    python benchmarks/avl_effects_ablation.py --map vienna --matchers litesam --no-retry --json runs/bench/ablation.json
+    python -m benchmarks.avl_effects_ablation --map vienna --matchers litesam --no-retry --json runs/bench/ablation.json
 """
 
 from __future__ import annotations
@@ -13,16 +13,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from benchmarks.machine import machine_info  # noqa: E402
-from matcher.relocalize import RelocalizerConfig  # noqa: E402
-from scenarios.avl_bench import AvlConfig, run_avl_bench  # noqa: E402
-from nav.errors import OrthonavError  # noqa: E402
-from sim.effects import EffectsConfig, effects_preset  # noqa: E402
+from benchmarks.machine import machine_info
+from orthonav.matcher.relocalize import RelocalizerConfig
+from orthonav.nav.errors import OrthonavError
+from orthonav.scenarios.avl_bench import AvlConfig, run_avl_bench
+from orthonav.sim.effects import EffectsConfig, effects_preset
 
 EFFECTS = [f.name for f in dataclasses.fields(EffectsConfig)]
 

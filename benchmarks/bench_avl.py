@@ -3,7 +3,7 @@ within 5/10/30 m, RMSE@30, matches and time per frame for priors off by 0–150 
 300–600 m (plus 0–50 m, the one-crop path), and time per frame against the search radius.
 The logic is scenarios.avl_bench (also `orthonav avl-bench`); this script adds the machine record.
 
-    python benchmarks/bench_avl.py --map autzen --matchers sift,orb --frames 50 --json runs/bench/bench_avl_autzen.json
+    python -m benchmarks.bench_avl --map autzen --matchers sift,orb --frames 50 --json runs/bench/bench_avl_autzen.json
 """
 
 from __future__ import annotations
@@ -12,10 +12,8 @@ import argparse
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from benchmarks.machine import machine_info  # noqa: E402
-from scenarios.avl_bench import AvlConfig, run_avl_bench, write_json  # noqa: E402
+from benchmarks.machine import machine_info
+from orthonav.scenarios.avl_bench import AvlConfig, run_avl_bench, write_json
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -7,26 +7,23 @@ recording on, and reports simulated seconds per wall second plus the wall time o
 dead_reckoning = the IMU+baro+heading twin, recording = MCAP). Target: >= 1.5x real time on
 2 cores with LiteSAM at 1 Hz and the IMU at 200 Hz.
 
-    python benchmarks/bench_closed_loop.py --json runs/bench/bench_closed_loop.json
-    python benchmarks/bench_closed_loop.py --cases litesam --set matcher.weights='"random"'
+    python -m benchmarks.bench_closed_loop --json runs/bench/bench_closed_loop.json
+    python -m benchmarks.bench_closed_loop --cases litesam --set matcher.weights='"random"'
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import gtsam  # noqa: F401  (imported so the machine record names its version)
+import jsbsim  # noqa: F401
 
-import gtsam  # noqa: E402,F401  (imported so the machine record names its version)
-import jsbsim  # noqa: E402,F401
-
-from benchmarks.machine import machine_info, write_json  # noqa: E402
-from scenarios.loader import load_scenario  # noqa: E402
-from scenarios.report import compute_metrics  # noqa: E402
-from scenarios.runner import STAGES, run  # noqa: E402
+from benchmarks.machine import machine_info, write_json
+from orthonav.scenarios.loader import load_scenario
+from orthonav.scenarios.report import compute_metrics
+from orthonav.scenarios.runner import STAGES, run
 
 TARGET_RTF = 1.5
 CASES = {  # case -> overrides on top of the scenario

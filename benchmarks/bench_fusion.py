@@ -8,7 +8,7 @@ reaches each size. iSAM2 keeps the whole graph (GTSAM's relinearization defaults
 relinearizes like the fixed-lag default, up to --eager-max); the fixed-lag smoother (lag
 10 s) keeps a bounded window, so its cost should stay flat. Target: fixed-lag < 5 ms at 1000 keyframes.
 
-    python benchmarks/bench_fusion.py --json runs/bench/bench_fusion.json [--sizes 100 1000 5000]
+    python -m benchmarks.bench_fusion --json runs/bench/bench_fusion.json [--sizes 100 1000 5000]
 """
 
 from __future__ import annotations
@@ -20,21 +20,16 @@ import time
 from importlib.metadata import version
 from pathlib import Path
 
+import gtsam  # noqa: F401  (imported so the machine record names it)
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests" / "nav"))  # the analytic test flight (synthetic_flight.py)
-
-import gtsam  # noqa: E402,F401  (imported so the machine record names it)
-from synthetic_flight import Flight, drawn_prior, fixes, imu_samples  # noqa: E402
-
-from benchmarks.machine import machine_info  # noqa: E402
-from nav.estimators.base import EstimatorConfig  # noqa: E402
-from nav.estimators.ekf import EkfEstimator  # noqa: E402
-from nav.estimators.gtsam_estimator import GtsamConfig, GtsamEstimator  # noqa: E402
-from nav.imu_model import imu_preset  # noqa: E402
-from nav.metrics import error_stats, nees  # noqa: E402
+from benchmarks.machine import machine_info
+from orthonav.nav.estimators.base import EstimatorConfig
+from orthonav.nav.estimators.ekf import EkfEstimator
+from orthonav.nav.estimators.gtsam_estimator import GtsamConfig, GtsamEstimator
+from orthonav.nav.imu_model import imu_preset
+from orthonav.nav.metrics import error_stats, nees
+from orthonav.nav.synthetic_flight import Flight, drawn_prior, fixes, imu_samples
 
 IMU_RATE, FIX_RATE, FIX_SIGMA, WINDOW = 100.0, 2.0, 3.0, 50
 ESTIMATORS = {

@@ -9,14 +9,13 @@ and skips the fine stage, so LiteSAM is also timed with L/4 coarse matches plant
 (`coarse_ids`), which is the cost a trained model pays. Target: litesam-opt bf16 at 384²
 ≤ 250 ms on 2 cores and faster than aliked-lightglue at the same size.
 
-    python benchmarks/bench_matcher.py --json runs/bench/bench_matcher.json
+    python -m benchmarks.bench_matcher --json runs/bench/bench_matcher.json
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -25,12 +24,10 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import matcher  # noqa: E402
-from benchmarks.machine import machine_info, write_json  # noqa: E402
-from matcher.litesam.inference import DEFAULT_WEIGHTS, LiteSAMMatcher, _bf16_supported  # noqa: E402
-from nav.maps import load_map  # noqa: E402
+from benchmarks.machine import machine_info, write_json
+from orthonav import matcher
+from orthonav.matcher.litesam.inference import DEFAULT_WEIGHTS, LiteSAMMatcher, bf16_supported
+from orthonav.nav.maps import load_map
 
 SIZES = (256, 384, 512)
 
@@ -112,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # bf16 only where the CPU has it (AVX512-BF16/AMX): elsewhere torch emulates it ~100x
     # slower than fp32, which says nothing about the model (the matcher refuses it there too).
-    bf16 = _bf16_supported(torch.device("cpu"))
+    bf16 = bf16_supported(torch.device("cpu"))
     precisions = ("fp32", "bf16") if bf16 else ("fp32",)
     dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
     peak = {prec: peak_matmul_gflops(dtypes[prec]) for prec in precisions}

@@ -1,7 +1,7 @@
 """Camera rendering benchmark: median ms per frame, flat (Autzen) and DEM (Vienna), with and
 without appearance effects, plus the effects alone.
 
-Run alone:  python benchmarks/bench_render.py --json runs/bench/bench_render.json
+Run alone:  python -m benchmarks.bench_render --json runs/bench/bench_render.json
 From benchmarks/bench_sim.py:  `run_render_bench(...)` returns the rows and `machine_info()`
 the machine record; `print_table(rows)` prints them.
 Target (foundation issue): <= 15 ms per 640x480 frame on 2 cores, flat ground, no effects.
@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,14 +18,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from nav.camera import PinholeCamera  # noqa: E402
-from nav.maps import load_map  # noqa: E402
-from nav.rotation import quat_from_euler  # noqa: E402
-from sim.camera import CameraConfig, CameraRenderer  # noqa: E402
-from sim.effects import EffectsConfig, effects_preset  # noqa: E402
-from benchmarks.machine import machine_info  # noqa: E402
+from benchmarks.machine import machine_info
+from orthonav.nav.camera import PinholeCamera
+from orthonav.nav.maps import load_map
+from orthonav.nav.rotation import quat_from_euler
+from orthonav.sim.camera import CameraConfig, CameraRenderer
+from orthonav.sim.effects import EffectsConfig, effects_preset
 
 # "All effects on": the harsh preset.
 FULL_EFFECTS = effects_preset("harsh")

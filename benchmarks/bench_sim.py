@@ -6,29 +6,24 @@ IMU (200 Hz), GPS (5 Hz), baro (20 Hz) and heading (10 Hz) sensors, for the fixe
 `render_ms_640x480`: median camera render time, with and without appearance effects.
 Targets on 2 cores: sim >= 100x real time, render <= 15 ms per frame.
 
-    python benchmarks/bench_sim.py --json runs/bench/bench_sim.json
+    python -m benchmarks.bench_sim --json runs/bench/bench_sim.json
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
-import numpy as np
+import jsbsim  # noqa: F401  (imported so the machine record names its version)
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import jsbsim  # noqa: E402,F401  (imported so the machine record names its version)
-
-from benchmarks.bench_render import print_table, run_render_bench  # noqa: E402
-from benchmarks.machine import machine_info  # noqa: E402
-from nav.maps import load_map  # noqa: E402
-from sim.flight import FlightSim  # noqa: E402
-from sim.routes import racetrack  # noqa: E402
-from sim.sensors import SensorSuite  # noqa: E402
+from benchmarks.bench_render import print_table, run_render_bench
+from benchmarks.machine import machine_info
+from orthonav.nav.maps import load_map
+from orthonav.sim.flight import FlightSim
+from orthonav.sim.routes import racetrack
+from orthonav.sim.sensors import SensorSuite
 
 VEHICLES = {
     # aircraft: (route, speed override)

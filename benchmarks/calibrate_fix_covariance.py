@@ -8,7 +8,7 @@ camera centre, is computed for the stated Σ = k P + f² I (P the PnP Jacobian c
 grid of inflation k and floor f, in 3-D (3 dof, 95 % χ² bound 7.81) and horizontally (2 dof,
 5.99). Consistent: mean NEES ≈ dof and at most 10 % of fixes beyond the 95 % bound.
 
-    python benchmarks/calibrate_fix_covariance.py --json runs/bench/fix_cov.json [--frames 30]
+    python -m benchmarks.calibrate_fix_covariance --json runs/bench/fix_cov.json [--frames 30]
 
 Result (seed 0; sift and orb 30 poses per map x effects = 120 frames, aliked-lightglue 6 = 24
 frames (CPU-bound); 2-core Xeon shared with other jobs, torch 1 thread). No fix was a gross
@@ -41,7 +41,7 @@ error shared along a stretch counts), τ = -dt / ln ρ₁ at dt = 1 s.
 - open-loop legs (`--tracks` per map and effects, `--track-frames` frames at 25 m/s and 1 Hz,
   alternately straight and a 180 m-radius turn, prior = truth + N(0, 0.3 m)): a diagnostic.
 
-    python benchmarks/calibrate_fix_covariance.py --matchers sift --correlation-only --tracks 8
+    python -m benchmarks.calibrate_fix_covariance --matchers sift --correlation-only --tracks 8
 
 Result (seed 0, 2-core machine shared with a training job; SIFT 4.8 min, ORB 2.6 min):
 
@@ -71,9 +71,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from benchmarks.machine import machine_info, write_json  # noqa: E402
+from benchmarks.machine import machine_info, write_json
 
 CHI2_95 = {2: 5.991, 3: 7.815}
 INFLATIONS = (0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
@@ -104,9 +102,9 @@ class FixSample:
 def _renderers(maps, effects, cam, seed: int):
     """(map name, map, effects preset, renderer) for every map x effects preset: the frames
     both calibrations localize come from these."""
-    from nav.maps import load_map
-    from sim.camera import CameraConfig, CameraRenderer
-    from sim.effects import effects_preset
+    from orthonav.nav.maps import load_map
+    from orthonav.sim.camera import CameraConfig, CameraRenderer
+    from orthonav.sim.effects import effects_preset
 
     for map_name in maps:
         ortho = load_map(map_name)
@@ -117,12 +115,12 @@ def _renderers(maps, effects, cam, seed: int):
 def collect(matcher_name: str, frames: int, seed: int, maps=MAPS, effects=EFFECTS, log=None) -> tuple[list[FixSample], int]:
     """Render `frames` poses per map and effects preset, localize them, return the fixes (with
     P recovered from the stated covariance of the current defaults) and the number of frames."""
-    import matcher
-    from matcher import Localizer, LocalizerConfig, NavPrior
-    from nav.camera import PinholeCamera
-    from nav.messages import AbsoluteFix
-    from nav.rng import rng_for
-    from nav.rotation import quat_from_euler
+    from orthonav import matcher
+    from orthonav.matcher import Localizer, LocalizerConfig, NavPrior
+    from orthonav.nav.camera import PinholeCamera
+    from orthonav.nav.messages import AbsoluteFix
+    from orthonav.nav.rng import rng_for
+    from orthonav.nav.rotation import quat_from_euler
 
     m = matcher.load(matcher_name)
     cfg = LocalizerConfig(fix_correlation_time_s=0.0)  # independent poses, not a sequence
@@ -163,12 +161,12 @@ def collect_sequences(matcher_name: str, tracks: int, frames: int, seed: int, ma
     turn), plus per-frame attitude jitter; each frame is localized around a closed-loop-like
     prior (truth + N(0, SEQ_PRIOR_SIGMA_M) per frame). Returns, per leg, each frame's error
     normalised per axis by the stated single-fix σ (None where there was no fix or a gross one)."""
-    import matcher
-    from matcher import Localizer, LocalizerConfig, NavPrior
-    from nav.camera import PinholeCamera
-    from nav.messages import AbsoluteFix
-    from nav.rng import rng_for
-    from nav.rotation import quat_from_euler
+    from orthonav import matcher
+    from orthonav.matcher import Localizer, LocalizerConfig, NavPrior
+    from orthonav.nav.camera import PinholeCamera
+    from orthonav.nav.messages import AbsoluteFix
+    from orthonav.nav.rng import rng_for
+    from orthonav.nav.rotation import quat_from_euler
 
     loc = Localizer(matcher.load(matcher_name), LocalizerConfig(fix_correlation_time_s=0.0))  # the raw σ
     cam = PinholeCamera()
@@ -248,8 +246,8 @@ def closed_loop_tracks(matcher_name: str, runs=CLOSED_LOOP_RUNS, log=None) -> li
     correlation off (the raw σ) and return, per run, the accepted fixes' errors vs the true
     camera centre normalised per axis by their stated σ, one slot per camera frame (None: no
     accepted fix). These are the errors the estimator actually fuses."""
-    from scenarios.loader import load_scenario
-    from scenarios.runner import run
+    from orthonav.scenarios.loader import load_scenario
+    from orthonav.scenarios.runner import run
 
     out = []
     for name, overrides in runs:
@@ -342,7 +340,7 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     torch.set_num_threads(a.threads)
-    from matcher.localizer import UNCALIBRATED_FIX_COV, LocalizerConfig
+    from orthonav.matcher.localizer import UNCALIBRATED_FIX_COV, LocalizerConfig
 
     log = lambda msg: print(msg, file=sys.stderr)  # noqa: E731
     rows, per_matcher = [], {}

@@ -2,7 +2,7 @@
 held-out orthophoto pairs (sim effects), the real WHU-CD cross-date pairs when present, and
 the localizer's success rate within 5 m on rendered frames. Same code as `orthonav eval-matcher`.
 
-    python benchmarks/eval_matcher.py --json runs/bench/eval_matcher.json [--pairs 100] [--threads 2]
+    python -m benchmarks.eval_matcher --json runs/bench/eval_matcher.json [--pairs 100] [--threads 2]
 """
 
 from __future__ import annotations
@@ -11,10 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from benchmarks.machine import machine_info, write_json  # noqa: E402
-from scenarios.matcher_eval import DEFAULT_MATCHERS, run_eval  # noqa: E402
+from benchmarks.machine import machine_info, write_json
+from orthonav.scenarios.matcher_eval import DEFAULT_MATCHERS, run_eval
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -38,13 +38,13 @@ from dataclasses import dataclass
 import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")  # must precede the mavutil import: ODOMETRY needs MAVLink 2
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
-from nav import messages as m  # noqa: E402
-from nav.errors import ConfigError, MeasurementError  # noqa: E402
-from nav.geo import LocalFrame  # noqa: E402
-from nav.rotation import euler_from_quat, quat_to_dcm  # noqa: E402
-from nav.validate import finite, non_negative, positive  # noqa: E402
+from orthonav.nav import messages as m
+from orthonav.nav.errors import ConfigError, MeasurementError
+from orthonav.nav.geo import LocalFrame
+from orthonav.nav.rotation import euler_from_quat, quat_to_dcm
+from orthonav.nav.validate import finite, non_negative, positive
 
 mavutil.set_dialect("ardupilotmega")  # re-reads MAVLINK20 in case mavutil was imported before us
 MAV = mavutil.mavlink

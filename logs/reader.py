@@ -12,9 +12,10 @@ from __future__ import annotations
 import json
 import struct
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import zstandard
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -23,10 +24,10 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from logs import schemas as s
-from nav import messages as m
-from nav.errors import LogError
-from nav.geo import LocalFrame
+from orthonav.logs import schemas as s
+from orthonav.nav import messages as m
+from orthonav.nav.errors import LogError
+from orthonav.nav.geo import LocalFrame
 
 # What a torn or damaged file raises inside the mcap stream reader.
 _DAMAGE = (McapError, struct.error, EOFError, ValueError, zstandard.ZstdError, UnicodeDecodeError,
@@ -53,7 +54,7 @@ class Flight:
     fixes: list[m.AbsoluteFix] = field(default_factory=list)
     estimates: list[m.NavEstimate] = field(default_factory=list)
     truth: list[m.TruthState] = field(default_factory=list)
-    rejections: list[s.Rejection] = field(default_factory=list)
+    rejections: list[s.RejectionRecord] = field(default_factory=list)
     events: list[s.Event] = field(default_factory=list)
     statuses: list[s.StatusRecord] = field(default_factory=list)
     timeline: list[Any] = field(default_factory=list)
@@ -77,7 +78,7 @@ class Flight:
 _LIST_OF = {
     m.ImuSample: "imu", m.GpsFix: "gps", m.BaroSample: "baro", m.HeadingSample: "heading",
     m.CameraFrame: "camera", m.AbsoluteFix: "fixes", m.NavEstimate: "estimates", m.TruthState: "truth",
-    s.Rejection: "rejections", s.Event: "events", s.StatusRecord: "statuses",
+    s.RejectionRecord: "rejections", s.Event: "events", s.StatusRecord: "statuses",
 }
 _RECORD_TYPES = {**s.NAV_TYPES, **{name: cls for name, (cls, _) in s.LOG_RECORDS.items()}}
 

@@ -41,10 +41,10 @@ from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf.timestamp_pb2 import Timestamp
 
-from nav import messages as m
-from nav.errors import LogError, MeasurementError
-from nav.geo import LocalFrame
-from nav.rotation import euler_from_quat
+from orthonav.nav import messages as m
+from orthonav.nav.errors import LogError, MeasurementError
+from orthonav.nav.geo import LocalFrame
+from orthonav.nav.rotation import euler_from_quat
 
 FORMAT_NAME = "orthonav-mcap"
 FORMAT_VERSION = "1"
@@ -101,8 +101,10 @@ _CAMERA_SPECIAL = ("image", "valid")
 
 # --------------------------------------------------------------------------- log records
 @dataclass(frozen=True)
-class Rejection:
-    """A fix (or measurement) the pipeline refused, with why."""
+class RejectionRecord:
+    """A fix (or measurement) the pipeline refused, with why.
+
+    Recorded under the name `Rejection` (schema `orthonav.Rejection`, see `record_name`)."""
 
     t: float
     reason: str
@@ -128,11 +130,22 @@ class StatusRecord:
     detail: dict = field(default_factory=dict)
 
 
+# The name each log record is recorded under (schema `orthonav.<name>`) -> its type and topic.
+# The names are those of the recorded flights, whatever the Python classes are called now.
 LOG_RECORDS: dict[str, tuple[type, str]] = {
-    "Rejection": (Rejection, TOPIC_REJECTIONS),
+    "Rejection": (RejectionRecord, TOPIC_REJECTIONS),
     "Event": (Event, TOPIC_EVENTS),
     "StatusRecord": (StatusRecord, TOPIC_STATUS),
 }
+_LOG_RECORD_NAMES = {cls: name for name, (cls, _) in LOG_RECORDS.items()}
+
+
+def record_name(cls: type) -> str:
+    """The name a nav message or log record type is recorded under (its schema
+    `orthonav.<name>`, the paths in record errors): a log record's LOG_RECORDS key, so that a
+    renamed class (RejectionRecord, recorded as `Rejection`) still writes and reads the
+    recorded flights; a nav message's class name."""
+    return _LOG_RECORD_NAMES.get(cls, cls.__name__)
 
 
 # --------------------------------------------------------------------------- time
@@ -177,7 +190,7 @@ def dumps(record: dict, where: str) -> bytes:
 
 def to_record(msg: Any) -> dict:
     """Lossless JSON record of a nav message or log record (a CameraFrame without its pixels)."""
-    name = type(msg).__name__
+    name = record_name(type(msg))
     skip = _CAMERA_SPECIAL if name == "CameraFrame" else ()
     return {f.name: jsonable(getattr(msg, f.name), f"{name}.{f.name}")
             for f in dataclasses.fields(msg) if f.name not in skip}
@@ -188,16 +201,16 @@ def from_record(cls: type, record: dict, where: str, **extra: Any) -> Any:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(record) - names
     if unknown:
-        raise LogError(f"{where}: {cls.__name__} record has unknown fields {sorted(unknown)} "
+        raise LogError(f"{where}: {record_name(cls)} record has unknown fields {sorted(unknown)} "
                        f"(written by a newer orthonav?)")
     try:
         return cls(**record, **extra)
     except (TypeError, ValueError, MeasurementError) as exc:
-        raise LogError(f"{where}: cannot rebuild a {cls.__name__}: {exc}") from exc
+        raise LogError(f"{where}: cannot rebuild a {record_name(cls)}: {exc}") from exc
 
 
 def _json_type(cls: type, name: str, hint: Any) -> dict:
-    shape = _ARRAY_SHAPES.get(cls.__name__, {}).get(name)
+    shape = _ARRAY_SHAPES.get(record_name(cls), {}).get(name)
     if shape is not None:
         item: dict = {"type": "number"}
         for n in reversed(shape):
@@ -222,7 +235,7 @@ def json_schema(cls: type, extra_properties: dict | None = None) -> bytes:
     skip = _CAMERA_SPECIAL if cls is m.CameraFrame else ()
     props = {f.name: _json_type(cls, f.name, hints.get(f.name)) for f in dataclasses.fields(cls) if f.name not in skip}
     props.update(extra_properties or {})
-    schema = {"title": SCHEMA_PREFIX + cls.__name__, "type": "object", "properties": props,
+    schema = {"title": SCHEMA_PREFIX + record_name(cls), "type": "object", "properties": props,
               "description": (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""}
     return json.dumps(schema).encode()
 

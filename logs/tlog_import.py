@@ -43,12 +43,12 @@ import numpy as np
 from pymavlink import DFReader
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from logs.recorder import Recorder, file_checksum
-from nav import messages as m
-from nav.errors import ConfigError, LogError
-from nav.geo import LocalFrame
-from nav.rotation import wrap_angle
-from nav.validate import finite, positive
+from orthonav.logs.recorder import Recorder, file_checksum
+from orthonav.nav import messages as m
+from orthonav.nav.errors import ConfigError, LogError
+from orthonav.nav.geo import LocalFrame
+from orthonav.nav.rotation import wrap_angle
+from orthonav.nav.validate import finite, positive
 
 MG = 9.80665e-3          # m/s² per milli-g
 ISA_P0_PA = 101325.0

@@ -13,9 +13,9 @@ import importlib
 import inspect
 from dataclasses import dataclass, field
 
-from matcher.base import Matcher, Matches
-from matcher.localizer import Localizer, LocalizerConfig, NavPrior, Rejection
-from nav.errors import MatcherError
+from orthonav.matcher.base import Matcher, Matches
+from orthonav.matcher.localizer import FixRejection, Localizer, LocalizerConfig, NavPrior
+from orthonav.nav.errors import MatcherError
 
 
 @dataclass(frozen=True)
@@ -26,11 +26,11 @@ class _Entry:
 
 
 _REGISTRY: dict[str, _Entry] = {
-    "litesam": _Entry("matcher.litesam", "LiteSAMMatcher", {"mode": "full"}),
-    "litesam-opt": _Entry("matcher.litesam", "LiteSAMMatcher", {"mode": "opt"}),
-    "sift": _Entry("matcher.baselines", "SiftMatcher"),
-    "orb": _Entry("matcher.baselines", "OrbMatcher"),
-    "aliked-lightglue": _Entry("matcher.aliked", "AlikedLightGlueMatcher"),
+    "litesam": _Entry("orthonav.matcher.litesam", "LiteSAMMatcher", {"mode": "full"}),
+    "litesam-opt": _Entry("orthonav.matcher.litesam", "LiteSAMMatcher", {"mode": "opt"}),
+    "sift": _Entry("orthonav.matcher.baselines", "SiftMatcher"),
+    "orb": _Entry("orthonav.matcher.baselines", "OrbMatcher"),
+    "aliked-lightglue": _Entry("orthonav.matcher.aliked", "AlikedLightGlueMatcher"),
 }
 
 
@@ -78,4 +78,4 @@ def load(name: str, **opts) -> Matcher:
     return cls(**entry.fixed, **opts)
 
 
-__all__ = ["Localizer", "LocalizerConfig", "Matcher", "Matches", "NavPrior", "Rejection", "available", "load", "options"]
+__all__ = ["FixRejection", "Localizer", "LocalizerConfig", "Matcher", "Matches", "NavPrior", "available", "load", "options"]

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nav.errors import MatcherError
+from orthonav.nav.errors import MatcherError
 
 MIN_IMAGE_SIDE = 16  # smaller images carry no usable features and break pyramid-based detectors
 
@@ -56,15 +56,15 @@ class Matches:
         return len(self.kpts0)
 
     @classmethod
-    def empty(cls) -> "Matches":
+    def empty(cls) -> Matches:
         return cls(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
 
     @classmethod
-    def from_cv_points(cls, pts0, pts1, conf) -> "Matches":
+    def from_cv_points(cls, pts0, pts1, conf) -> Matches:
         """Build from OpenCV-convention points (pixel centres at integers)."""
         return cls(np.asarray(pts0, np.float64).reshape(-1, 2) + 0.5, np.asarray(pts1, np.float64).reshape(-1, 2) + 0.5, conf)
 
-    def top(self, k: int) -> "Matches":
+    def top(self, k: int) -> Matches:
         """The `k` most confident matches (all if fewer)."""
         if len(self) <= k:
             return self

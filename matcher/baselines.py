@@ -11,8 +11,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from matcher.base import Matcher, Matches
-from nav.errors import MatcherError
+from orthonav.matcher.base import Matcher, Matches
+from orthonav.nav.errors import MatcherError
 
 
 def _check_options(name: str, ratio: float, max_keypoints: int) -> tuple[float, int]:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from nav.errors import MatcherError
+from orthonav.nav.errors import MatcherError
 
 MAX_LINES = 150  # a readable picture; the counts are in the fix's quality fields
 

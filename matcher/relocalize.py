@@ -4,7 +4,7 @@ The first fix after a take-off without GPS, or the first after a long outage, co
 prior whose 3σ is hundreds of metres. One crop covering that region would have to be so
 coarse that the frame no longer matches it, so the region is searched instead:
 
-1. Windows. The prior footprint (`Localizer.footprint`: the frame's corners on the ground,
+1. Windows. The prior footprint (`CropLocalizer.footprint`: the frame's corners on the ground,
    widened by ±nσ of heading) fixes the window orientation (image-up along the frame's) and
    the search GSD: the frame is shrunk so its long side is `search_frame_px` (default: the
    matcher's own, `Matcher.search_frame_px`: 192 px for keypoint matchers, which need the
@@ -52,16 +52,16 @@ coarse that the frame no longer matches it, so the region is searched instead:
    pay (~2.25x the window pixels of the first pass on top of it). AMBIGUOUS is never retried
    (a finer look at a repeated texture is still two places).
 4. Refine. The best candidate becomes a tight prior (σ `candidate_sigma_m`, the prior's
-   attitude and height) and goes through the normal `Localizer` pipeline at full resolution
-   (crop centred on the candidate, match, homography, PnP, covariance). Its crop holds the
-   footprint ± (search_sigma·σ + crop margin), so the full-resolution match can land away from
-   the candidate (a coarse fit on a few cells was off: a Vienna frame over repeated flower
-   beds had its candidate 64 m out, and the refine found the true place, 0.9 m off): such a
-   fix is followed once, the refine re-run centred where it landed, and taken only if the
-   second fix is within the gate of the first (their covariances combined). If the refine is
-   rejected the next candidate is tried (up to `refine_candidates`; after a coarse tie the tied
-   places are the ones refined, step 3, and no other). Every fix must pass the Mahalanobis gate
-   against the original prior.
+   attitude and height) and goes through the one-crop pipeline (`CropLocalizer`) at full
+   resolution (crop centred on the candidate, match, homography, PnP, covariance). Its crop
+   holds the footprint ± (search_sigma·σ + crop margin), so the full-resolution match can land
+   away from the candidate (a coarse fit on a few cells was off: a Vienna frame over repeated
+   flower beds had its candidate 64 m out, and the refine found the true place, 0.9 m off):
+   such a fix is followed once, the refine re-run centred where it landed, and taken only if
+   the second fix is within the gate of the first (their covariances combined). If the refine
+   is rejected the next candidate is tried (up to `refine_candidates`; after a coarse tie the
+   tied places are the ones refined, step 3, and no other). Every fix must pass the Mahalanobis
+   gate against the original prior.
 
 The fix's covariance is the refine's (PnP Jacobian, inflated, floored); the search only picks
 where to look.
@@ -77,32 +77,32 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from matcher.base import Matcher
-from matcher.localizer import (
+from orthonav.matcher.base import Matcher
+from orthonav.matcher.crop_localizer import (
+    CropLocalizer,
+    FixRejection,
     Footprint,
     Localization,
-    Localizer,
     LocalizerConfig,
     NavPrior,
-    Rejection,
+    Reject,
     RejectReason,
-    _check_inputs,
-    _check_prior_inputs,
-    _Reject,
-    _resample,
-    _timed,
-    _Trace,
-    _usable_matches,
+    Trace,
+    check_inputs,
+    check_prior_inputs,
     ground_down_near,
     mahalanobis,
     outside_gate,
     prior_mahalanobis,
+    resample,
+    timed,
+    usable_matches,
 )
-from nav.camera import PinholeCamera, camera_pose, image_to_ground
-from nav.errors import ConfigError
-from nav.messages import AbsoluteFix, CameraFrame
-from nav.orthomap import OrthoMap
-from nav.validate import positive
+from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.messages import AbsoluteFix, CameraFrame
+from orthonav.nav.orthomap import OrthoMap
+from orthonav.nav.validate import positive
 
 
 @dataclass(frozen=True)
@@ -187,7 +187,7 @@ class RelocalizationDetail:
     windows, candidates and GSD are those of the last search pass whose windows were laid out
     (`passes`: 2 after a retry with the larger `retry_frame_px` frame), timings summed over the passes."""
 
-    result: AbsoluteFix | Rejection
+    result: AbsoluteFix | FixRejection
     localization: Localization
     windows: list[SearchWindow]
     n_skipped: int
@@ -238,43 +238,43 @@ class Relocalizer:
         if localizer_config is not None and not isinstance(localizer_config, LocalizerConfig):
             raise ConfigError(f"relocalizer.localizer_config: expected a LocalizerConfig, got {type(localizer_config).__name__}")
         self.config = config or RelocalizerConfig()
-        # The refine must never search again: its prior is the candidate, a few metres wide.
-        # A search is one attempt, not a step of the frame sequence: the Localizer that dispatched
-        # here applies the time-correlation factor to what comes back, so the refine does not.
-        # Its own gate would be against the candidate's tight prior, which is only where to
-        # look: it is off, and the refine gates against the search's prior itself (`_refine_at`).
-        self.localizer = Localizer(matcher, dataclasses.replace(localizer_config or LocalizerConfig(), relocalize=False,
-                                                                fix_correlation_time_s=0.0), gate_prior=False)
+        # The refine is the one-crop pipeline: it must never search again (its prior is the
+        # candidate, a few metres wide), and a search is one attempt, not a step of the frame
+        # sequence: the Localizer that dispatched here applies the time-correlation factor to
+        # what comes back, so the refine does not. Its own gate would be against the candidate's
+        # tight prior, which is only where to look: it is off, and the refine gates against the
+        # search's prior itself (`_refine_at`).
+        self.localizer = CropLocalizer(matcher, localizer_config, gate_prior=False)
         self.matcher = self.localizer.matcher
 
-    def relocalize(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> AbsoluteFix | Rejection:
+    def relocalize(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> AbsoluteFix | FixRejection:
         """A fix for `frame` anywhere in the prior's ±nσ region, or why there is none."""
         return self.relocalize_detailed(frame, camera, prior, ortho).result
 
     def relocalize_detailed(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> RelocalizationDetail:
         """`relocalize` with the windows, candidates, refine diagnostics and timings."""
-        _check_inputs(frame, camera, prior, ortho)
+        check_inputs(frame, camera, prior, ortho)
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
         st, refine, runs = _SearchState(), None, 0
         try:
             self._search(frame, camera, prior, ortho, timings, st)
             tie = len(st.tied) > 1
-            with _timed(timings, "refine"):
+            with timed(timings, "refine"):
                 if tie:
                     refine, runs = self._resolve(frame, camera, prior, ortho, st.tied, st.grid)
                 else:
                     refine, runs = self._refine(frame, camera, prior, ortho, st.candidates, st.grid)
             result = refine.result
-            if isinstance(result, Rejection):
-                raise _Reject(result.reason, result.detail if tie else f"refining the best candidate: {result.detail}")
-        except _Reject as rej:
+            if isinstance(result, FixRejection):
+                raise Reject(result.reason, result.detail if tie else f"refining the best candidate: {result.detail}")
+        except Reject as rej:
             best = st.candidates[0] if st.candidates else None
-            result = Rejection(frame.t, rej.reason, rej.detail, best.n_matches if best else 0, best.score if best else 0)
+            result = FixRejection(frame.t, rej.reason, rej.detail, best.n_matches if best else 0, best.score if best else 0)
         timings["total"] = time.perf_counter() - t0
         if refine is not None:
             timings.update({f"refine_{k}": v for k, v in refine.timings.items()})
-        if isinstance(result, Rejection):
+        if isinstance(result, FixRejection):
             result = dataclasses.replace(result, timings=dict(timings))
         grid = st.grid
         detail = RelocalizationDetail(
@@ -291,11 +291,11 @@ class Relocalizer:
         matching; a pass that finds no candidate is followed by the `retry_frame_px` grid's).
         Raises OrthonavError on bad arguments; a prior that cannot be searched (off the map,
         degenerate geometry, too many windows) gives no windows."""
-        _check_prior_inputs(camera, prior, ortho)
+        check_prior_inputs(camera, prior, ortho)
         try:
             grid = self.grid(camera, prior, ortho)
             windows = self._windows(grid, ortho)
-        except _Reject:
+        except Reject:
             return [], 0
         return windows, grid.n_cells - len(windows)
 
@@ -305,31 +305,31 @@ class Relocalizer:
         """The search passes: windows, scores, candidate checks; a pass that finds no candidate
         is followed by one with the larger `retry_frame_px` frame (a finer search GSD: around
         clouds a 128 px frame keeps too little texture for LiteSAM's coarse level).
-        Fills `st` (the last pass whose windows were laid), adds to `timings`; raises _Reject."""
+        Fills `st` (the last pass whose windows were laid), adds to `timings`; raises Reject."""
         sizes, first_rej = self._frame_sizes(), None
         for frame_px in sizes:
-            with _timed(timings, "search_windows"):
+            with timed(timings, "search_windows"):
                 try:
                     grid = self.grid(camera, prior, ortho, frame_px)
                     if first_rej is not None and grid.gsd >= st.grid.gsd * (1.0 - 1e-9):
                         raise first_rej  # the same GSD as the first pass (already the map's or the frame's)
                     windows = self._windows(grid, ortho)
-                except (_Reject, ConfigError) as exc:
+                except (Reject, ConfigError) as exc:
                     if first_rej is None or exc is first_rej:
                         raise
                     # The region was searched and nothing found: a retry that cannot be laid out
                     # (too many windows at the finer GSD, windows over 8192 px) changes nothing.
-                    raise _Reject(first_rej.reason, f"{first_rej.detail}; the {frame_px} px retry was not run: {exc}") from None
+                    raise Reject(first_rej.reason, f"{first_rej.detail}; the {frame_px} px retry was not run: {exc}") from None
             st.grid, st.windows, st.candidates, st.passes, st.frame_px = grid, windows, [], st.passes + 1, frame_px
             try:
-                with _timed(timings, "search_match"):
+                with timed(timings, "search_match"):
                     st.candidates = _merge(self._score(frame, grid, windows, prior, ortho), self.config.ambiguity_distance_m)
                 st.tied = self._check_candidates(st.candidates)
                 return
-            except _Reject as rej:
+            except Reject as rej:
                 if first_rej is not None:
-                    raise _Reject(rej.reason, f"{first_rej.detail} with a {sizes[0]} px search frame; "
-                                              f"with {frame_px} px: {rej.detail}") from None
+                    raise Reject(rej.reason, f"{first_rej.detail} with a {sizes[0]} px search frame; "
+                                             f"with {frame_px} px: {rej.detail}") from None
                 if rej.reason is not RejectReason.NO_CANDIDATE:
                     raise
                 first_rej = rej
@@ -364,8 +364,8 @@ class Relocalizer:
         half = k * np.sqrt(np.maximum(np.diag(cov), 0.0))
         n = np.ceil(np.maximum(half - core / 2, 0.0) / core).astype(int)
         if np.prod(2 * n + 1) > 50 * cfg.max_windows:
-            raise _Reject(RejectReason.SEARCH_TOO_LARGE, f"the prior's ±{k:g}σ region ({2 * half[0]:.0f} x {2 * half[1]:.0f} m) "
-                                                         f"spans {int(np.prod(2 * n + 1))} grid cells (max_windows {cfg.max_windows})")
+            raise Reject(RejectReason.SEARCH_TOO_LARGE, f"the prior's ±{k:g}σ region ({2 * half[0]:.0f} x {2 * half[1]:.0f} m) "
+                                                        f"spans {int(np.prod(2 * n + 1))} grid cells (max_windows {cfg.max_windows})")
         ii, jj = np.meshgrid(np.arange(-n[0], n[0] + 1), np.arange(-n[1], n[1] + 1), indexing="ij")
         centers = np.c_[ii.ravel(), jj.ravel()] * core
         keep = np.array([_box_meets_ellipse(c, core / 2, cov, k) for c in centers])
@@ -401,11 +401,11 @@ class Relocalizer:
                 windows.append(SearchWindow(center, foot.heading, grid.gsd, (w, h), min(on_map, 1.0), 4.0 * float(np.prod(half))))
         if not windows:
             n0, n1, e0, e1 = ortho.bounds_ne
-            raise _Reject(RejectReason.OFF_MAP, f"the prior's ±{self.localizer.config.search_sigma:g}σ region does not "
-                                                f"reach the map {ortho.name!r} (N {n0:.0f}..{n1:.0f}, E {e0:.0f}..{e1:.0f} m)")
+            raise Reject(RejectReason.OFF_MAP, f"the prior's ±{self.localizer.config.search_sigma:g}σ region does not "
+                                               f"reach the map {ortho.name!r} (N {n0:.0f}..{n1:.0f}, E {e0:.0f}..{e1:.0f} m)")
         if len(windows) > cfg.max_windows:
-            raise _Reject(RejectReason.SEARCH_TOO_LARGE,
-                          f"the prior's region needs {len(windows)} search windows on the map (max_windows {cfg.max_windows})")
+            raise Reject(RejectReason.SEARCH_TOO_LARGE,
+                         f"the prior's region needs {len(windows)} search windows on the map (max_windows {cfg.max_windows})")
         return windows
 
     def _score(self, frame: CameraFrame, grid: _Grid, windows: list[SearchWindow], prior: NavPrior,
@@ -414,7 +414,7 @@ class Relocalizer:
         cut from the map just before it is matched: one crop in memory at a time)."""
         cfg, loc = self.config, self.localizer
         scale = min(1.0, grid.foot.frame_gsd / grid.gsd)
-        small = _resample(frame.gray, scale)
+        small = resample(frame.gray, scale)
         h, w = frame.gray.shape
         centre_small = np.array([w / 2.0, h / 2.0]) * scale
         max_rot = math.degrees(loc.config.search_sigma * prior.heading_sigma_rad) + cfg.rotation_margin_deg
@@ -429,7 +429,7 @@ class Relocalizer:
             except Exception as exc:  # one failing window must not end the search
                 errors.append(f"{loc.matcher_name}: {type(exc).__name__}: {exc}")
                 continue
-            pts_frame, pts_crop = _usable_matches(matches, small.shape, scale, frame.valid, crop.valid[r0:r1, c0:c1])
+            pts_frame, pts_crop = usable_matches(matches, small.shape, scale, frame.valid, crop.valid[r0:r1, c0:c1])
             pts_crop = pts_crop + np.array([c0, r0], float)
             if len(pts_frame) < loc.config.min_matches:
                 continue
@@ -437,8 +437,8 @@ class Relocalizer:
                 if coarse > 0:
                     hom, inliers = _similarity_inliers(pts_frame * scale, pts_crop, threshold, loc.config.min_inliers)
                 else:
-                    hom, inliers = loc._homography_inliers(pts_frame * scale, pts_crop, _Trace(n_matches=len(pts_frame)), threshold)
-            except _Reject:
+                    hom, inliers = loc.homography_inliers(pts_frame * scale, pts_crop, Trace(n_matches=len(pts_frame)), threshold)
+            except Reject:
                 continue
             a = hom[:2, :2] / hom[2, 2]
             rot = math.degrees(math.atan2(a[1, 0] - a[0, 1], a[0, 0] + a[1, 1]))
@@ -450,21 +450,21 @@ class Relocalizer:
             position = prior.position_ned[:2] + centre_ne - grid.centre_ground_ne
             out.append(Candidate(position, int(inliers.sum()), len(pts_frame), i, rot, s))
         if errors and len(errors) == len(windows):
-            raise _Reject(RejectReason.MATCHER_ERROR, f"every search window failed: {errors[0]}")
+            raise Reject(RejectReason.MATCHER_ERROR, f"every search window failed: {errors[0]}")
         return sorted(out, key=lambda c: (-c.score, -c.n_matches, c.window))
 
     def _check_candidates(self, candidates: list[Candidate]) -> list[Candidate]:
         """The places tied for first (score ≥ `ambiguity_ratio` of the best; at most
-        `resolve_candidates`), the best alone where none ties. Raises _Reject: NO_CANDIDATE, or
+        `resolve_candidates`), the best alone where none ties. Raises Reject: NO_CANDIDATE, or
         AMBIGUOUS for a tie where `resolve_candidates` is 1."""
         cfg = self.config
         if not candidates or candidates[0].score < cfg.min_candidate_inliers:
             best = f"best {candidates[0].score} inliers" if candidates else "no plausible fit in any window"
-            raise _Reject(RejectReason.NO_CANDIDATE, f"no search window matched confidently ({best}; need {cfg.min_candidate_inliers})")
+            raise Reject(RejectReason.NO_CANDIDATE, f"no search window matched confidently ({best}; need {cfg.min_candidate_inliers})")
         tied = [c for c in candidates if c.score >= cfg.ambiguity_ratio * candidates[0].score]
         if len(tied) > 1 and cfg.resolve_candidates == 1:
-            raise _Reject(RejectReason.AMBIGUOUS, _alike("", tied[0].position_ne, tied[0].score, tied[1].position_ne,
-                                                         tied[1].score, cfg.ambiguity_ratio))
+            raise Reject(RejectReason.AMBIGUOUS, _alike("", tied[0].position_ne, tied[0].score, tied[1].position_ne,
+                                                        tied[1].score, cfg.ambiguity_ratio))
         return tied[: cfg.resolve_candidates]
 
     def _resolve(self, frame, camera, prior: NavPrior, ortho, tied: list[Candidate],
@@ -486,7 +486,7 @@ class Relocalizer:
         timings = _sum_timings(loc.timings for _, loc in tried)
         a, b = tied[0], tied[1]
         coarse = _alike("at the search GSD ", a.position_ne, a.score, b.position_ne, b.score, cfg.ambiguity_ratio)
-        unchecked = [(c, loc) for c, loc in tried if isinstance(loc.result, Rejection) and loc.result.reason in _UNCHECKED]
+        unchecked = [(c, loc) for c, loc in tried if isinstance(loc.result, FixRejection) and loc.result.reason in _UNCHECKED]
         if unchecked:
             c, loc = unchecked[0]
             return _rejected(loc, RejectReason.AMBIGUOUS, f"{coarse}; the place at N {c.position_ne[0]:.0f} E "
@@ -582,7 +582,7 @@ def _sum_timings(parts) -> dict[str, float]:
 def _rejected(loc: Localization, reason: RejectReason, detail: str, timings: dict[str, float]) -> Localization:
     """`loc` with its result replaced by a rejection (its matches and inliers kept) and `timings`."""
     r = loc.result
-    return dataclasses.replace(loc, result=Rejection(r.t, reason, detail, r.n_matches, r.n_inliers, dict(timings)),
+    return dataclasses.replace(loc, result=FixRejection(r.t, reason, detail, r.n_matches, r.n_inliers, dict(timings)),
                                timings=dict(timings))
 
 
@@ -639,11 +639,11 @@ def _similarity_inliers(pts_small: np.ndarray, pts_crop: np.ndarray, threshold_p
     coarse search points: quantized to a cell of a ~128 px frame, they cannot resolve
     perspective, and a homography's 8 DOF then fit distorted consensus (an AVL frame whose true
     window had 48 homography inliers at scale 1.2 x 2.0, dropped, and no other candidate).
-    Raises _Reject."""
+    Raises Reject."""
     a, mask = cv2.estimateAffinePartial2D(pts_small, pts_crop, method=cv2.RANSAC, ransacReprojThreshold=threshold_px,
                                           maxIters=10000, confidence=0.9999, refineIters=10)
     if a is None or mask is None or int(mask.sum()) < min_inliers:
-        raise _Reject(RejectReason.TOO_FEW_INLIERS, "no similarity consensus among the search matches")
+        raise Reject(RejectReason.TOO_FEW_INLIERS, "no similarity consensus among the search matches")
     return np.vstack([a, [0.0, 0.0, 1.0]]), mask.ravel().astype(bool)
 
 

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from nav.errors import ConfigError
-from nav.rotation import quat_to_dcm
-from nav.validate import as_matrix, as_vector, positive
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.rotation import quat_to_dcm
+from orthonav.nav.validate import as_matrix, as_vector, positive
 
 # v_cam = R_CB_NADIR @ v_body
 R_CB_NADIR = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])

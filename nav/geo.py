@@ -14,8 +14,8 @@ import numpy as np
 import pymap3d
 from pyproj import CRS, Transformer
 
-from nav.errors import ConfigError, MapError
-from nav.validate import finite
+from orthonav.nav.errors import ConfigError, MapError
+from orthonav.nav.validate import finite
 
 WGS84 = "EPSG:4326"
 

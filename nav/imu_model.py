@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
-from nav.errors import ConfigError
-from nav.validate import non_negative, positive
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.validate import non_negative, positive
 
 
 @dataclass(frozen=True)

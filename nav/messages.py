@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from nav.errors import MeasurementError
+from orthonav.nav.errors import MeasurementError
 
 
 def _vec(obj, name: str, size: int = 3) -> None:

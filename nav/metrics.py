@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.stats import chi2
 
-from nav.errors import MetricsError
+from orthonav.nav.errors import MetricsError
 
 
 def _array(value, name: str, shape_tail: tuple[int, ...], n: int | None = None) -> np.ndarray:

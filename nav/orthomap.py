@@ -25,10 +25,10 @@ import rasterio.crs
 import rasterio.errors
 from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 
-from nav.camera import to_cv_index
-from nav.errors import MapError
-from nav.geo import LocalFrame, crs_to_wgs84, wgs84_to_crs
-from nav.validate import as_vector, positive
+from orthonav.nav.camera import to_cv_index
+from orthonav.nav.errors import MapError
+from orthonav.nav.geo import LocalFrame, crs_to_wgs84, wgs84_to_crs
+from orthonav.nav.validate import as_vector, positive
 
 
 @dataclass(frozen=True)
@@ -132,10 +132,10 @@ class OrthoMap:
 
     # -- construction helpers --------------------------------------------------------------
     @classmethod
-    def open(cls, path: str | Path, **kwargs) -> "OrthoMap":
+    def open(cls, path: str | Path, **kwargs) -> OrthoMap:
         return cls(path, **kwargs)
 
-    def with_image(self, rgb: np.ndarray) -> "OrthoMap":
+    def with_image(self, rgb: np.ndarray) -> OrthoMap:
         """The same georeferenced map with other pixels (a second epoch, or a test marker drawn
         into a copy): `rgb` must have the level-0 shape; the pyramid is rebuilt."""
         rgb = np.asarray(rgb)

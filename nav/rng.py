@@ -11,7 +11,7 @@ import hashlib
 
 import numpy as np
 
-from nav.errors import ConfigError
+from orthonav.nav.errors import ConfigError
 
 
 def stream_key(name: str) -> tuple[int, ...]:

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from nav.errors import LogError, MetricsError
-from nav.messages import NavEstimate
-from nav.rotation import quat_normalize
+from orthonav.nav.errors import LogError, MetricsError
+from orthonav.nav.messages import NavEstimate
+from orthonav.nav.rotation import quat_normalize
 
 HEADER = "# timestamp tx ty tz qx qy qz qw  (local NED metres; quaternion body FRD -> NED)"
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from nav.errors import OrthonavError
+from orthonav.nav.errors import OrthonavError
 
 
 def as_vector(value: Any, size: int, name: str, err: type[OrthonavError] = OrthonavError) -> np.ndarray:

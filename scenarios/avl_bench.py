@@ -45,19 +45,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-import matcher
-from matcher import Localizer, LocalizerConfig, NavPrior
-from matcher.relocalize import RelocalizerConfig, search_frame_px
-from matcher.training.data import SUPPORT_PX, holdout_split_north
-from nav.camera import PinholeCamera, camera_pose, image_to_ground
-from nav.errors import ConfigError, OrthonavError
-from nav.messages import AbsoluteFix, CameraFrame
-from nav.orthomap import OrthoMap
-from nav.rng import rng_for
-from nav.rotation import quat_from_euler, quat_multiply
-from nav.validate import non_negative, positive
-from sim.camera import CameraConfig, CameraRenderer
-from sim.effects import EFFECT_PRESETS, EffectsConfig, effects_preset, random_effects
+from orthonav import matcher
+from orthonav.matcher import Localizer, LocalizerConfig, NavPrior
+from orthonav.matcher.relocalize import RelocalizerConfig, search_frame_px
+from orthonav.matcher.training.data import SUPPORT_PX, holdout_split_north
+from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground
+from orthonav.nav.errors import ConfigError, OrthonavError
+from orthonav.nav.messages import AbsoluteFix, CameraFrame
+from orthonav.nav.orthomap import OrthoMap
+from orthonav.nav.rng import rng_for
+from orthonav.nav.rotation import quat_from_euler, quat_multiply
+from orthonav.nav.validate import non_negative, positive
+from orthonav.sim.camera import CameraConfig, CameraRenderer
+from orthonav.sim.effects import EFFECT_PRESETS, EffectsConfig, effects_preset, random_effects
 
 MATCHERS = ("litesam", "litesam-opt", "aliked-lightglue", "sift", "orb")
 # name -> prior offset band (m). "near" is not in the paper: it times the one-crop path (radius 50 m).
@@ -346,7 +346,7 @@ def run_avl_bench(map_name: str | Path, matchers=MATCHERS, cfg: AvlConfig | None
     """Run the benchmark; returns a JSON-ready dict (settings, rows, per-frame results, table)
     and writes it to `json_path` and the plot to `plot_path` when given. A matcher that cannot
     be built (e.g. LiteSAM without trained weights) is a row with its error."""
-    from nav.maps import load_map
+    from orthonav.nav.maps import load_map
 
     cfg = cfg or AvlConfig()
     names = [matchers] if isinstance(matchers, str) else list(matchers)
@@ -378,7 +378,7 @@ def run_avl_bench(map_name: str | Path, matchers=MATCHERS, cfg: AvlConfig | None
                 rows.append({"matcher": name, "error": f"{type(exc).__name__}: {exc}"})
                 step(name, len(priors))
                 continue
-            res = localize_all(m, name, frames, priors, ortho, cfg, camera, on_step=lambda: step(name, 1))
+            res = localize_all(m, name, frames, priors, ortho, cfg, camera, on_step=lambda name=name: step(name, 1))
             results += res
             frame_px = search_frame_px(cfg.relocalizer, m)
             rows += [{"matcher": name, "search_frame_px": frame_px, **summarize(res, b)} for b in cfg.bands]

@@ -6,19 +6,11 @@ from pathlib import Path
 
 import typer
 
-from nav.errors import OrthonavError
+from orthonav.nav.errors import OrthonavError
+from orthonav.scenarios import cli_avl, cli_logs, cli_matcher
+from orthonav.scenarios.cli_common import EXIT_ENDED_EARLY, exit_code, fail, print_summary
 
 app = typer.Typer(help="orthonav: closed-loop GPS-denied UAV navigation over real orthophotos.", no_args_is_help=True)
-
-# Exit codes of `run` and `demo`: the run finished (0), ended early with a status such as
-# off_map or solver_failed (3: a result, with everything written), failed unexpectedly (1),
-# or the input was bad (2).
-EXIT_ENDED_EARLY, EXIT_ERROR, EXIT_BAD_INPUT = 3, 1, 2
-
-
-def _fail(exc: Exception) -> None:
-    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code=EXIT_BAD_INPUT)
 
 
 def _run_scenario(scenario, out: Path) -> dict:
@@ -26,8 +18,8 @@ def _run_scenario(scenario, out: Path) -> dict:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    from scenarios.report import write_outputs
-    from scenarios.runner import run
+    from orthonav.scenarios.report import write_outputs
+    from orthonav.scenarios.runner import run
 
     console = Console(stderr=True)
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} s"),
@@ -41,35 +33,12 @@ def _run_scenario(scenario, out: Path) -> dict:
         try:
             result = run(scenario, out, progress=progress)
         except OrthonavError as exc:  # the scenario's components could not be built (maps, weights)
-            _fail(exc)
+            fail(exc)
     if result.traceback:
         typer.secho(result.traceback, fg=typer.colors.RED, err=True)
     metrics = write_outputs(result, out)
-    _summary(metrics, out)
+    print_summary(metrics, out)
     return metrics
-
-
-def _summary(m: dict, out: Path) -> None:
-    def f(v, unit="m"):
-        return "–" if v is None else f"{v:.2f} {unit}".strip()
-
-    dr = m["dead_reckoning"]
-    color = typer.colors.GREEN if m["status"] == "completed" else typer.colors.YELLOW
-    typer.secho(f"{m['scenario']}: {m['status']}" + (f" ({m['reason']})" if m["reason"] else ""), fg=color, bold=True)
-    typer.echo(f"  flew {m['duration_s']:.0f} s at {m['realtime_factor']:.2f}x real time; scored over {m['scored_over']}")
-    typer.echo(f"  horizontal RMSE {f(m['rmse_h_m'])} (dead reckoning {f(dr['rmse_h_m'])}), CEP95 {f(m['cep95_m'])}, "
-               f"final {f(m['final_err_h_m'])}, NEES {f(m['nees_pos_mean'], '')}")
-    typer.echo(f"  fixes accepted {m['fixes_accepted']}/{m['frames']} frames, within 30 m: {f(m['hit_rate_30m'], '')}")
-    if m.get("relocalizations"):
-        typer.echo(f"  relocalizations {m['relocalizations']} ({m['relocalization_successes']} accepted); converged "
-                   f"(< {m['converged_error_m']:g} m to the end) at {f(m['converged_at_s'], 's')}")
-    typer.echo(f"  report: {out / 'report.md'}")
-
-
-def _exit_code(metrics: dict) -> int:
-    if metrics["status"] == "completed":
-        return 0
-    return EXIT_ERROR if metrics["status"] == "error" else EXIT_ENDED_EARLY
 
 
 @app.command()
@@ -82,13 +51,13 @@ def run(
 
     Exit code 0: completed; 3: ended early (off_map, lost, solver_failed, ...), outputs
     written; 1: unexpected error; 2: bad input."""
-    from scenarios.loader import load_scenario
+    from orthonav.scenarios.loader import load_scenario
 
     try:
         sc = load_scenario(scenario, set_)
     except OrthonavError as exc:
-        _fail(exc)
-    raise typer.Exit(code=_exit_code(_run_scenario(sc, out)))
+        fail(exc)
+    raise typer.Exit(code=exit_code(_run_scenario(sc, out)))
 
 
 @app.command()
@@ -98,14 +67,14 @@ def demo(
     seed: int = typer.Option(None, help="scenario seed (default: the scenario's)"),
 ) -> None:
     """Run the shipped demo scenario (scenarios/demo.toml) and say where the report is."""
-    from scenarios.loader import load_scenario
+    from orthonav.scenarios.loader import load_scenario
 
     overrides = [f"{k}={v}" for k, v in (("duration_s", duration), ("seed", seed)) if v is not None]
     try:
         sc = load_scenario("demo", overrides)
     except OrthonavError as exc:
-        _fail(exc)
-    raise typer.Exit(code=_exit_code(_run_scenario(sc, out)))
+        fail(exc)
+    raise typer.Exit(code=exit_code(_run_scenario(sc, out)))
 
 
 @app.command()
@@ -120,7 +89,7 @@ def sweep(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from scenarios.sweep import run_sweep
+    from orthonav.scenarios.sweep import run_sweep
 
     with Progress(TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=Console(stderr=True)) as bar:
@@ -129,27 +98,24 @@ def sweep(
             rows, summary = run_sweep(sweep_file, out, ray=ray or ray_address is not None, address=ray_address,
                                       workers=workers, progress=lambda i, n: bar.update(task, completed=i, total=n))
         except OrthonavError as exc:
-            _fail(exc)
+            fail(exc)
     done = sum(r["status"] == "completed" for r in rows)
     typer.echo(f"{done}/{len(rows)} runs completed; summary: {summary}")
     raise typer.Exit(code=0 if done == len(rows) else EXIT_ENDED_EARLY)
 
 
-def _register_matcher_commands() -> None:
-    """train-matcher, export-matcher, eval-matcher (scenarios.cli_matcher)."""
-    from scenarios import cli_matcher
-
+def _register_commands() -> None:
+    """The commands of scenarios.cli_matcher (train-, export-, eval-matcher), cli_logs (replay and
+    mavlink: recorded flights) and cli_avl (avl-bench: the absolute-visual-localization
+    benchmark), after run, demo and sweep (the order `--help` lists them in)."""
     for name in ("train_matcher", "export_matcher", "eval_matcher"):
         app.command(name.replace("_", "-"))(getattr(cli_matcher, name))
+    app.command()(cli_logs.replay)
+    app.command()(cli_logs.mavlink)
+    app.command("avl-bench")(cli_avl.avl_bench)
 
 
-_register_matcher_commands()
-
-from scenarios import cli_logs  # noqa: E402 - replay and mavlink (recorded flights)
-app.command()(cli_logs.replay), app.command()(cli_logs.mavlink)
-
-from scenarios import cli_avl  # noqa: E402 - the absolute-visual-localization benchmark
-app.command("avl-bench")(cli_avl.avl_bench)
+_register_commands()
 
 
 @app.command()

@@ -11,12 +11,8 @@ from pathlib import Path
 
 import typer
 
-from nav.errors import OrthonavError
-
-
-def _fail(exc: Exception) -> None:
-    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code=2)
+from orthonav.nav.errors import OrthonavError
+from orthonav.scenarios.cli_common import fail
 
 
 def avl_bench(
@@ -47,9 +43,9 @@ def avl_bench(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
 ) -> None:
     """Hit rate within 5/10/30 m, RMSE@30, matches and time per frame per prior-offset band (paper Table 4 form)."""
-    from matcher import LocalizerConfig
-    from matcher.relocalize import RelocalizerConfig
-    from scenarios.avl_bench import AvlConfig, run_avl_bench
+    from orthonav.matcher import LocalizerConfig
+    from orthonav.matcher.relocalize import RelocalizerConfig
+    from orthonav.scenarios.avl_bench import AvlConfig, run_avl_bench
 
     names = [n.strip() for n in matchers.split(",") if n.strip()]
     try:
@@ -65,11 +61,11 @@ def avl_bench(
                                threads=threads, json_path=None, plot_path=plot_path, progress=progress,
                                log=lambda m: typer.echo(m, err=True))
     except OrthonavError as exc:
-        _fail(exc)
+        fail(exc)
     report["machine"] = machine(threads)
     typer.echo(report["table"])
     if json_path is not None:
-        from scenarios.avl_bench import write_json
+        from orthonav.scenarios.avl_bench import write_json
 
         write_json(report, json_path)
         typer.echo(f"wrote {json_path}" + (f" and {plot_path}" if plot_path else ""), err=True)
@@ -78,18 +74,9 @@ def avl_bench(
 
 
 def machine(threads: int | None) -> dict:
-    """The machine record (benchmarks.machine when run from a checkout, else the basics)."""
-    import os
-    import platform
-    import sys
+    """The machine record (nav.provenance) with the threads asked for."""
+    from orthonav.nav.provenance import machine as machine_record
 
-    try:
-        from benchmarks.machine import machine_info
-    except ImportError:
-        info = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "python": platform.python_version()}
-    else:
-        info = machine_info()
-    if "torch" in sys.modules:
-        info["torch_threads"] = sys.modules["torch"].get_num_threads()
+    info = machine_record()
     info["threads_requested"] = threads
     return info

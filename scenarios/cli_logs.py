@@ -14,26 +14,21 @@ from pathlib import Path
 
 import typer
 
-from nav.errors import ConfigError, OrthonavError
-
-
-def _fail(exc: Exception) -> None:
-    from scenarios.cli import _fail as fail
-
-    fail(exc)
+from orthonav.nav.errors import ConfigError, OrthonavError
+from orthonav.scenarios.cli_common import EXIT_ENDED_EARLY, exit_code, fail, print_summary
 
 
 def _load(flight: Path):
     """Read a recording for replay; a truncated one warns on stderr and yields its prefix."""
-    from logs.reader import TruncatedLogWarning
-    from scenarios.replay import load_recording
+    from orthonav.logs.reader import TruncatedLogWarning
+    from orthonav.scenarios.replay import load_recording
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", TruncatedLogWarning)
         try:
             f = load_recording(flight)
         except OrthonavError as exc:
-            _fail(exc)
+            fail(exc)
     for w in caught:
         if issubclass(w.category, TruncatedLogWarning):
             typer.secho(f"warning: {w.message}; replaying its readable prefix", fg=typer.colors.YELLOW, err=True)
@@ -67,49 +62,43 @@ def replay(
     """Re-run the estimator on a recorded flight; same metrics.json/report as a live run.
 
     With unchanged code and settings the metrics repeat the recorded run's exactly."""
-    from scenarios.cli import _exit_code, _summary
-    from scenarios.report import write_outputs
-    from scenarios.replay import replay as run_replay
+    from orthonav.scenarios.replay import replay as run_replay
+    from orthonav.scenarios.report import write_outputs
 
     f = _load(flight)
     overrides = [*(["estimator.name=" + estimator] if estimator else []), *set_]
     try:
         configs = parse_sweep(sweep) if sweep else [("", ())]
         if sweep:
-            from scenarios.replay import replay_scenario
+            from orthonav.scenarios.replay import replay_scenario
+            from orthonav.scenarios.sweep import slug
 
             for _, extra in configs:  # every setting checked before the first replay
                 replay_scenario(f, [*overrides, *extra], rematch=rematch)
         results = []
         for label, extra in configs:
-            target = out / "runs" / _slug(label) if sweep else out
+            target = out / "runs" / slug(label) if sweep else out
             result = run_replay(f, [*overrides, *extra], rematch=rematch)
             results.append((label, write_outputs(result, target)))
     except OrthonavError as exc:
-        _fail(exc)
+        fail(exc)
     if not sweep:
-        _summary(results[0][1], out)
-        raise typer.Exit(code=_exit_code(results[0][1]))
+        print_summary(results[0][1], out)
+        raise typer.Exit(code=exit_code(results[0][1]))
     summary = _write_sweep(f, overrides, results, out)
     for label, m in results:
         typer.echo(f"{label}: {m['status']}, horizontal RMSE {m['rmse_h_m']}")
     typer.echo(f"summary: {summary}")
-    raise typer.Exit(code=0 if all(m["status"] == "completed" for _, m in results) else 3)
-
-
-def _slug(label: str) -> str:
-    from scenarios.sweep import _slug as slug
-
-    return slug(label)
+    raise typer.Exit(code=0 if all(m["status"] == "completed" for _, m in results) else EXIT_ENDED_EARLY)
 
 
 def _write_sweep(flight, overrides: list[str], results: list[tuple[str, dict]], out: Path) -> Path:
     """One row per setting through the sweep's own results writer (CSV, Parquet, summary.md)."""
-    from scenarios.sweep import Sweep, _flatten, write_results
+    from orthonav.scenarios.sweep import Sweep, flatten_metrics, write_results
 
     sc = flight.run["scenario"]
     rows = [{"config": label, "seed": m["seed"], "status": m["status"],
-             "error": m["reason"] if m["status"] != "completed" else "", **_flatten(m)} for label, m in results]
+             "error": m["reason"] if m["status"] != "completed" else "", **flatten_metrics(m)} for label, m in results]
     sweep = Sweep(name=f"replay of {flight.path.name}", description=f"Replays of `{flight.path}` (scenario "
                   f"{sc.get('name')!r}); the flight and its measurements are the same in every row.",
                   scenario=str(flight.path), seeds=[int(sc.get("seed", 0))], common=list(overrides), grid={},
@@ -132,19 +121,19 @@ def mavlink(
 
     GPS_INPUT is ArduPilot's external-GPS path, ODOMETRY PX4's external-vision path; the
     stream is paced to the wall clock by --speed."""
-    from logs.mavlink_bridge import MavlinkBridge
+    from orthonav.logs.mavlink_bridge import MavlinkBridge
 
     if (replay_file is None) == (scenario is None):
-        _fail(ConfigError("mavlink: give exactly one of --replay FLIGHT.mcap or --scenario SCENARIO"))
+        fail(ConfigError("mavlink: give exactly one of --replay FLIGHT.mcap or --scenario SCENARIO"))
     if speed < 0:
-        _fail(ConfigError(f"--speed: expected >= 0 (0: no pacing), got {speed}"))
+        fail(ConfigError(f"--speed: expected >= 0 (0: no pacing), got {speed}"))
     try:
         if replay_file is not None:
             flight = _load(replay_file)
             frame, source = flight.frame, lambda hook: _replay_with(flight, set_, hook)
         else:
-            from scenarios.loader import load_scenario
-            from scenarios.world import build_world
+            from orthonav.scenarios.loader import load_scenario
+            from orthonav.scenarios.world import build_world
 
             sc = load_scenario(scenario, set_)
             world = build_world(sc)
@@ -159,19 +148,19 @@ def mavlink(
 
             result = source(hook)
     except OrthonavError as exc:
-        _fail(exc)
+        fail(exc)
     typer.echo(f"{result.status}: sent {bridge.sent['GPS_INPUT']} GPS_INPUT, {bridge.sent['ODOMETRY']} ODOMETRY, "
                f"{bridge.sent['HEARTBEAT']} HEARTBEAT to {bridge.url} over {result.t_end:.1f} s")
 
 
 def _replay_with(flight, overrides, hook):
-    from scenarios.replay import replay as run_replay
+    from orthonav.scenarios.replay import replay as run_replay
 
     return run_replay(flight, overrides, sample_hook=hook)
 
 
 def _run_with(sc, world, out, hook):
-    from scenarios.runner import run
+    from orthonav.scenarios.runner import run
 
     return run(sc, out, world=world, on_sample=hook)
 

@@ -12,12 +12,8 @@ from pathlib import Path
 
 import typer
 
-from nav.errors import OrthonavError
-
-
-def _fail(exc: Exception) -> None:
-    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code=2)
+from orthonav.nav.errors import OrthonavError
+from orthonav.scenarios.cli_common import fail
 
 
 def train_matcher(
@@ -32,15 +28,15 @@ def train_matcher(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    from matcher.training.config import load_config
-    from matcher.training.trainer import Trainer
+    from orthonav.matcher.training.config import load_config
+    from orthonav.matcher.training.trainer import Trainer
 
     console = Console(stderr=True, soft_wrap=True)
     try:
         cfg = load_config(config)
         trainer = Trainer(cfg, out, resume=resume, threads=threads, log=console.print)
     except OrthonavError as exc:
-        _fail(exc)
+        fail(exc)
     console.print(f"LiteSAM training: {trainer.device}, {trainer.precision}, batch {cfg.optim.batch_size}, "
                   f"{cfg.data.size} px, maps {[r.ortho.name for r in trainer.train_data.regions]}, "
                   f"step {trainer.step}/{cfg.optim.total_steps} -> {trainer.out_dir}")
@@ -61,7 +57,7 @@ def train_matcher(
             summary = trainer.run(max_steps=max_steps, max_seconds=None if max_minutes is None else 60.0 * max_minutes,
                                   progress=on_step)
     except OrthonavError as exc:
-        _fail(exc)
+        fail(exc)
     console.print(f"stopped ({summary.stopped}) at step {summary.step}: {summary.steps_this_session} steps this session, "
                   f"{summary.s_per_step:.2f} s/step, {summary.pairs_per_s:.2f} pairs/s; {summary.pairs_seen} pairs in "
                   f"{summary.wall_s / 3600:.2f} h of training; checkpoint {summary.checkpoint}")
@@ -76,15 +72,15 @@ def export_matcher(
                                      help="keep the train-time (multi-branch) backbone: a file to continue training from"),
 ) -> None:
     """Write deploy weights (+ .json sidecar with sha256, config, metrics, commit) from a checkpoint."""
-    from matcher.training.trainer import export_weights
+    from orthonav.matcher.training.trainer import export_weights
 
     choice = {"auto": None, "fp16": True, "fp32": False}
     if precision not in choice:
-        _fail(ValueError(f"--precision: expected one of {sorted(choice)}, got {precision!r}"))
+        fail(ValueError(f"--precision: expected one of {sorted(choice)}, got {precision!r}"))
     try:
         sc = export_weights(checkpoint, out, use_ema=not raw, fp16=choice[precision], train_state=train_state)
     except OrthonavError as exc:
-        _fail(exc)
+        fail(exc)
     typer.echo(f"wrote {out} ({sc['dtype']}, sha256 {sc['sha256'][:16]}..., step {sc['step']}, {sc['pairs_seen']} pairs; "
                f"fp16 check max drop {sc['fp16_check']['max_drop']:.4f})")
 
@@ -96,20 +92,23 @@ def eval_matcher(
     pairs: int = typer.Option(100, "--pairs", min=1, help="held-out pairs"),
     size: int = typer.Option(256, "--size", min=64, help="pair size in pixels (multiple of 32)"),
     seed: int = typer.Option(0, "--seed", min=0),
-    crossdate: bool = typer.Option(True, "--crossdate/--no-crossdate", help="also the real WHU-CD pairs when present"),
+    crossdate: bool = typer.Option(True, "--crossdate/--no-crossdate", help="also the real two-date pairs"),
+    crossdate_dir: Path | None = typer.Option(None, "--crossdate-dir",
+                                              help="folder of NNN_a.png / NNN_b.png pairs (default: $ORTHONAV_CROSSDATE_DIR)"),
     localizer_frames: int = typer.Option(20, "--localizer-frames", min=0, help="rendered frames for the localizer column"),
     threads: int | None = typer.Option(None, "--threads", min=1),
     weights: str | None = typer.Option(None, "--weights", help="LiteSAM weights (default: the shipped file)"),
 ) -> None:
     """Score matchers on the same held-out pairs: homography AUC, precision, matches, localizer success."""
-    from scenarios.matcher_eval import run_eval
+    from orthonav.scenarios.matcher_eval import run_eval
 
     names = [n.strip() for n in matchers.split(",") if n.strip()]
     try:
-        result = run_eval(names, pairs=pairs, size=size, seed=seed, crossdate=crossdate, localizer_frames=localizer_frames,
+        result = run_eval(names, pairs=pairs, size=size, seed=seed, crossdate=crossdate, crossdate_dir=crossdate_dir,
+                          localizer_frames=localizer_frames,
                           threads=threads, weights=weights, log=lambda m: typer.echo(m, err=True))
     except OrthonavError as exc:
-        _fail(exc)
+        fail(exc)
     result["machine"] = _machine(threads)
     typer.echo(result["table"])
     if json_path is not None:
@@ -121,7 +120,7 @@ def eval_matcher(
 def _machine(threads: int | None) -> dict:
     import torch
 
-    from matcher.training.trainer import hardware
+    from orthonav.matcher.training.trainer import hardware
 
     info = hardware(torch.device("cuda" if torch.cuda.is_available() else "cpu"))
     info["threads_requested"] = threads

@@ -29,16 +29,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from matcher.localizer import Localizer, NavPrior, Rejection
-from matcher.overlay import draw_matches
-from nav.camera import PinholeCamera, camera_pose
-from nav.errors import ConfigError
-from nav.estimators import Estimator, horizontal_widening
-from nav.messages import AbsoluteFix, CameraFrame, EstimatorStatus, NavEstimate, TruthState
-from nav.metrics import horizontal_sigma
-from nav.orthomap import OrthoMap
-from nav.rng import rng_for
-from nav.validate import non_negative, positive
+from orthonav.matcher.localizer import FixRejection, Localizer, NavPrior
+from orthonav.matcher.overlay import draw_matches
+from orthonav.nav.camera import PinholeCamera, camera_pose
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.estimators import Estimator, horizontal_widening
+from orthonav.nav.messages import AbsoluteFix, CameraFrame, EstimatorStatus, NavEstimate, TruthState
+from orthonav.nav.metrics import horizontal_sigma
+from orthonav.nav.orthomap import OrthoMap
+from orthonav.nav.rng import rng_for
+from orthonav.nav.validate import non_negative, positive
 
 MIN_REPORTED_SIGMA_M = 0.01  # a perfect oracle still states a positive covariance
 
@@ -97,7 +97,7 @@ class MatcherFixSource(FixSource):
             overlay = draw_matches(frame.gray, result.crop.image, *result.matches)
         search = {"searched": result.search is not None,
                   "search_windows": len(result.search.windows) if result.search is not None else 0}
-        if isinstance(out, Rejection):
+        if isinstance(out, FixRejection):
             return FixAttempt(t, None, str(out.reason.value), out.detail, out.n_matches, out.n_inliers, result.timings,
                               overlay=overlay, **search)
         return FixAttempt(t, out, "", "", out.n_matches, out.n_inliers, result.timings, overlay=overlay, **search)

@@ -17,9 +17,9 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
-from nav.errors import ConfigError
-from nav.maps import shipped_maps
-from scenarios.schema import Scenario
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.maps import shipped_maps
+from orthonav.scenarios.schema import Scenario
 
 LIBRARY = Path(__file__).resolve().parent  # the shipped scenario library (scenarios/*.toml)
 
@@ -209,7 +209,7 @@ def _resolve_paths(scenario: Scenario, base: Path, source: str) -> Scenario:
             raise ScenarioError(source, [f"matcher.weights: no weights file {mt.weights!r} (looked for {p})"])
         scenario = scenario.model_copy(update={"matcher": mt.model_copy(update={"weights": str(p.resolve())})})
     elif mt.name == "litesam" and mt.weights is None:
-        from matcher.litesam.inference import DEFAULT_WEIGHTS  # torch: only for LiteSAM scenarios
+        from orthonav.matcher.litesam.inference import DEFAULT_WEIGHTS  # torch: only for LiteSAM scenarios
 
         if not DEFAULT_WEIGHTS.is_file():
             raise ScenarioError(source, [f"matcher.weights: LiteSAM's shipped weights are not there ({DEFAULT_WEIGHTS}); "

@@ -19,20 +19,20 @@ from pathlib import Path
 
 import numpy as np
 
-import matcher
-from matcher import Localizer, NavPrior
-from matcher.training.config import DataConfig
-from matcher.training.data import holdout_split_north, load_maps, warp_points
-from matcher.training.evaluate import (CROSSDATE_DIR, crossdate_pairs, format_table, heldout_pairs,
-                                       score_matcher)
-from nav.camera import PinholeCamera, camera_pose, image_to_ground
-from nav.errors import ConfigError, OrthonavError
-from nav.messages import AbsoluteFix
-from nav.orthomap import OrthoMap
-from nav.rng import rng_for
-from nav.rotation import quat_from_euler
-from sim.camera import CameraConfig, CameraRenderer
-from sim.effects import random_effects
+from orthonav import matcher
+from orthonav.matcher import Localizer, NavPrior
+from orthonav.matcher.training.config import DataConfig
+from orthonav.matcher.training.data import holdout_split_north, load_maps, warp_points
+from orthonav.matcher.training.evaluate import CROSSDATE_ENV, crossdate_pairs, format_table, heldout_pairs, score_matcher
+from orthonav.matcher.training.evaluate import crossdate_dir as crossdate_dir_from_env
+from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground
+from orthonav.nav.errors import ConfigError, OrthonavError
+from orthonav.nav.messages import AbsoluteFix
+from orthonav.nav.orthomap import OrthoMap
+from orthonav.nav.rng import rng_for
+from orthonav.nav.rotation import quat_from_euler
+from orthonav.sim.camera import CameraConfig, CameraRenderer
+from orthonav.sim.effects import random_effects
 
 DEFAULT_MATCHERS = ("litesam", "litesam-opt", "aliked-lightglue", "sift", "orb")
 LOCALIZER_CAMERA = PinholeCamera(320, 240, 60.0)
@@ -168,7 +168,7 @@ def _build(name: str, threads: int | None, weights: str | None):
 
 
 def run_eval(matchers=DEFAULT_MATCHERS, *, pairs: int = 100, size: int = 256, seed: int = 0, crossdate: bool = True,
-             crossdate_dir: str | Path = CROSSDATE_DIR, localizer_frames: int = 20, threads: int | None = None,
+             crossdate_dir: str | Path | None = None, localizer_frames: int = 20, threads: int | None = None,
              weights: str | None = None, maps: list[str] | None = None, log=print) -> dict:
     """Evaluate every matcher on the same pairs and frames; returns a JSON-ready dict with the
     tables (a matcher that cannot be built is listed with its error, not dropped)."""
@@ -179,8 +179,13 @@ def run_eval(matchers=DEFAULT_MATCHERS, *, pairs: int = 100, size: int = 256, se
     ortho = load_maps(cfg.maps)
     t0 = time.perf_counter()
     sets = {"heldout": heldout_pairs(ortho, cfg, pairs, seed)}
-    if crossdate:
-        sets["crossdate"] = crossdate_pairs(crossdate_dir, cfg, seed)
+    folder = crossdate_dir if crossdate_dir is not None else crossdate_dir_from_env()
+    if crossdate and folder is None:
+        log(f"cross-date pairs skipped: set {CROSSDATE_ENV} (or --crossdate-dir) to their folder")
+    elif crossdate:
+        if not Path(folder).is_dir():
+            raise ConfigError(f"eval-matcher: cross-date pair folder {str(folder)!r} does not exist")
+        sets["crossdate"] = crossdate_pairs(folder, cfg, seed)
     trials, skipped = localizer_trials(ortho, localizer_frames, seed) if localizer_frames else ([], {})
     log(f"pairs: {', '.join(f'{k} {len(v)}' for k, v in sets.items())}; localizer frames {len(trials)} "
         f"(prepared in {time.perf_counter() - t0:.1f} s)")

@@ -1,7 +1,7 @@
 """Re-record the golden flights in logs/flights/ (run when a change to them is intended).
 
-    .venv/bin/python -m scenarios.record_golden            # both flights
-    .venv/bin/python -m scenarios.record_golden multirotor # one
+    .venv/bin/python -m orthonav.scenarios.record_golden            # both flights
+    .venv/bin/python -m orthonav.scenarios.record_golden multirotor # one
 
 Each golden flight is a short GPS-denied run of a shipped scenario with the oracle fix source
 (no rendering, no matcher: small and fast), no camera frames and no rerun file, recorded to
@@ -48,10 +48,10 @@ def figure(metrics: dict, key: str):
 
 def record(name: str, flights_dir: Path = FLIGHTS_DIR) -> dict:
     """Fly, record and replay one golden flight; write its MCAP and golden JSON."""
-    from scenarios.loader import load_scenario
-    from scenarios.replay import replay
-    from scenarios.report import compute_metrics, deterministic
-    from scenarios.runner import run
+    from orthonav.scenarios.loader import load_scenario
+    from orthonav.scenarios.replay import replay
+    from orthonav.scenarios.report import compute_metrics, deterministic
+    from orthonav.scenarios.runner import run
 
     scenario_name, overrides = GOLDEN[name]
     sc = load_scenario(scenario_name, [*COMMON, *overrides])
@@ -65,7 +65,7 @@ def record(name: str, flights_dir: Path = FLIGHTS_DIR) -> dict:
         raise SystemExit(f"{name}: the replay does not reproduce the live run's metrics; not writing golden figures")
     golden = {
         "flight": mcap.name, "scenario": scenario_name, "overrides": [*COMMON, *overrides],
-        "recorded_with": "python -m scenarios.record_golden " + name,
+        "recorded_with": "python -m orthonav.scenarios.record_golden " + name,
         "status": replayed["status"],
         "tolerances": TOLERANCES,
         "metrics": {k: figure(replayed, k) for k in TOLERANCES},

@@ -38,21 +38,21 @@ import heapq
 import itertools
 import math
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
-from logs.reader import Flight, read_flight
-from logs.schemas import from_record
-from nav.camera import camera_pose
-from nav.errors import ConfigError, LogError
-from nav.messages import AbsoluteFix, BaroSample, CameraFrame, GpsFix, HeadingSample, ImuSample, TruthState
-from scenarios.fix_source import localize_trigger
-from scenarios.loader import parse_override, scenario_from_dict
-from scenarios.runner import STAGES, FixRecord, FrameRecord, RunResult, Track, refused_outcome, settle_fixes
-from scenarios.schema import Scenario
-from scenarios.world import build_world
+from orthonav.logs.reader import Flight, read_flight
+from orthonav.logs.schemas import from_record
+from orthonav.nav.camera import camera_pose
+from orthonav.nav.errors import ConfigError, LogError
+from orthonav.nav.messages import AbsoluteFix, BaroSample, CameraFrame, GpsFix, HeadingSample, ImuSample, TruthState
+from orthonav.scenarios.fix_source import localize_trigger
+from orthonav.scenarios.loader import parse_override, scenario_from_dict
+from orthonav.scenarios.runner import STAGES, FixRecord, FrameRecord, RunResult, Track, refused_outcome, settle_fixes
+from orthonav.scenarios.schema import Scenario
+from orthonav.scenarios.world import build_world
 
 # --set keys a replay may change: what the estimator is and how it is tuned, and (with
 # --rematch) the matcher. Anything else would describe a different flight than the recorded one.

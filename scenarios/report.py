@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from nav.errors import MetricsError
-from nav.metrics import chi2_band, denial_growth, error_stats, hit_rate, nees, reconvergence_time
-from scenarios.runner import STAGES, RunResult
+from orthonav.nav.errors import MetricsError
+from orthonav.nav.metrics import chi2_band, denial_growth, error_stats, hit_rate, nees, reconvergence_time
+from orthonav.scenarios.runner import STAGES, RunResult
 
 HIT_RADIUS_M = 30.0
 CONVERGED_ERROR_M = 10.0  # "fix-level accuracy": well above a fix's metre, far below a search's region

@@ -28,25 +28,26 @@ import math
 import time
 import traceback
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
 
-from logs.recorder import Recorder, file_checksum, provenance
-from logs.schemas import to_record
-from nav.camera import camera_pose
-from nav.errors import MapError, SimError
-from nav.estimators import Estimator
-from nav.messages import AbsoluteFix, EstimatorStatus, ImuSample, NavEstimate, TruthState
-from nav.maps import MAPS_DIR, map_meta, shipped_maps
-from scenarios.fix_source import FixAttempt, localize_trigger
-from scenarios.schema import Scenario
-from scenarios.world import World, build_world
-from sim.autopilot import NavInput
-from sim.sensors import SampleClock, SensorSuite
+from orthonav.logs.recorder import Recorder, file_checksum
+from orthonav.logs.schemas import to_record
+from orthonav.nav.camera import camera_pose
+from orthonav.nav.errors import MapError, SimError
+from orthonav.nav.estimators import Estimator
+from orthonav.nav.maps import MAPS_DIR, map_meta, shipped_maps
+from orthonav.nav.messages import AbsoluteFix, EstimatorStatus, ImuSample, NavEstimate, TruthState
+from orthonav.nav.provenance import provenance
+from orthonav.scenarios.fix_source import FixAttempt, localize_trigger
+from orthonav.scenarios.schema import Scenario
+from orthonav.scenarios.world import World, build_world
+from orthonav.sim.autopilot import NavInput
+from orthonav.sim.sensors import SampleClock, SensorSuite
 
 STAGES = ("sim", "sensors", "render", "matcher", "estimator", "dead_reckoning", "recording")
 STATUSES = ("completed", "off_map", "crashed", "lost", "solver_failed", "sim_error", "error")
@@ -257,7 +258,7 @@ class _Loop:
             status, reason = stop.status, stop.reason
         except (SimError, MapError) as exc:
             status, reason = "sim_error", f"{type(exc).__name__}: {exc}"
-        except Exception as exc:  # noqa: BLE001 - a run that fails keeps what it recorded and says why
+        except Exception as exc:
             status, reason, trace = "error", f"{type(exc).__name__}: {exc}", traceback.format_exc(limit=8)
         finally:
             self._close_recorder(status, reason)

@@ -22,19 +22,19 @@ from typing import Annotated, Any, Literal, Union
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, create_model, model_validator
 
-import matcher as matcher_registry
-from matcher.localizer import LocalizerConfig
-from matcher.relocalize import RelocalizerConfig
-from nav.camera import PinholeCamera
-from nav.errors import OrthonavError
-from nav.estimators.base import EstimatorConfig, GateConfig, GpsInit
-from nav.estimators.gtsam_estimator import GtsamConfig
-from nav.imu_model import IMU_PRESETS, ImuNoise
-from sim.aircraft import VEHICLES
-from sim.camera import CameraConfig
-from sim.effects import EFFECT_PRESETS, ColorShift, Clouds, EffectsConfig, Haze, Jpeg, MotionBlur, Photometric, SensorNoise
-from sim.sensors import BaroConfig, GpsConfig, HeadingConfig
-from sim.wind import Wind
+from orthonav import matcher as matcher_registry
+from orthonav.matcher.localizer import LocalizerConfig
+from orthonav.matcher.relocalize import RelocalizerConfig
+from orthonav.nav.camera import PinholeCamera
+from orthonav.nav.errors import OrthonavError
+from orthonav.nav.estimators.base import EstimatorConfig, GateConfig, GpsInit
+from orthonav.nav.estimators.gtsam_estimator import GtsamConfig
+from orthonav.nav.imu_model import IMU_PRESETS, ImuNoise
+from orthonav.sim.aircraft import VEHICLES
+from orthonav.sim.camera import CameraConfig
+from orthonav.sim.effects import EFFECT_PRESETS, Clouds, ColorShift, EffectsConfig, Haze, Jpeg, MotionBlur, Photometric, SensorNoise
+from orthonav.sim.sensors import BaroConfig, GpsConfig, HeadingConfig
+from orthonav.sim.wind import Wind
 
 STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 Pair = Annotated[list[float], Field(min_length=2, max_length=2)]
@@ -101,7 +101,7 @@ class ComponentSection(Section):
 
     @model_validator(mode="after")
     def _build_components(self):
-        for cls, exclude in self._components:
+        for cls, _exclude in self._components:
             try:
                 self.build(cls)
             except OrthonavError as exc:
@@ -141,18 +141,25 @@ _STAGE_SECTIONS = {k: component_section(f"{cls.__name__}Section", (cls, ()), doc
                    for k, cls in _EFFECT_STAGES.items()}
 
 
+# Each stage's section under a name of its own, for the annotations of Effects (a string key
+# such as _STAGE_SECTIONS["clouds"] in an annotation reads as a quoted type to ruff's UP037,
+# whose fix unquotes it into a name).
+_ColorStage, _PhotometricStage, _CloudsStage, _HazeStage, _BlurStage, _NoiseStage, _JpegStage = (
+    _STAGE_SECTIONS[k] for k in ("color", "photometric", "clouds", "haze", "blur", "noise", "jpeg"))
+
+
 class Effects(Section):
     """Appearance effects (sim.effects): start from `preset` (default "off") and replace the
     stages given as tables, e.g. `effects = {preset = "mild", clouds = {coverage = 0.3}}`."""
 
     preset: str = "off"
-    color: _STAGE_SECTIONS["color"] | None = None  # type: ignore[valid-type]
-    photometric: _STAGE_SECTIONS["photometric"] | None = None  # type: ignore[valid-type]
-    clouds: _STAGE_SECTIONS["clouds"] | None = None  # type: ignore[valid-type]
-    haze: _STAGE_SECTIONS["haze"] | None = None  # type: ignore[valid-type]
-    blur: _STAGE_SECTIONS["blur"] | None = None  # type: ignore[valid-type]
-    noise: _STAGE_SECTIONS["noise"] | None = None  # type: ignore[valid-type]
-    jpeg: _STAGE_SECTIONS["jpeg"] | None = None  # type: ignore[valid-type]
+    color: _ColorStage | None = None  # type: ignore[valid-type]
+    photometric: _PhotometricStage | None = None  # type: ignore[valid-type]
+    clouds: _CloudsStage | None = None  # type: ignore[valid-type]
+    haze: _HazeStage | None = None  # type: ignore[valid-type]
+    blur: _BlurStage | None = None  # type: ignore[valid-type]
+    noise: _NoiseStage | None = None  # type: ignore[valid-type]
+    jpeg: _JpegStage | None = None  # type: ignore[valid-type]
 
     @model_validator(mode="after")
     def _known_preset(self):
@@ -166,7 +173,7 @@ class Effects(Section):
         return dataclasses.replace(EFFECT_PRESETS[self.preset], **stages)
 
 
-def effects_config(value: "str | Effects | None") -> EffectsConfig:
+def effects_config(value: str | Effects | None) -> EffectsConfig:
     """A preset name, an Effects table or None (off) as an EffectsConfig."""
     if value is None:
         return EFFECT_PRESETS["off"]
@@ -185,7 +192,7 @@ def _effects_kind(value: Any) -> str | None:
 
 # A preset name or a table; the tags are the branch names scenarios.loader strips from error paths.
 EffectsValue = Annotated[
-    Union[Annotated[Annotated[str, AfterValidator(_effects_preset)], Tag("str")], Annotated[Effects, Tag("Effects")]],
+    Annotated[Annotated[str, AfterValidator(_effects_preset)], Tag("str")] | Annotated[Effects, Tag("Effects")],
     Discriminator(_effects_kind, custom_error_type="effects_value",
                   custom_error_message="expected an effects preset name or an effects table"),
 ]
@@ -275,7 +282,7 @@ class WaypointRoute(_Heights):
         return self
 
 
-RouteSection = Annotated[Union[RacetrackRoute, LawnmowerRoute, WaypointRoute], Field(discriminator="kind")]
+RouteSection = Annotated[RacetrackRoute | LawnmowerRoute | WaypointRoute, Field(discriminator="kind")]
 
 DEFAULT_IMU = "consumer-mems"
 ImuNoiseSection = component_section("ImuNoiseSection", (ImuNoise, ()), doc="nav.imu_model.ImuNoise (Kalibr units).")
@@ -362,7 +369,7 @@ class MatcherSection(Section):
     precision: Literal["fp32", "bf16"] | None = None
     input_size: Annotated[int, Field(ge=64)] | None = None
     num_threads: Annotated[int, Field(ge=1)] | None = None
-    options: dict[str, Union[bool, int, float, str]] = {}
+    options: dict[str, bool | int | float | str] = {}
     localizer: Localizer = Localizer()  # type: ignore[valid-type]
 
     @model_validator(mode="after")

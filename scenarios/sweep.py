@@ -36,9 +36,9 @@ from typing import Any
 
 from pydantic import Field, ValidationError, model_validator
 
-from nav.errors import ConfigError, OrthonavError
-from scenarios.loader import ScenarioError, scenario_path
-from scenarios.schema import Section
+from orthonav.nav.errors import ConfigError, OrthonavError
+from orthonav.scenarios.loader import ScenarioError, scenario_path
+from orthonav.scenarios.schema import Section
 
 SUMMARY_FIGURES = ("rmse_h_m", "cep95_m", "max_err_h_m", "final_err_h_m", "nees_pos_mean", "fix_accept_rate",
                    "dead_reckoning.rmse_h_m", "realtime_factor")
@@ -93,7 +93,7 @@ class Sweep:
     configs: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)
 
     def runs(self, out_dir: Path) -> list[RunSpec]:
-        return [RunSpec(label, (*self.common, *sets), seed, self.scenario, str(out_dir / "runs" / _slug(label) / f"seed_{seed}"))
+        return [RunSpec(label, (*self.common, *sets), seed, self.scenario, str(out_dir / "runs" / slug(label) / f"seed_{seed}"))
                 for label, sets in self.configs for seed in self.seeds]
 
 
@@ -112,7 +112,9 @@ def _toml_value(v: Any) -> str:
     return repr(v)
 
 
-def _slug(label: str) -> str:
+def slug(label: str) -> str:
+    """`label` (a configuration's overrides) as a folder name: runs/<slug>/ of a sweep or a
+    replay sweep (scenarios.cli_logs)."""
     return re.sub(r"[^A-Za-z0-9_.=-]+", "_", label).strip("_") or "base"
 
 
@@ -148,7 +150,7 @@ def _sweep_error(error: dict) -> str:
 
 def check_runs(sweep: Sweep) -> None:
     """Validate every configuration before anything runs (a typo in the grid fails at once)."""
-    from scenarios.loader import load_scenario
+    from orthonav.scenarios.loader import load_scenario
 
     problems = []
     for label, sets in sweep.configs:
@@ -166,16 +168,16 @@ def run_one(spec: RunSpec) -> dict:
     row: dict[str, Any] = {"config": spec.config, "seed": spec.seed, "status": "error", "error": ""}
     t0 = time.perf_counter()
     try:
-        from scenarios.loader import load_scenario
-        from scenarios.report import write_outputs
-        from scenarios.runner import run
+        from orthonav.scenarios.loader import load_scenario
+        from orthonav.scenarios.report import write_outputs
+        from orthonav.scenarios.runner import run
 
         scenario = load_scenario(spec.scenario, spec.all_overrides)
         result = run(scenario, spec.out_dir)
         metrics = write_outputs(result, spec.out_dir)
-        row.update(_flatten(metrics))
+        row.update(flatten_metrics(metrics))
         row["error"] = metrics["reason"] if metrics["status"] != "completed" else ""
-    except (OrthonavError, Exception) as exc:  # noqa: BLE001 - the sweep goes on; the row says why
+    except (OrthonavError, Exception) as exc:
         row["error"] = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
     row["run_wall_s"] = time.perf_counter() - t0
     row["pid"] = os.getpid()
@@ -185,13 +187,15 @@ def run_one(spec: RunSpec) -> dict:
 _FLAT_SKIP = ("estimator_log", "counts", "stage_seconds", "frame_outcomes", "fix_outcomes", "faults_injected")
 
 
-def _flatten(metrics: dict, prefix: str = "") -> dict:
+def flatten_metrics(metrics: dict, prefix: str = "") -> dict:
+    """metrics.json as one flat row (`a.b` keys, per-event tables skipped): the columns of the
+    results files of a sweep and of a replay sweep (scenarios.cli_logs)."""
     out = {}
     for k, v in metrics.items():
         if k in _FLAT_SKIP:
             continue
         if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
+            out.update(flatten_metrics(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
@@ -239,7 +243,7 @@ def run_ray(specs: Sequence[RunSpec], address: str | None, workers: int, progres
                 spec = pending.pop(ref)
                 try:
                     rows.append(ray.get(ref))
-                except Exception as exc:  # noqa: BLE001 - a lost worker is a failed run, not a failed sweep
+                except Exception as exc:
                     rows.append({"config": spec.config, "seed": spec.seed, "status": "error",
                                  "error": f"ray: {type(exc).__name__}: {exc}"})
                 if progress is not None:

@@ -14,25 +14,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
-import matcher as matcher_registry
-from matcher.localizer import Localizer, LocalizerConfig
-from matcher.relocalize import RelocalizerConfig
-from nav.camera import PinholeCamera
-from nav.errors import ConfigError
-from nav.estimators import Estimator, EstimatorConfig, GpsInit, PriorInit, earth_rate_ned, make_estimator
-from nav.maps import load_map
-from nav.messages import TruthState
-from nav.orthomap import OrthoMap
-from nav.rng import rng_for
-from nav.rotation import quat_from_euler, quat_multiply
-from scenarios.fix_source import FaultInjector, FixSource, MatcherFixSource, OracleFixSource, RelocalizationPolicy
-from scenarios.schema import LawnmowerRoute, RacetrackRoute, Scenario, WaypointRoute, effects_config
-from sim.aircraft import vehicle_spec
-from sim.camera import CameraConfig, CameraRenderer
-from sim.flight import FlightSim, NavSource
-from sim.routes import Route, lawnmower, racetrack
-from sim.sensors import BaroConfig, GpsConfig, HeadingConfig, ImuConfig
-from sim.wind import Wind
+from orthonav import matcher as matcher_registry
+from orthonav.matcher.localizer import Localizer, LocalizerConfig
+from orthonav.matcher.relocalize import RelocalizerConfig
+from orthonav.nav.camera import PinholeCamera
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.estimators import Estimator, EstimatorConfig, GpsInit, PriorInit, earth_rate_ned, make_estimator
+from orthonav.nav.maps import load_map
+from orthonav.nav.messages import TruthState
+from orthonav.nav.orthomap import OrthoMap
+from orthonav.nav.rng import rng_for
+from orthonav.nav.rotation import quat_from_euler, quat_multiply
+from orthonav.scenarios.fix_source import FaultInjector, FixSource, MatcherFixSource, OracleFixSource, RelocalizationPolicy
+from orthonav.scenarios.schema import LawnmowerRoute, RacetrackRoute, Scenario, WaypointRoute, effects_config
+from orthonav.sim.aircraft import vehicle_spec
+from orthonav.sim.camera import CameraConfig, CameraRenderer
+from orthonav.sim.flight import FlightSim, NavSource
+from orthonav.sim.routes import Route, lawnmower, racetrack
+from orthonav.sim.sensors import BaroConfig, GpsConfig, HeadingConfig, ImuConfig
+from orthonav.sim.wind import Wind
 
 # The estimators fuse this long behind the newest IMU sample beyond the largest fix latency,
 # so a fix arriving within one physics step of its arrival time is still in time.

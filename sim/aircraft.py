@@ -18,22 +18,22 @@ from __future__ import annotations
 import logging
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import jsbsim
 import numpy as np
 
-from nav.errors import ConfigError, SimError
-from nav.geo import LocalFrame, ned_to_ecef_quat
-from nav.messages import TruthState, trusted
-from nav.rotation import dcm_to_quat, quat_from_euler_floats, quat_multiply_floats, quat_normalize_floats
-from nav.validate import finite, non_negative, positive
-from sim.autopilot import G, ControlCommand, ControlTrim
-from sim.units import M_PER_FT
-from sim.wind import Wind
+from orthonav.nav.errors import ConfigError, SimError
+from orthonav.nav.geo import LocalFrame, ned_to_ecef_quat
+from orthonav.nav.messages import TruthState, trusted
+from orthonav.nav.rotation import dcm_to_quat, quat_from_euler_floats, quat_multiply_floats, quat_normalize_floats
+from orthonav.nav.validate import finite, non_negative, positive
+from orthonav.sim.autopilot import ControlCommand, ControlTrim, G
+from orthonav.sim.units import M_PER_FT
+from orthonav.sim.wind import Wind
 
-_LOG = logging.getLogger("sim.jsbsim")
+_LOG = logging.getLogger("orthonav.sim.jsbsim")
 
 
 @dataclass(frozen=True)

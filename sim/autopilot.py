@@ -25,14 +25,14 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from nav.errors import ConfigError, MeasurementError
-from nav.messages import NavEstimate, TruthState
-from nav.rotation import euler_from_quat_floats
-from nav.validate import positive
-from sim.routes import FlightPath
+from orthonav.nav.errors import ConfigError, MeasurementError
+from orthonav.nav.messages import NavEstimate, TruthState
+from orthonav.nav.rotation import euler_from_quat_floats
+from orthonav.nav.validate import positive
+from orthonav.sim.routes import FlightPath
 
 if TYPE_CHECKING:
-    from sim.aircraft import VehicleSpec
+    from orthonav.sim.aircraft import VehicleSpec
 
 G = 9.80665
 # A fixed-wing at the end of an open route orbits its last waypoint at this many turn radii.
@@ -66,7 +66,7 @@ class NavInput:
             raise MeasurementError(f"NavInput.airspeed_mps: expected a finite speed or None, got {self.airspeed_mps!r}")
 
     @classmethod
-    def from_truth(cls, truth: TruthState) -> "NavInput":
+    def from_truth(cls, truth: TruthState) -> NavInput:
         """The truth as navigation input. TruthState has already checked every field, so this
         skips the re-validation (it runs at the autopilot rate)."""
         nav = object.__new__(cls)
@@ -75,7 +75,7 @@ class NavInput:
         return nav
 
     @classmethod
-    def from_estimate(cls, est: NavEstimate, angular_rate, airspeed_mps: float | None = None) -> "NavInput":
+    def from_estimate(cls, est: NavEstimate, angular_rate, airspeed_mps: float | None = None) -> NavInput:
         """From an estimator's output plus the latest (bias-corrected) gyro reading."""
         return cls(est.t, est.position_ned, est.velocity_ned, est.attitude, angular_rate, airspeed_mps)
 
@@ -375,7 +375,7 @@ def circle_path(center_ned, radius_m: float, *, name: str = "circle") -> FlightP
 
 
 def make_autopilot(
-    spec: "VehicleSpec", path: FlightPath, trim: ControlTrim, *, speed_mps: float | None = None, rate_hz: float = 50.0
+    spec: VehicleSpec, path: FlightPath, trim: ControlTrim, *, speed_mps: float | None = None, rate_hz: float = 50.0
 ) -> FixedWingAutopilot | MultirotorAutopilot:
     """The autopilot for a vehicle (its kind and tuned gains), following `path`."""
     speed = spec.cruise_airspeed_mps if speed_mps is None else positive(speed_mps, "autopilot.speed_mps", ConfigError)

@@ -20,14 +20,14 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from nav.camera import CameraPose, PinholeCamera, camera_pose, ground_to_image, image_to_ground, to_cv_index
-from nav.errors import ConfigError, MapError
-from nav.messages import CameraFrame, TruthState
-from nav.orthomap import OrthoMap
-from nav.rng import rng_for
-from nav.validate import as_vector, positive
-from sim.effects import EffectsConfig
-from sim.sensors import SampleClock
+from orthonav.nav.camera import CameraPose, PinholeCamera, camera_pose, ground_to_image, image_to_ground, to_cv_index
+from orthonav.nav.errors import ConfigError, MapError
+from orthonav.nav.messages import CameraFrame, TruthState
+from orthonav.nav.orthomap import OrthoMap
+from orthonav.nav.rng import rng_for
+from orthonav.nav.validate import as_vector, positive
+from orthonav.sim.effects import EffectsConfig
+from orthonav.sim.sensors import SampleClock
 
 TERRAIN_MODES = ("auto", "flat", "dem")
 

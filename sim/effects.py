@@ -23,8 +23,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from nav.errors import ConfigError
-from nav.validate import finite, non_negative
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.validate import finite, non_negative
 
 
 def _check(obj: Any, prefix: str, rules: dict[str, tuple[float | None, float | None]]) -> None:

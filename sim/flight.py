@@ -11,21 +11,21 @@ updates), which is what keeps long runs fast.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
-from nav.errors import ConfigError
-from nav.geo import LocalFrame
-from nav.maps import load_map
-from nav.messages import TruthState
-from nav.orthomap import OrthoMap
-from nav.validate import non_negative, positive
-from sim.aircraft import DEFAULT_AIRCRAFT, DEFAULT_DT, Aircraft, StartState, vehicle_spec
-from sim.autopilot import LOITER_RADIUS_FACTOR, Autopilot, NavInput, make_autopilot
-from sim.routes import FlightPath, Route, distance_inside
-from sim.wind import Wind
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.geo import LocalFrame
+from orthonav.nav.maps import load_map
+from orthonav.nav.messages import TruthState
+from orthonav.nav.orthomap import OrthoMap
+from orthonav.nav.validate import non_negative, positive
+from orthonav.sim.aircraft import DEFAULT_AIRCRAFT, DEFAULT_DT, Aircraft, StartState, vehicle_spec
+from orthonav.sim.autopilot import LOITER_RADIUS_FACTOR, Autopilot, NavInput, make_autopilot
+from orthonav.sim.routes import FlightPath, Route, distance_inside
+from orthonav.sim.wind import Wind
 
 NavSource = Callable[[TruthState], NavInput]
 
@@ -113,7 +113,7 @@ class FlightSim:
         seed: int = 0,
         margin_m: float | None = None,
         nav_source: NavSource | None = None,
-    ) -> "FlightSim":
+    ) -> FlightSim:
         """Check `route` against the map and the vehicle, start the aircraft at the route's
         first point heading along it (trimmed, or hovering), and follow it. `autopilot_hz`
         must divide the JSBSim rate 1/dt; by default the divisor nearest 50 Hz (50 Hz at the

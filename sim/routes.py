@@ -16,10 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nav.errors import ConfigError
-from nav.geo import LocalFrame
-from nav.orthomap import OrthoMap
-from nav.validate import as_vector, finite, positive
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.geo import LocalFrame
+from orthonav.nav.orthomap import OrthoMap
+from orthonav.nav.validate import as_vector, finite, positive
 
 HEIGHT_REFS = ("agl", "ellipsoid")
 _ARC_STEP_RAD = math.radians(5.0)  # arcs are sampled every 5° (≤ 10 m at 110 m radius)
@@ -78,7 +78,7 @@ class Route:
         height_ellipsoid_m=None,
         closed: bool = False,
         name: str = "route",
-    ) -> "Route":
+    ) -> Route:
         """Waypoints in local north/east metres; exactly one of the two heights (a number for
         all waypoints, or one per waypoint)."""
         heights, ref = _pick_height(height_agl_m, height_ellipsoid_m, name)
@@ -94,7 +94,7 @@ class Route:
         height_ellipsoid_m=None,
         closed: bool = False,
         name: str = "route",
-    ) -> "Route":
+    ) -> Route:
         """Waypoints as WGS84 (lat, lon) degrees, converted into `frame` (e.g. the map's)."""
         ll = _as_float_array(latlon_deg, f"route {name!r}.latlon_deg")
         if ll.ndim != 2 or ll.shape[1] != 2:
@@ -143,7 +143,7 @@ class Route:
                     f"it must stay {margin:.1f} m inside (the turn margin)"
                 )
 
-    def path(self, ortho_map: OrthoMap, margin_m: float = 0.0) -> "FlightPath":
+    def path(self, ortho_map: OrthoMap, margin_m: float = 0.0) -> FlightPath:
         """Validate against `ortho_map` and resolve heights into the NED polyline to fly: AGL
         heights over the map's terrain under each waypoint, and over a DEM also at vertices
         inserted every 20 m, so the path follows the ground between waypoints."""

@@ -20,13 +20,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from nav.baro_model import BARO_BIAS_RANDOM_WALK
-from nav.errors import ConfigError, SimError
-from nav.imu_model import ImuNoise, imu_preset
-from nav.messages import BaroSample, GpsFix, HeadingSample, ImuSample, TruthState, trusted
-from nav.rng import rng_for
-from nav.rotation import euler_from_quat_floats, quat_normalize, wrap_angle
-from nav.validate import finite, non_negative, positive
+from orthonav.nav.baro_model import BARO_BIAS_RANDOM_WALK
+from orthonav.nav.errors import ConfigError, SimError
+from orthonav.nav.imu_model import ImuNoise, imu_preset
+from orthonav.nav.messages import BaroSample, GpsFix, HeadingSample, ImuSample, TruthState, trusted
+from orthonav.nav.rng import rng_for
+from orthonav.nav.rotation import euler_from_quat_floats, quat_normalize, wrap_angle
+from orthonav.nav.validate import finite, non_negative, positive
 
 # Stamps and truth times closer than this are the same instant (physics clocks accumulate
 # float error; 1 us is far below any sensor period).
@@ -485,7 +485,7 @@ class SensorSuite:
         baro: BaroConfig | None = BaroConfig(),
         heading: HeadingConfig | None = HeadingConfig(),
         extra: Sequence[Sensor] = (),
-    ) -> "SensorSuite":
+    ) -> SensorSuite:
         """The standard suite (pass None to leave a sensor out; `extra` adds e.g. a camera)."""
         sensors: list[Sensor] = []
         if imu is not None:

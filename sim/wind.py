@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from nav.errors import ConfigError
-from nav.validate import finite, non_negative
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.validate import finite, non_negative
 
 # name -> (probability-of-exceedance index for high altitude, wind speed at 20 ft in m/s)
 # MIL-F-8785C §3.7.2.1: W20 = 15 / 30 / 45 kt for light / moderate / severe.

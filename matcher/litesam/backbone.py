@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from matcher.litesam.fused_ops import conv_relu
+from orthonav.matcher.litesam.fused_ops import conv_relu
 
 
 def _fuse_conv_bn(kernel: torch.Tensor, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
@@ -132,7 +132,7 @@ class MobileOneBackbone(nn.Module):
     def blocks(self) -> list[MobileOneBlock]:
         return [m for m in self.modules() if isinstance(m, MobileOneBlock)]
 
-    def reparameterize(self) -> "MobileOneBackbone":
+    def reparameterize(self) -> MobileOneBackbone:
         """Fold every block's branches into one conv (call in eval mode, after training)."""
         for b in self.blocks():
             b.reparameterize()

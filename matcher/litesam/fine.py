@@ -16,8 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from matcher.litesam.coarse import at_least_fp32, dual_softmax
-from matcher.litesam.geometry import WIN
+from orthonav.matcher.litesam.coarse import at_least_fp32, dual_softmax
+from orthonav.matcher.litesam.geometry import WIN
 
 WIN1 = WIN + 2  # image-1 window with its 1-px ring
 # Coarse cells around the matched cells over which `FineFPN.around` computes the 1/2 map: a

@@ -14,12 +14,12 @@ import cv2
 import numpy as np
 import torch
 
-from matcher.base import Matcher, Matches, check_image
-from matcher.litesam.geometry import STRIDE, padded_size, resized_size
-from matcher.litesam.model import DEFAULT_CONFIG, MODES, LiteSAM, LiteSAMConfig
-from matcher.litesam.weights import load_weights, read_config
-from nav.errors import ConfigError, MatcherError, WeightsError
-from nav.validate import finite
+from orthonav.matcher.base import Matcher, Matches, check_image
+from orthonav.matcher.litesam.geometry import STRIDE, padded_size, resized_size
+from orthonav.matcher.litesam.model import DEFAULT_CONFIG, MODES, LiteSAM, LiteSAMConfig
+from orthonav.matcher.litesam.weights import load_weights, read_config
+from orthonav.nav.errors import ConfigError, MatcherError, WeightsError
+from orthonav.nav.validate import finite
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "litesam_ortho.safetensors"
 PRECISIONS = ("fp32", "bf16")
@@ -60,7 +60,7 @@ def build_litesam(weights: str | Path | None = None, *, seed: int = 0, config: L
     return load_weights(model, path).eval()
 
 
-def _bf16_supported(device: torch.device) -> bool:
+def bf16_supported(device: torch.device) -> bool:
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     return device.type == "cpu" and torch.cpu._is_avx512_bf16_supported()
@@ -101,7 +101,7 @@ class LiteSAMMatcher(Matcher):
             raise ConfigError(f"litesam.device: {device!r} is not a torch device ({exc})") from None
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise MatcherError(f"litesam.device: {device!r} requested but CUDA is not available")
-        if precision == "bf16" and not _bf16_supported(self.device):
+        if precision == "bf16" and not bf16_supported(self.device):
             raise MatcherError(f"litesam.precision: bf16 is not supported on {self.device} here (use 'fp32')")
         self.mode, self.precision, self.max_size = mode, precision, max_size
         model = build_litesam(weights, seed=seed)

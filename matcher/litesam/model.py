@@ -12,12 +12,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from matcher.litesam.backbone import MobileOneBackbone
-from matcher.litesam.coarse import CoarseResult, at_least_fp32, coarse_match
-from matcher.litesam.fine import WIN1, FineFPN, MinGRUHead, fine_match, gather_windows
-from matcher.litesam.geometry import STRIDE, WIN, cell_centers, valid_cells, window_offsets
-from matcher.litesam.taiformer import TAIFormer
-from nav.errors import ConfigError, MatcherError
+from orthonav.matcher.litesam.backbone import MobileOneBackbone
+from orthonav.matcher.litesam.coarse import CoarseResult, at_least_fp32, coarse_match
+from orthonav.matcher.litesam.fine import WIN1, FineFPN, MinGRUHead, fine_match, gather_windows
+from orthonav.matcher.litesam.geometry import STRIDE, WIN, cell_centers, valid_cells, window_offsets
+from orthonav.matcher.litesam.taiformer import TAIFormer
+from orthonav.nav.errors import ConfigError, MatcherError
 
 MODES = ("full", "opt")
 
@@ -62,7 +62,7 @@ class LiteSAMConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "LiteSAMConfig":
+    def from_dict(cls, d: dict[str, Any]) -> LiteSAMConfig:
         names = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - set(names))
         if unknown:
@@ -125,7 +125,7 @@ class LiteSAM(nn.Module):
         self.fpn = FineFPN(c.d_model, c.backbone_widths[1], c.backbone_widths[0], c.fine_dim)
         self.head = MinGRUHead(c.mingru_steps, 9, c.mingru_hidden)
 
-    def reparameterize(self) -> "LiteSAM":
+    def reparameterize(self) -> LiteSAM:
         """Fold the backbone's train-time branches into single convs (eval statistics)."""
         self.backbone.reparameterize()
         return self

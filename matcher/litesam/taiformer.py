@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from matcher.litesam.fused_ops import conv_add
+from orthonav.matcher.litesam.fused_ops import conv_add
 
 ROPE_CACHE_SIZE = 64  # RoPE tables kept (least recently used dropped; ≤ 1.2 MB each at a 768 px window)
 

@@ -19,8 +19,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from matcher.litesam.model import LiteSAM, LiteSAMConfig
-from nav.errors import ConfigError, WeightsError
+from orthonav.matcher.litesam.model import LiteSAM, LiteSAMConfig
+from orthonav.nav.errors import ConfigError, WeightsError
 
 FORMAT = "orthonav-litesam"
 FORMAT_VERSION = "1"

@@ -16,7 +16,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from nav.errors import ConfigError
+from orthonav.nav.errors import ConfigError
 
 CONFIGS_DIR = Path(__file__).resolve().parent / "configs"
 
@@ -41,7 +41,7 @@ class EffectRangesModel(_Strict):
     model_config = ConfigDict(extra="allow", frozen=True)
 
     def to_ranges(self):
-        from sim.effects import EffectRanges
+        from orthonav.sim.effects import EffectRanges
 
         fields = dict(self.model_extra or {})
         known = set(EffectRanges.__dataclass_fields__)

@@ -23,11 +23,11 @@ from dataclasses import dataclass, fields, replace
 import cv2
 import numpy as np
 
-from matcher.training.config import DataConfig
-from nav.camera import to_cv_index
-from nav.errors import ConfigError, MapError
-from nav.orthomap import OrthoMap
-from sim.effects import EffectRanges, random_effects
+from orthonav.matcher.training.config import DataConfig
+from orthonav.nav.camera import to_cv_index
+from orthonav.nav.errors import ConfigError, MapError
+from orthonav.nav.orthomap import OrthoMap
+from orthonav.sim.effects import EffectRanges, random_effects
 
 SPLITS = ("train", "holdout")
 SUPPORT_PX = 4.0  # resampling support of a pyramid level, in its pixels (pyrDown 5-tap + bilinear)
@@ -299,7 +299,7 @@ def _overlap(h01: np.ndarray, valid0: np.ndarray, valid1: np.ndarray, size: int,
 
 def load_maps(names: list[str]) -> list[OrthoMap]:
     """The maps a config names (all shipped maps when the list is empty)."""
-    from nav.maps import load_map, shipped_maps
+    from orthonav.nav.maps import load_map, shipped_maps
 
     return [load_map(n) for n in (names or shipped_maps())]
 

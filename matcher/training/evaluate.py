@@ -16,6 +16,7 @@ aerial pairs (`crossdate_pairs`: image b warped by a known homography, scored ag
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,18 +24,26 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from matcher.base import Matches
-from matcher.training.config import DataConfig
-from matcher.training.data import PairSampler, flight_homography, warp_points
-from nav.camera import to_cv_index
-from nav.errors import ConfigError, MatcherError
-from nav.orthomap import OrthoMap
-from nav.rng import rng_for
+from orthonav.matcher.base import Matches
+from orthonav.matcher.training.config import DataConfig
+from orthonav.matcher.training.data import PairSampler, flight_homography, warp_points
+from orthonav.nav.camera import to_cv_index
+from orthonav.nav.errors import ConfigError, MatcherError
+from orthonav.nav.orthomap import OrthoMap
+from orthonav.nav.rng import rng_for
 
 AUC_THRESHOLDS = (3.0, 5.0, 10.0)
 PRECISION_THRESHOLDS = (1.0, 3.0, 5.0)
 RANSAC_PX = 3.0
-CROSSDATE_DIR = Path("/work/shared/data/pairs/whu_cd_christchurch")
+# The real two-date pairs are evaluation data that does not ship with orthonav: their folder is
+# named by this environment variable (or passed explicitly); unset, the cross-date set is skipped.
+CROSSDATE_ENV = "ORTHONAV_CROSSDATE_DIR"
+
+
+def crossdate_dir() -> Path | None:
+    """The cross-date pair folder named by $ORTHONAV_CROSSDATE_DIR, None when it is unset."""
+    value = os.environ.get(CROSSDATE_ENV, "").strip()
+    return Path(value) if value else None
 
 
 @dataclass(frozen=True)
@@ -149,7 +158,24 @@ def heldout_pairs(maps: list[OrthoMap], cfg: DataConfig, n: int, seed: int) -> l
     return out
 
 
-def crossdate_pairs(folder: Path | str = CROSSDATE_DIR, cfg: DataConfig | None = None, seed: int = 0) -> list[EvalPair]:
+def turned_pair(pair: EvalPair, rotation_deg: float, scale: float = 1.0) -> EvalPair:
+    """`pair` with image 1 turned by `rotation_deg` (clockwise as displayed, i.e. a heading
+    error of that many degrees) and zoomed by `scale` about its centre; H follows. Content
+    turned or zoomed out of the frame is black, as a camera would not see it either."""
+    if not (math.isfinite(rotation_deg) and math.isfinite(scale) and scale > 0):
+        raise ConfigError(f"turned_pair: expected a finite rotation and a positive scale, got {rotation_deg!r}, {scale!r}")
+    h, w = pair.image1.shape[:2]
+    a = math.radians(rotation_deg)
+    c, s = scale * math.cos(a), scale * math.sin(a)
+    cx, cy = 0.5 * w, 0.5 * h
+    turn = np.array([[c, -s, cx - c * cx + s * cy], [s, c, cy - s * cx - c * cy], [0.0, 0.0, 1.0]])
+    image1 = cv2.warpPerspective(pair.image1, to_cv_index(turn), (w, h), flags=cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    name = f"{pair.name}@rot{rotation_deg:g}_scale{scale:g}"
+    return EvalPair(name, pair.image0, image1, turn @ pair.H, pair.source)
+
+
+def crossdate_pairs(folder: Path | str, cfg: DataConfig | None = None, seed: int = 0) -> list[EvalPair]:
     """Real two-date pairs NNN_a.png / NNN_b.png (co-registered): image 0 = a, image 1 = b
     warped by a flight homography drawn from `cfg` (no synthetic effects: the dates differ).
     Read at run time only; empty when the folder is absent."""

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
-from matcher.training.config import LossConfig
-from matcher.training.supervision import CoarseTargets, FineTargets
+from orthonav.matcher.training.config import LossConfig
+from orthonav.matcher.training.supervision import CoarseTargets, FineTargets
 
 
 @dataclass(frozen=True)

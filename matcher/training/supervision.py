@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
-from matcher.litesam.geometry import STRIDE, WIN, cell_centers, point_to_cell, point_to_window_pixel, window_offsets
+from orthonav.matcher.litesam.geometry import STRIDE, WIN, cell_centers, point_to_cell, point_to_window_pixel, window_offsets
 
 
 @dataclass(frozen=True)

@@ -19,9 +19,7 @@ import copy
 import json
 import math
 import os
-import platform
 import signal
-import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,21 +28,21 @@ from typing import Any
 import numpy as np
 import torch
 
-from matcher.litesam.coarse import similarity
-from matcher.litesam.inference import LiteSAMMatcher, _bf16_supported
-from matcher.litesam.model import DEFAULT_CONFIG, LiteSAM, LiteSAMConfig
-from matcher.litesam.weights import file_sha256, load_weights, save_weights, verify_checksum
-from matcher.training.config import LossConfig, OptimConfig, TrainingConfig, config_from_dict
-from matcher.training.data import PairSampler, difficulty, load_maps, pairs_to_batch
-from matcher.training.evaluate import EvalPair, heldout_pairs, score_matcher
-from matcher.training.losses import LossParts, litesam_loss
-from matcher.training.supervision import CoarseTargets, coarse_targets, fine_targets
-from nav.errors import ConfigError, WeightsError
-from nav.rng import rng_for
+from orthonav.matcher.litesam.coarse import similarity
+from orthonav.matcher.litesam.inference import LiteSAMMatcher, bf16_supported
+from orthonav.matcher.litesam.model import DEFAULT_CONFIG, LiteSAM, LiteSAMConfig
+from orthonav.matcher.litesam.weights import file_sha256, load_weights, save_weights, verify_checksum
+from orthonav.matcher.training.config import LossConfig, OptimConfig, TrainingConfig, config_from_dict
+from orthonav.matcher.training.data import PairSampler, difficulty, load_maps, pairs_to_batch
+from orthonav.matcher.training.evaluate import EvalPair, heldout_pairs, score_matcher
+from orthonav.matcher.training.losses import LossParts, litesam_loss
+from orthonav.matcher.training.supervision import CoarseTargets, coarse_targets, fine_targets
+from orthonav.nav.errors import ConfigError, WeightsError
+from orthonav.nav.provenance import cpu_model, machine, source_commit
+from orthonav.nav.rng import rng_for
 
 CKPT_FORMAT = "orthonav-litesam-train"
 CKPT_VERSION = 1
-REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 # -- device, precision, hardware ----------------------------------------------------------------
@@ -58,8 +56,8 @@ def select_device(name: str) -> torch.device:
 
 def select_precision(name: str, device: torch.device) -> str:
     if name == "auto":
-        return "bf16" if _bf16_supported(device) else "fp32"
-    if name == "bf16" and not _bf16_supported(device):
+        return "bf16" if bf16_supported(device) else "fp32"
+    if name == "bf16" and not bf16_supported(device):
         raise ConfigError(f"train.precision: bf16 is not supported on {device} here (use 'fp32' or 'auto')")
     return name
 
@@ -72,11 +70,7 @@ def autocast(device: torch.device, precision: str) -> contextlib.AbstractContext
 
 def hardware(device: torch.device) -> dict[str, Any]:
     """What this session ran on (recorded with the weights: numbers need their machine)."""
-    cpu = platform.processor() or "unknown"
-    with contextlib.suppress(OSError):
-        names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name")]
-        cpu = names[0] if names else cpu
-    info = {"cpu": cpu, "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+    info = {"cpu": cpu_model(), "cores": machine()["cpus_usable"],
             "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "device": str(device)}
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
@@ -84,16 +78,9 @@ def hardware(device: torch.device) -> dict[str, Any]:
 
 
 def git_commit() -> dict[str, Any]:
-    """HEAD of the repository and whether the training code differs from it."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "matcher"], cwd=REPO_ROOT, capture_output=True,
-                               text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None}
-    if head.returncode:
-        return {"commit": None, "dirty": None}
-    return {"commit": head.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+    """orthonav's commit and whether the code differs from it (see nav.provenance)."""
+    commit = source_commit()
+    return {"commit": commit["commit"], "dirty": commit["dirty"]}
 
 
 # -- schedule and EMA ---------------------------------------------------------------------------

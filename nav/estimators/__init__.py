@@ -1,28 +1,28 @@
 """Estimators behind one interface (`Estimator`): the GTSAM factor graph (default) and an
 error-state EKF baseline. Pure estimation: numpy, scipy, gtsam, filterpy.
 
-    from nav.estimators import EstimatorConfig, PriorInit, make_estimator
+    from orthonav.nav.estimators import EstimatorConfig, PriorInit, make_estimator
     est = make_estimator("gtsam", EstimatorConfig(imu=imu_preset("industrial"), init=PriorInit(...)))
     est.push(imu_sample); est.push(fix); nav = est.estimate()
 """
 
-from nav.errors import EstimatorError
-from nav.estimators.base import (
+from orthonav.nav.errors import EstimatorError
+from orthonav.nav.estimators.base import (
     Estimator,
     EstimatorConfig,
     GateConfig,
     GpsInit,
     MeasurementLog,
+    MeasurementRejection,
     NisRecord,
     PriorInit,
-    Rejection,
     Relocalization,
 )
-from nav.estimators.ekf import EkfEstimator
-from nav.estimators.fusion import horizontal_widening
-from nav.metrics import horizontal_sigma
-from nav.estimators.gtsam_estimator import GtsamConfig, GtsamEstimator
-from nav.estimators.strapdown import earth_rate_ned
+from orthonav.nav.estimators.ekf import EkfEstimator
+from orthonav.nav.estimators.fusion import horizontal_widening
+from orthonav.nav.estimators.gtsam_estimator import GtsamConfig, GtsamEstimator
+from orthonav.nav.estimators.strapdown import earth_rate_ned
+from orthonav.nav.metrics import horizontal_sigma
 
 ESTIMATORS = {"gtsam": GtsamEstimator, "ekf": EkfEstimator}
 
@@ -39,5 +39,5 @@ def make_estimator(name: str, config: EstimatorConfig, gtsam_config: GtsamConfig
 
 
 __all__ = ["ESTIMATORS", "EkfEstimator", "Estimator", "EstimatorConfig", "GateConfig", "GpsInit", "GtsamConfig",
-           "GtsamEstimator", "MeasurementLog", "NisRecord", "PriorInit", "Rejection", "Relocalization", "earth_rate_ned",
-           "horizontal_sigma", "horizontal_widening", "make_estimator"]
+           "GtsamEstimator", "MeasurementLog", "MeasurementRejection", "NisRecord", "PriorInit", "Relocalization",
+           "earth_rate_ned", "horizontal_sigma", "horizontal_widening", "make_estimator"]

@@ -15,12 +15,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from nav.baro_model import BARO_BIAS_RANDOM_WALK
-from nav.errors import EstimatorError
-from nav.imu_model import ImuNoise
-from nav.messages import NavEstimate
-from nav.rotation import quat_normalize, quat_to_dcm
-from nav.validate import as_vector, non_negative, positive
+from orthonav.nav.baro_model import BARO_BIAS_RANDOM_WALK
+from orthonav.nav.errors import EstimatorError
+from orthonav.nav.imu_model import ImuNoise
+from orthonav.nav.messages import NavEstimate
+from orthonav.nav.rotation import quat_normalize, quat_to_dcm
+from orthonav.nav.validate import as_vector, non_negative, positive
 
 # Reason codes of rejected measurements (stable strings: tests, logs and reports key on them).
 INVALID = "invalid"  # wrong shape, NaN/inf, implausible magnitude
@@ -233,7 +233,7 @@ class EstimatorConfig:
 
 
 @dataclass(frozen=True)
-class Rejection:
+class MeasurementRejection:
     """One rejected measurement: when, which stream, the reason code and a readable message."""
 
     t: float
@@ -269,7 +269,7 @@ class MeasurementLog:
     def __init__(self, keep_rejections: int = 200) -> None:
         self.accepted: Counter[str] = Counter()
         self.rejected: dict[str, Counter[str]] = {}
-        self.recent_rejections: deque[Rejection] = deque(maxlen=keep_rejections)
+        self.recent_rejections: deque[MeasurementRejection] = deque(maxlen=keep_rejections)
         self.nis: list[NisRecord] = []
 
     def accept(self, kind: str) -> None:
@@ -277,7 +277,7 @@ class MeasurementLog:
 
     def reject(self, t: float, kind: str, code: str, message: str) -> None:
         self.rejected.setdefault(kind, Counter())[code] += 1
-        self.recent_rejections.append(Rejection(t, kind, code, message))
+        self.recent_rejections.append(MeasurementRejection(t, kind, code, message))
 
     def n_rejected(self, kind: str | None = None, code: str | None = None) -> int:
         kinds = [kind] if kind is not None else list(self.rejected)

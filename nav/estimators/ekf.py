@@ -19,11 +19,11 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from nav.estimators.base import EstimatorConfig
-from nav.estimators.fusion import Backend, FusionEstimator
-from nav.estimators.initialization import InitialState
-from nav.estimators.measurements import BARO_BIAS, Checked, Innovation, innovation
-from nav.estimators.strapdown import Mechanization, NominalState, orthonormalize
+from orthonav.nav.estimators.base import EstimatorConfig
+from orthonav.nav.estimators.fusion import Backend, FusionEstimator
+from orthonav.nav.estimators.initialization import InitialState
+from orthonav.nav.estimators.measurements import BARO_BIAS, Checked, Innovation, innovation
+from orthonav.nav.estimators.strapdown import Mechanization, NominalState, orthonormalize
 
 _REORTHONORMALIZE_EVERY = 2000
 _N = BARO_BIAS + 1  # error states: STATE_ORDER + the barometer bias

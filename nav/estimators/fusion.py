@@ -32,15 +32,15 @@ from collections import deque
 
 import numpy as np
 
-from nav.errors import EstimatorError
-from nav.estimators import base
-from nav.estimators.base import Estimator, EstimatorConfig, MeasurementLog, NisRecord, PriorInit, Relocalization
-from nav.estimators.initialization import GpsAligner, InitialState, from_prior
-from nav.estimators.measurements import Checked, Innovation, Rejected, check, gate_threshold, innovation, kind_of
-from nav.estimators.strapdown import Mechanization, NominalState
-from nav.messages import EstimatorStatus, NavEstimate
-from nav.metrics import horizontal_sigma
-from nav.rotation import dcm_to_quat
+from orthonav.nav.errors import EstimatorError
+from orthonav.nav.estimators import base
+from orthonav.nav.estimators.base import Estimator, EstimatorConfig, MeasurementLog, NisRecord, PriorInit, Relocalization
+from orthonav.nav.estimators.initialization import GpsAligner, InitialState, from_prior
+from orthonav.nav.estimators.measurements import Checked, Innovation, Rejected, check, gate_threshold, innovation, kind_of
+from orthonav.nav.estimators.strapdown import Mechanization, NominalState
+from orthonav.nav.messages import EstimatorStatus, NavEstimate
+from orthonav.nav.metrics import horizontal_sigma
+from orthonav.nav.rotation import dcm_to_quat
 
 _EPS_T = 1e-9
 UNINITIALIZED_SIGMA = 1e4  # reported sigma (m, m/s, rad-ish) before there is a state
@@ -197,7 +197,7 @@ class FusionEstimator(Estimator):
                 self._last_good = (s, p)
             except EstimatorError:
                 raise
-            except Exception as exc:  # noqa: BLE001 - any backend failure becomes a status
+            except Exception as exc:
                 self._fail(exc)
         if self._failed is not None:
             s, p = self._last_good if self._last_good is not None else (None, None)
@@ -240,7 +240,7 @@ class FusionEstimator(Estimator):
             self._backend = self._make_backend(init)
         except EstimatorError:
             raise
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             self._fail(exc)
             return
         self._t_proc = max(self._t_proc, init.t)
@@ -260,7 +260,7 @@ class FusionEstimator(Estimator):
                 if end > self._backend.t:
                     try:
                         self._backend.propagate(end, f, w)
-                    except Exception as exc:  # noqa: BLE001
+                    except Exception as exc:
                         self._fail(exc)
                         return
             elif self._aligner is not None:
@@ -308,7 +308,7 @@ class FusionEstimator(Estimator):
         except Rejected as r:
             self.log.reject(m.t, m.kind, r.code, r.message)
             return
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             self._fail(exc)
             return
         threshold = gate_threshold(self.cfg.gate.probability, inn.dof)
@@ -324,7 +324,7 @@ class FusionEstimator(Estimator):
                 self.widenings.append((m.t, m.prior_sigma))
                 inn = self._backend.innovation(m)
             self._backend.fuse(m, inn)
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             self._fail(exc)
             return
         self.log.accept(m.kind)
@@ -409,7 +409,7 @@ def rotation_compensated(f: np.ndarray, w: np.ndarray, dt: float) -> tuple[np.nd
 
 def _safe_time(m) -> float:
     try:
-        t = float(getattr(m, "t"))
+        t = float(m.t)
     except (TypeError, ValueError, AttributeError):
         return math.nan
     return t

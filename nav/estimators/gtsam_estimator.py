@@ -31,10 +31,10 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X, Z
 
-from nav.errors import EstimatorError
-from nav.estimators.base import EstimatorConfig
-from nav.estimators.fusion import Backend, FusionEstimator, Predictor
-from nav.estimators.gtsam_factors import (
+from orthonav.nav.errors import EstimatorError
+from orthonav.nav.estimators.base import EstimatorConfig
+from orthonav.nav.estimators.fusion import Backend, FusionEstimator, Predictor
+from orthonav.nav.estimators.gtsam_factors import (
     altitude_factor,
     cov_to_gtsam,
     cov_to_ned,
@@ -43,10 +43,10 @@ from nav.estimators.gtsam_factors import (
     preintegration_params,
     robust,
 )
-from nav.estimators.initialization import InitialState
-from nav.estimators.measurements import BARO_BIAS, Checked, Innovation, innovation
-from nav.estimators.strapdown import NominalState, yaw_of
-from nav.validate import non_negative, positive
+from orthonav.nav.estimators.initialization import InitialState
+from orthonav.nav.estimators.measurements import BARO_BIAS, Checked, Innovation, innovation
+from orthonav.nav.estimators.strapdown import NominalState, yaw_of
+from orthonav.nav.validate import non_negative, positive
 
 SMOOTHERS = ("fixed_lag", "isam2")
 FACTORIZATIONS = ("QR", "CHOLESKY")

@@ -14,9 +14,9 @@ import math
 import gtsam
 import numpy as np
 
-from nav.estimators.base import EstimatorConfig
-from nav.estimators.measurements import heading_jacobian
-from nav.estimators.strapdown import ATT, BA, BG, POS, VEL, NominalState, yaw_of
+from orthonav.nav.estimators.base import EstimatorConfig
+from orthonav.nav.estimators.measurements import heading_jacobian
+from orthonav.nav.estimators.strapdown import ATT, BA, BG, POS, VEL, NominalState, yaw_of
 
 
 def preintegration_params(cfg: EstimatorConfig, integration_sigma: float) -> gtsam.PreintegrationCombinedParams:

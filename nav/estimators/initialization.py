@@ -11,10 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from nav.estimators.base import EstimatorConfig, GpsInit, PriorInit
-from nav.estimators.measurements import Checked
-from nav.estimators.strapdown import ATT, BA, BG, POS, VEL, NominalState
-from nav.rotation import quat_from_euler, quat_to_dcm
+from orthonav.nav.estimators.base import EstimatorConfig, GpsInit, PriorInit
+from orthonav.nav.estimators.measurements import Checked
+from orthonav.nav.estimators.strapdown import ATT, BA, BG, POS, VEL, NominalState
+from orthonav.nav.rotation import quat_from_euler, quat_to_dcm
 
 
 @dataclass

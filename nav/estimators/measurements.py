@@ -15,10 +15,10 @@ from functools import lru_cache
 import numpy as np
 from scipy.stats import chi2
 
-from nav.estimators.base import BAD_COVARIANCE, GEOMETRY, INVALID, UNSUPPORTED, EstimatorConfig
-from nav.estimators.strapdown import ATT, POS, VEL, NominalState, yaw_of
-from nav.messages import AbsoluteFix, BaroSample, GpsFix, HeadingSample, ImuSample
-from nav.rotation import wrap_angle
+from orthonav.nav.estimators.base import BAD_COVARIANCE, GEOMETRY, INVALID, UNSUPPORTED, EstimatorConfig
+from orthonav.nav.estimators.strapdown import ATT, POS, VEL, NominalState, yaw_of
+from orthonav.nav.messages import AbsoluteFix, BaroSample, GpsFix, HeadingSample, ImuSample
+from orthonav.nav.rotation import wrap_angle
 
 _NO_COV = np.zeros((0, 0))
 KIND_OF = {ImuSample: "imu", AbsoluteFix: "fix", GpsFix: "gps", BaroSample: "baro", HeadingSample: "heading"}

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nav.imu_model import ImuNoise
+from orthonav.nav.imu_model import ImuNoise
 
 POS, VEL, ATT, BA, BG = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
-from nav.errors import MapError
-from nav.geo import LocalFrame
-from nav.orthomap import OrthoMap
+from orthonav.nav.errors import MapError
+from orthonav.nav.geo import LocalFrame
+from orthonav.nav.orthomap import OrthoMap
 
 MAPS_DIR = Path(__file__).resolve().parent
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nav import messages as m
-from nav.geo import LocalFrame
-from nav.rotation import quat_from_euler
+from orthonav.nav import messages as m
+from orthonav.nav.geo import LocalFrame
+from orthonav.nav.rotation import quat_from_euler
 
 FRAME = LocalFrame(44.0521, -123.0868, 130.0)  # Autzen area, Oregon
 

@@ -1,7 +1,7 @@
 """The golden flights in logs/flights/ replay within their stated tolerances.
 
 A failure here means the estimator (or the replay) now behaves differently on a recorded
-flight. If the change is intended, re-record: `.venv/bin/python -m scenarios.record_golden`.
+flight. If the change is intended, re-record: `.venv/bin/python -m orthonav.scenarios.record_golden`.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from scenarios.record_golden import FLIGHTS_DIR, GOLDEN, figure
-from scenarios.replay import replay
-from scenarios.report import compute_metrics
+from orthonav.scenarios.record_golden import FLIGHTS_DIR, GOLDEN, figure
+from orthonav.scenarios.replay import replay
+from orthonav.scenarios.report import compute_metrics
 
 GOLDEN_FILES = sorted(FLIGHTS_DIR.glob("*.golden.json"))
 

@@ -8,11 +8,19 @@ import socket
 import numpy as np
 import pytest
 
-from logs.mavlink_bridge import (MAV, MavlinkBridge, euler_jacobian, gps_input_fields, mavutil, odometry_fields,
-                                 parse_url, velocity_covariance)
-from nav import messages as m
-from nav.errors import ConfigError, MeasurementError
-from nav.rotation import euler_from_quat, quat_from_euler, quat_multiply, quat_to_dcm, rotvec_to_quat
+from orthonav.logs.mavlink_bridge import (
+    MAV,
+    MavlinkBridge,
+    euler_jacobian,
+    gps_input_fields,
+    mavutil,
+    odometry_fields,
+    parse_url,
+    velocity_covariance,
+)
+from orthonav.nav import messages as m
+from orthonav.nav.errors import ConfigError, MeasurementError
+from orthonav.nav.rotation import euler_from_quat, quat_from_euler, quat_multiply, quat_to_dcm, rotvec_to_quat
 
 
 def _free_port(kind: int = socket.SOCK_DGRAM) -> int:

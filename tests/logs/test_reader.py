@@ -14,16 +14,16 @@ from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
 from mcap.reader import make_reader
 from mcap_protobuf.writer import Writer as ProtobufWriter
 
-from logs.reader import TruncatedLogWarning, read_flight
-from logs.recorder import Recorder
-from nav.errors import LogError
+from orthonav.logs.reader import TruncatedLogWarning, read_flight
+from orthonav.logs.recorder import Recorder
+from orthonav.nav.errors import LogError
 
 REPO = Path(__file__).resolve().parents[2]
 
 # One deterministic message per index, shared by the writer subprocess and the test.
 GENERATOR = """
 import numpy as np
-from nav import messages as m
+from orthonav.nav import messages as m
 def message(k):
     t = k / 200.0
     f = np.array([np.sin(k * 0.37), np.cos(k * 0.11), -9.81 + 1e-3 * np.sin(k)])
@@ -35,8 +35,8 @@ READY_AFTER = 3000
 CHUNK = 4096
 WRITER = GENERATOR + f"""
 import sys
-from logs.recorder import Recorder
-from nav.geo import LocalFrame
+from orthonav.logs.recorder import Recorder
+from orthonav.nav.geo import LocalFrame
 rec = Recorder(sys.argv[1], LocalFrame(44.0, -123.0, 100.0), {{"test": "kill"}}, chunk_size={CHUNK}, flush_every_s=None)
 k = 0
 while True:                      # runs until killed

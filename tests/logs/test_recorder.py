@@ -14,11 +14,12 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from logs import schemas
-from logs.reader import read_flight
-from logs.recorder import Recorder, file_checksum, provenance
-from nav import messages as m
-from nav.errors import ConfigError, LogError
+from orthonav.logs import schemas
+from orthonav.logs.reader import read_flight
+from orthonav.logs.recorder import Recorder, file_checksum
+from orthonav.nav import messages as m
+from orthonav.nav.errors import ConfigError, LogError
+from orthonav.nav.provenance import provenance
 
 
 def _record(path: Path, frame, msgs, **kwargs) -> None:
@@ -38,7 +39,7 @@ def test_round_trip_is_bit_exact_and_in_order(tmp_path, frame, make_run, same_me
     flight = read_flight(path)
     assert not flight.truncated and flight.problem is None and not flight.lossy_images
     assert flight.frame == frame
-    nav_timeline = [x for x in flight.timeline if type(x).__module__ == "nav.messages"]
+    nav_timeline = [x for x in flight.timeline if type(x).__module__ == "orthonav.nav.messages"]
     assert len(nav_timeline) == len(msgs)
     for a, b in zip(msgs, nav_timeline):
         same_message(a, b)
@@ -49,7 +50,7 @@ def test_round_trip_is_bit_exact_and_in_order(tmp_path, frame, make_run, same_me
     assert [e.status for e in flight.estimates] == [e.status for e in by_type[m.NavEstimate]]
     truth0 = next(x for x in msgs if isinstance(x, m.TruthState))
     assert flight.truth[0].extra == {"throttle": truth0.extra["throttle"], "mode": "cruise", "wp": [1, 2]}
-    assert flight.rejections == [schemas.Rejection(1.5, "few_inliers", {"n_inliers": 4, "needed": 12})]
+    assert flight.rejections == [schemas.RejectionRecord(1.5, "few_inliers", {"n_inliers": 4, "needed": 12})]
     assert flight.events == [schemas.Event(1.0, "gps_denied", {"until": 30.0})]
     assert flight.statuses == [schemas.StatusRecord(1.2, "degraded", "no fix for 10 s", {"since": 0.2})]
     assert [type(x) for x in flight.measurements()] == [type(x) for x in msgs if not isinstance(x, (m.NavEstimate, m.TruthState))]

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from logs.mavlink_bridge import mavutil
-from logs.reader import read_flight
-from nav.errors import ConfigError, LogError
-from scenarios.cli import app
-from scenarios.loader import load_scenario
-from scenarios.replay import replay, replay_scenario
-from scenarios.report import compute_metrics, deterministic, write_outputs
-from scenarios.runner import run
+from orthonav.logs.mavlink_bridge import mavutil
+from orthonav.logs.reader import read_flight
+from orthonav.nav.errors import ConfigError, LogError
+from orthonav.scenarios.cli import app
+from orthonav.scenarios.loader import load_scenario
+from orthonav.scenarios.replay import replay, replay_scenario
+from orthonav.scenarios.report import compute_metrics, deterministic, write_outputs
+from orthonav.scenarios.runner import run
 
 # A short GPS-denied multirotor run with oracle fixes: fast to fly and to replay.
 OVERRIDES = ["duration_s=22", "gps_denial.windows=[[12.0, inf]]", 'fix_source.kind="oracle"',

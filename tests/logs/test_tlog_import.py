@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from logs.reader import read_flight
-from logs.tlog_import import MG, import_log, import_to_mcap, pressure_altitude
-from nav.errors import ConfigError, LogError
-from nav.geo import LocalFrame
+from orthonav.logs.reader import read_flight
+from orthonav.logs.tlog_import import MG, import_log, import_to_mcap, pressure_altitude
+from orthonav.nav.errors import ConfigError, LogError
+from orthonav.nav.geo import LocalFrame
 
 UNIX0 = 1_700_000_000.0  # receive clock of the generated logs
 BOOT0 = 5.0              # autopilot boot time at the first message

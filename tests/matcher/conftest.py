@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from nav.maps import load_map
-from nav.orthomap import OrthoMap
+from orthonav.nav.maps import load_map
+from orthonav.nav.orthomap import OrthoMap
 
 
 @pytest.fixture(scope="session")

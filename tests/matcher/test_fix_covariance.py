@@ -11,23 +11,23 @@ import math
 import numpy as np
 import pytest
 
-import matcher
-from matcher import Localizer, LocalizerConfig, NavPrior
-from matcher.localizer import (
-    FIX_COV_CALIBRATION,
+from orthonav import matcher
+from orthonav.matcher import Localizer, LocalizerConfig, NavPrior
+from orthonav.matcher.localizer import (
     FIX_CORRELATION_TIME_S,
+    FIX_COV_CALIBRATION,
     MAX_CORRELATION_FACTOR,
-    UNCALIBRATED_FIX_COV,
     UNCALIBRATED_FIX_CORRELATION_TIME_S,
+    UNCALIBRATED_FIX_COV,
     correlation_factor,
 )
-from nav.camera import PinholeCamera
-from nav.errors import ConfigError
-from nav.messages import AbsoluteFix
-from nav.rng import rng_for
-from nav.rotation import quat_from_euler
-from sim.camera import CameraConfig, CameraRenderer
-from sim.effects import effects_preset
+from orthonav.nav.camera import PinholeCamera
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.messages import AbsoluteFix
+from orthonav.nav.rng import rng_for
+from orthonav.nav.rotation import quat_from_euler
+from orthonav.sim.camera import CameraConfig, CameraRenderer
+from orthonav.sim.effects import effects_preset
 
 CAMERA = PinholeCamera()  # the closed-loop default, 640x480, 60 deg
 FRAMES = 5  # poses per (map, effects)

@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from matcher.litesam.geometry import (cell_centers, padded_size, point_to_cell, point_to_window_pixel,
-                                      resized_size, valid_cells, window_offsets)
+from orthonav.matcher.litesam.geometry import (
+    cell_centers,
+    padded_size,
+    point_to_cell,
+    point_to_window_pixel,
+    resized_size,
+    valid_cells,
+    window_offsets,
+)
 
 
 def test_cell_centres_follow_the_continuous_convention():

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from matcher.base import Matches
-from matcher.litesam import LiteSAMMatcher
-from nav.errors import ConfigError, MatcherError, WeightsError
+from orthonav.matcher.base import Matches
+from orthonav.matcher.litesam import LiteSAMMatcher
+from orthonav.nav.errors import ConfigError, MatcherError, WeightsError
 
 torch.set_num_threads(1)
 
@@ -101,7 +101,7 @@ def test_bad_options_and_images_raise(matcher, tmp_path):
 
 
 def test_registry_builds_litesam_with_the_named_mode():
-    import matcher
+    from orthonav import matcher
 
     m = matcher.load("litesam-opt", weights="random", device="cpu")
     assert isinstance(m, LiteSAMMatcher) and m.mode == "opt" and m.threshold == 25.0

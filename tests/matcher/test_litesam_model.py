@@ -6,12 +6,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from matcher.litesam import LiteSAM, LiteSAMConfig, build_litesam
-from matcher.litesam.coarse import cell_mask, coarse_match, mutual_nearest, pad_with_ground_truth
-from matcher.litesam import fine, fused_ops, taiformer
-from matcher.litesam.fine import gather_windows, subpixel_patch
-from matcher.litesam.taiformer import ConvFFN, TAIFormer, apply_rope, rope_angles
-from nav.errors import ConfigError, MatcherError
+from orthonav.matcher.litesam import LiteSAM, LiteSAMConfig, build_litesam, fine, fused_ops, taiformer
+from orthonav.matcher.litesam.coarse import cell_mask, coarse_match, mutual_nearest, pad_with_ground_truth
+from orthonav.matcher.litesam.fine import gather_windows, subpixel_patch
+from orthonav.matcher.litesam.taiformer import ConvFFN, TAIFormer, apply_rope, rope_angles
+from orthonav.nav.errors import ConfigError, MatcherError
 
 torch.set_num_threads(1)
 

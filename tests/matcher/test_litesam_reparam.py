@@ -7,8 +7,8 @@ import copy
 import pytest
 import torch
 
-from matcher.litesam import build_litesam, count_parameters
-from matcher.litesam.backbone import MobileOneBackbone, MobileOneBlock
+from orthonav.matcher.litesam import build_litesam, count_parameters
+from orthonav.matcher.litesam.backbone import MobileOneBackbone, MobileOneBlock
 
 torch.set_num_threads(1)
 

@@ -8,9 +8,8 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from matcher.litesam import LiteSAM, build_litesam, load_weights, read_config, save_weights
-from matcher.litesam import inference
-from nav.errors import WeightsError
+from orthonav.matcher.litesam import LiteSAM, build_litesam, inference, load_weights, read_config, save_weights
+from orthonav.nav.errors import WeightsError
 
 torch.set_num_threads(1)
 

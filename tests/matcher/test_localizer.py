@@ -7,16 +7,16 @@ import math
 import numpy as np
 import pytest
 
-import matcher
-from matcher import Localizer, LocalizerConfig, NavPrior, Rejection
-from matcher.base import Matcher
-from matcher.localizer import RejectReason
-from nav.camera import PinholeCamera
-from nav.errors import ConfigError, MatcherError
-from nav.messages import AbsoluteFix, CameraFrame, NavEstimate
-from nav.rotation import quat_from_euler
-from sim.camera import CameraConfig, CameraRenderer
-from sim.effects import EffectsConfig, Jpeg, Photometric, SensorNoise
+from orthonav import matcher
+from orthonav.matcher import FixRejection, Localizer, LocalizerConfig, NavPrior
+from orthonav.matcher.base import Matcher
+from orthonav.matcher.localizer import RejectReason
+from orthonav.nav.camera import PinholeCamera
+from orthonav.nav.errors import ConfigError, MatcherError
+from orthonav.nav.messages import AbsoluteFix, CameraFrame, NavEstimate
+from orthonav.nav.rotation import quat_from_euler
+from orthonav.sim.camera import CameraConfig, CameraRenderer
+from orthonav.sim.effects import EffectsConfig, Jpeg, Photometric, SensorNoise
 
 CAMERA = PinholeCamera(640, 480, 60.0)
 # The frame differs from the map: contrast, brightness, sensor noise, JPEG.
@@ -98,7 +98,7 @@ def test_prior_from_a_nav_estimate_and_determinism(autzen, sift_localizer):
 
 # -- rejections -------------------------------------------------------------------------------
 def _assert_rejected(result, *reasons):
-    assert isinstance(result, Rejection), result
+    assert isinstance(result, FixRejection), result
     assert result.reason in reasons, (result.reason, result.detail)
     assert result.detail and "total" in result.timings
 

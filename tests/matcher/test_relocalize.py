@@ -11,17 +11,25 @@ import cv2
 import numpy as np
 import pytest
 
-import matcher
-from matcher import Localizer, LocalizerConfig, NavPrior, Rejection
-from matcher.localizer import Localization, RejectReason, _Reject
-from matcher.relocalize import (Candidate, Relocalizer, RelocalizerConfig, _box_meets_ellipse, _on_map_box, _similarity_inliers,
-                                _trim_to_ellipse)
-from nav.camera import PinholeCamera, camera_pose, image_to_ground
-from nav.errors import ConfigError, MatcherError
-from nav.messages import AbsoluteFix, CameraFrame
-from nav.rotation import quat_from_euler
-from sim.camera import CameraConfig, CameraRenderer
-from sim.effects import EffectsConfig, Jpeg, Photometric, SensorNoise
+from orthonav import matcher
+from orthonav.matcher import FixRejection, Localizer, LocalizerConfig, NavPrior
+from orthonav.matcher.crop_localizer import Reject
+from orthonav.matcher.localizer import Localization, RejectReason
+from orthonav.matcher.relocalize import (
+    Candidate,
+    Relocalizer,
+    RelocalizerConfig,
+    _box_meets_ellipse,
+    _on_map_box,
+    _similarity_inliers,
+    _trim_to_ellipse,
+)
+from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground
+from orthonav.nav.errors import ConfigError, MatcherError
+from orthonav.nav.messages import AbsoluteFix, CameraFrame
+from orthonav.nav.rotation import quat_from_euler
+from orthonav.sim.camera import CameraConfig, CameraRenderer
+from orthonav.sim.effects import EffectsConfig, Jpeg, Photometric, SensorNoise
 
 CAMERA = PinholeCamera(640, 480, 60.0)
 EFFECTS = EffectsConfig(
@@ -230,7 +238,7 @@ def test_similarity_fit_recovers_rotation_scale_and_shift():
     hom, inliers = _similarity_inliers(src, dst, 12.0, 12)
     assert np.allclose(hom[:2, :2], a, atol=0.03) and np.allclose(hom[:2, 2], [300, 200], atol=4.0)
     assert inliers[15:].all() and inliers[:15].sum() <= 1
-    with pytest.raises(_Reject):
+    with pytest.raises(Reject):
         _similarity_inliers(src[:10], rng.uniform(0, 768, (10, 2)), 12.0, 12)
 
 
@@ -297,7 +305,7 @@ def test_no_candidate_is_searched_again_with_the_larger_retry_frame(autzen, sift
     assert len(m.search_sizes) == n_first + len(out.windows)  # each pass scored its own windows once
     # Off: the first pass's rejection stands.
     off = Relocalizer(m, RelocalizerConfig(retry_frame_px=None)).relocalize_detailed(rendered.frame, CAMERA, prior, autzen)
-    assert isinstance(off.result, Rejection) and off.result.reason == RejectReason.NO_CANDIDATE
+    assert isinstance(off.result, FixRejection) and off.result.reason == RejectReason.NO_CANDIDATE
     assert off.passes == 1 and off.search_frame_px == 128 and "px search frame" not in off.result.detail
     # Both passes empty: one rejection naming both frame sizes, times summed over the passes.
     blank = CameraFrame(2.0, np.full((480, 640), 128, np.uint8))
@@ -332,7 +340,7 @@ def test_retry_times_add_up_and_only_no_candidate_is_retried(autzen, sift):
 
         def _check_candidates(self, candidates):
             Ambiguous.checks += 1
-            raise _Reject(RejectReason.AMBIGUOUS, "two places")
+            raise Reject(RejectReason.AMBIGUOUS, "two places")
 
     amb = Ambiguous(_NeedsPixels(sift)).relocalize_detailed(blank, CAMERA, prior, autzen)
     assert amb.result.reason == RejectReason.AMBIGUOUS and amb.result.detail == "two places"
@@ -395,18 +403,18 @@ def test_a_refine_that_lands_off_its_candidate_is_followed_and_confirmed(autzen,
     first = once.result
     rej = _refine_after(reloc, _with_vehicle(once, first.position_ned[:2] + _offset(50.0, 160.0)),
                         rendered.frame, prior, autzen, off)
-    assert isinstance(rej, Rejection) and rej.reason == RejectReason.IMPLAUSIBLE, rej
+    assert isinstance(rej, FixRejection) and rej.reason == RejectReason.IMPLAUSIBLE, rej
     assert "re-run centred there, the fix moved" in rej.detail and "of the two fixes" in rej.detail
     # A first run that lands where the map ends: the re-run's own rejection, reason and all.
     east = autzen.bounds_ne[3] + 200.0  # beyond the east edge, 2.5σ from the prior
     rej = _refine_after(reloc, _with_vehicle(once, np.array([prior.position_ned[0], east])), rendered.frame, prior, autzen, off)
-    assert isinstance(rej, Rejection) and rej.reason == RejectReason.OFF_MAP, rej
+    assert isinstance(rej, FixRejection) and rej.reason == RejectReason.OFF_MAP, rej
     assert rej.detail.startswith("the refine landed") and "re-run centred there: only" in rej.detail
 
     narrow = _far_prior(truth, rpy, _offset(400.0, 20.0), 20.0)  # 400 m off, claims 3σ = 60 m
     gated, runs = reloc._refine_at(rendered.frame, CAMERA, narrow, autzen, truth[:2], 5.0)
     assert runs == 1
-    assert isinstance(gated.result, Rejection) and gated.result.reason == RejectReason.IMPLAUSIBLE
+    assert isinstance(gated.result, FixRejection) and gated.result.reason == RejectReason.IMPLAUSIBLE
     assert "m from the prior (" in gated.result.detail, gated.result
 
 
@@ -441,7 +449,7 @@ def test_the_localizers_prior_gate_can_be_left_to_the_caller(autzen, sift):
     truth = rendered.pose.position_ned
     prior = _far_prior(truth, rpy, _offset(40.0, 70.0), 5.0)
     gated = Localizer(sift).localize(rendered.frame, CAMERA, prior, autzen)
-    assert isinstance(gated, Rejection) and gated.reason == RejectReason.IMPLAUSIBLE and "gate 5.0" in gated.detail
+    assert isinstance(gated, FixRejection) and gated.reason == RejectReason.IMPLAUSIBLE and "gate 5.0" in gated.detail
     free = Localizer(sift, gate_prior=False).localize(rendered.frame, CAMERA, prior, autzen)
     assert isinstance(free, AbsoluteFix) and np.linalg.norm(free.position_ned[:2] - truth[:2]) < 5.0
     with pytest.raises(ConfigError, match="gate_prior"):
@@ -479,7 +487,7 @@ def test_repeated_texture_is_ambiguous(autzen, sift):
     twin, frame, prior, truth, shift_e = _twin(autzen)
     result = Relocalizer(sift).relocalize_detailed(frame, CAMERA, prior, twin)
     rej = result.result
-    assert isinstance(rej, Rejection) and rej.reason == RejectReason.AMBIGUOUS, rej
+    assert isinstance(rej, FixRejection) and rej.reason == RejectReason.AMBIGUOUS, rej
     assert "at the search GSD two places" in rej.detail and "at full resolution two places 473 m apart score alike" in rej.detail
     assert result.tied == 2 and 2 <= result.refine_runs <= 4  # both places refined (each once, or twice: followed)
     a, b = result.candidates[:2]
@@ -506,7 +514,7 @@ def test_a_coarse_tie_is_broken_at_full_resolution(autzen, sift):
     assert result.tied == 2 and result.refine_runs == 2
     # resolve_candidates 1: the same tie is a rejection.
     coarse = Relocalizer(sift, RelocalizerConfig(resolve_candidates=1)).relocalize(frame, CAMERA, prior, twin)
-    assert isinstance(coarse, Rejection) and coarse.reason == RejectReason.AMBIGUOUS
+    assert isinstance(coarse, FixRejection) and coarse.reason == RejectReason.AMBIGUOUS
 
 
 def _fix_at(ne, inliers):
@@ -516,7 +524,7 @@ def _fix_at(ne, inliers):
 
 
 def _rejected_as(reason):
-    return Localization(Rejection(1.0, reason, f"{reason.value} here", 40, 7), {"match": 0.25})
+    return Localization(FixRejection(1.0, reason, f"{reason.value} here", 40, 7), {"match": 0.25})
 
 
 @pytest.mark.parametrize(
@@ -546,7 +554,7 @@ def test_the_tie_break_rule(sift, refines, expect):
     loc, runs = Canned(sift)._resolve(None, CAMERA, None, None, tied, SimpleNamespace(gsd=0.9))
     assert runs == 2 and loc.timings["match"] == pytest.approx(0.5)  # both refines, their timings summed
     if isinstance(expect, str):
-        assert isinstance(loc.result, Rejection) and loc.result.reason == RejectReason.AMBIGUOUS
+        assert isinstance(loc.result, FixRejection) and loc.result.reason == RejectReason.AMBIGUOUS
         assert loc.result.detail.startswith("at the search GSD two places 330 m apart score alike: 14 inliers")
         assert expect in loc.result.detail, loc.result.detail
     else:
@@ -557,7 +565,7 @@ def test_blank_frame_has_no_candidate(autzen, sift):
     frame = CameraFrame(3.0, np.full((480, 640), 128, np.uint8))
     prior = NavPrior([0.0, 0.0, -AGL], quat_from_euler(0, 0, 0), np.diag([100.0**2, 100.0**2, 25.0]))
     result = Localizer(sift).localize(frame, CAMERA, prior, autzen)
-    assert isinstance(result, Rejection) and result.reason == RejectReason.NO_CANDIDATE, result
+    assert isinstance(result, FixRejection) and result.reason == RejectReason.NO_CANDIDATE, result
     assert "no search window matched" in result.detail and result.t == 3.0 and "total" in result.timings
 
 
@@ -565,10 +573,10 @@ def test_region_off_the_map_and_too_large_regions_are_rejected(autzen, sift):
     frame = CameraFrame(0.0, np.full((480, 640), 128, np.uint8))
     far = NavPrior([5000.0, 0.0, -AGL], quat_from_euler(0, 0, 0), np.diag([300.0**2, 300.0**2, 25.0]))
     result = Relocalizer(sift).relocalize(frame, CAMERA, far, autzen)
-    assert isinstance(result, Rejection) and result.reason == RejectReason.OFF_MAP and "does not reach the map" in result.detail
+    assert isinstance(result, FixRejection) and result.reason == RejectReason.OFF_MAP and "does not reach the map" in result.detail
     big = NavPrior([0.0, 0.0, -AGL], quat_from_euler(0, 0, 0), np.diag([300.0**2, 300.0**2, 25.0]))
     result = Relocalizer(sift, RelocalizerConfig(max_windows=3)).relocalize(frame, CAMERA, big, autzen)
-    assert isinstance(result, Rejection) and result.reason == RejectReason.SEARCH_TOO_LARGE and "max_windows 3" in result.detail
+    assert isinstance(result, FixRejection) and result.reason == RejectReason.SEARCH_TOO_LARGE and "max_windows 3" in result.detail
 
 
 def test_dispatch_only_when_the_region_outgrows_a_crop(autzen, sift):
@@ -580,7 +588,7 @@ def test_dispatch_only_when_the_region_outgrows_a_crop(autzen, sift):
     # With relocalize off the one crop is coarsened as before (no search report).
     frame = CameraFrame(0.0, np.full((480, 640), 128, np.uint8))
     out = Localizer(sift, LocalizerConfig(relocalize=False)).localize_detailed(frame, CAMERA, big, autzen)
-    assert out.search is None and isinstance(out.result, Rejection)
+    assert out.search is None and isinstance(out.result, FixRejection)
 
 
 @pytest.mark.parametrize(
@@ -633,7 +641,7 @@ def test_one_crop_mostly_off_the_map_falls_back_to_searching_its_on_map_part(aut
     loc = Localizer(sift)
     assert not loc.needs_search(CAMERA, prior, autzen)
     one_crop = Localizer(sift, LocalizerConfig(relocalize=False)).localize(rendered.frame, CAMERA, prior, autzen)
-    assert isinstance(one_crop, Rejection) and one_crop.reason == RejectReason.OFF_MAP
+    assert isinstance(one_crop, FixRejection) and one_crop.reason == RejectReason.OFF_MAP
     out = loc.localize_detailed(rendered.frame, CAMERA, prior, autzen)
     assert out.search is not None and isinstance(out.result, AbsoluteFix), out.result
     assert np.linalg.norm(out.result.position_ned[:2] - rendered.pose.position_ned[:2]) < 5.0

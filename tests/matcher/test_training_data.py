@@ -7,10 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from matcher.training.config import DataConfig, config_from_dict, load_config
-from matcher.training.data import PairSampler, flight_homography, holdout_split_north, pairs_to_batch, warp_points
-from nav.camera import to_cv_index
-from nav.errors import ConfigError
+from orthonav.matcher.training.config import DataConfig, config_from_dict, load_config
+from orthonav.matcher.training.data import PairSampler, flight_homography, holdout_split_north, pairs_to_batch, warp_points
+from orthonav.nav.camera import to_cv_index
+from orthonav.nav.errors import ConfigError
 
 OFF = {k: 0.0 for k in ("p_color", "p_photometric", "p_clouds", "p_haze", "p_blur", "p_noise", "p_jpeg")}
 
@@ -140,7 +140,7 @@ def test_curriculum_ramps_difficulty_and_eases_geometry_and_effects(autzen):
     """difficulty(step) rises linearly from curriculum_start to 1; at difficulty 0 image 1 is a
     pure translation of image 0 (H has identity linear part) with no effects; at 1 the pair is
     exactly the un-eased one (same draws)."""
-    from matcher.training.data import difficulty, eased_effects
+    from orthonav.matcher.training.data import difficulty, eased_effects
 
     cfg = DataConfig(size=128, curriculum_steps=100, curriculum_start=0.2)
     assert difficulty(0, cfg) == pytest.approx(0.2)

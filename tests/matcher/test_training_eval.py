@@ -11,15 +11,15 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-import matcher
-from matcher.training.config import DataConfig
-from matcher.training.data import warp_points
-from matcher.training.evaluate import (EvalPair, corner_error, crossdate_pairs, heldout_pairs, homography_auc,
-                                       score_matcher)
-from nav.camera import to_cv_index
-from nav.errors import ConfigError
-from scenarios.cli_matcher import eval_matcher, train_matcher
-from scenarios.matcher_eval import run_eval
+from orthonav import matcher
+from orthonav.matcher.training.config import DataConfig
+from orthonav.matcher.training.data import warp_points
+from orthonav.matcher.training.evaluate import (EvalPair, corner_error, crossdate_pairs, heldout_pairs, homography_auc, score_matcher,
+                                               turned_pair)
+from orthonav.nav.camera import to_cv_index
+from orthonav.nav.errors import ConfigError
+from orthonav.scenarios.cli_matcher import eval_matcher, train_matcher
+from orthonav.scenarios.matcher_eval import run_eval
 
 
 def test_auc_and_corner_error_by_hand():
@@ -98,3 +98,18 @@ def test_cli_eval_and_train(tmp_path):
     assert (tmp_path / "ck" / "last.pt").is_file() and "stopped (max_steps) at step 1" in res.output
     res = runner.invoke(_app(), ["train-matcher", "--config", str(tmp_path / "nope.toml")])
     assert res.exit_code == 2 and "not found" in res.output
+
+
+def test_turned_pair_turns_image_1_clockwise_and_its_homography_with_it(autzen):
+    img = autzen.crop((0.0, 0.0), 0.0, 0.4, (256, 256)).image
+    base = EvalPair("p", img, img.copy(), np.eye(3), "heldout")
+    quarter = turned_pair(base, 90.0)
+    assert np.array_equal(quarter.image1, np.rot90(img, k=-1))  # a heading error of +90 deg, clockwise on screen
+    assert np.array_equal(turned_pair(base, 180.0).image1, np.rot90(img, k=2))
+    top_centre = np.array([[128.0, 0.0]])
+    assert np.allclose(warp_points(quarter.H, top_centre), [[256.0, 128.0]])  # the top goes to the right
+    zoom = turned_pair(base, 0.0, 2.0)
+    assert np.allclose(warp_points(zoom.H, np.array([[128.0, 128.0], [64.0, 64.0]])), [[128.0, 128.0], [0.0, 0.0]])
+    assert quarter.image0 is img and quarter.name == "p@rot90_scale1"
+    with pytest.raises(ConfigError, match="positive scale"):
+        turned_pair(base, 0.0, 0.0)

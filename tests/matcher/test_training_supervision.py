@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from matcher.litesam import build_litesam, cell_centers, window_offsets
-from matcher.training.config import LossConfig
-from matcher.training.data import flight_homography, warp_points
-from matcher.training.losses import focal_positive, litesam_loss
-from matcher.training.supervision import coarse_targets, fine_targets, warp, window_points
+from orthonav.matcher.litesam import build_litesam, cell_centers, window_offsets
+from orthonav.matcher.training.config import LossConfig
+from orthonav.matcher.training.data import flight_homography, warp_points
+from orthonav.matcher.training.losses import focal_positive, litesam_loss
+from orthonav.matcher.training.supervision import coarse_targets, fine_targets, warp, window_points
 
 torch.set_num_threads(1)
 S = 128

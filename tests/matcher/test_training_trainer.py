@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-import matcher
-from matcher.litesam import build_litesam
-from matcher.training.config import OptimConfig, config_from_dict, load_config
-from matcher.training.trainer import EMA, Trainer, export_weights, forward_with_targets, load_checkpoint, lr_factor
-from nav.errors import ConfigError, WeightsError
+from orthonav import matcher
+from orthonav.matcher.litesam import build_litesam
+from orthonav.matcher.training.config import OptimConfig, config_from_dict, load_config
+from orthonav.matcher.training.trainer import EMA, Trainer, export_weights, forward_with_targets, load_checkpoint, lr_factor
+from orthonav.nav.errors import ConfigError, WeightsError
 
 torch.set_num_threads(1)
 
@@ -185,7 +185,7 @@ def test_fine_tuning_shipped_weights_keeps_their_lineage(one_step, tmp_path):
     """Weights fine-tuned from an exported file state that file's sha256 and its own lineage, and
     keep them when the fine-tune's export replaces the very file it started from (the shipped
     weights are fine-tuned in place); a file without a sidecar has an unknown past and says so."""
-    from matcher.training.trainer import lineage
+    from orthonav.matcher.training.trainer import lineage
 
     shipped = tmp_path / "shipped.safetensors"
     first = export_weights(one_step[0] / "last.pt", shipped, fp16=False, check_pairs=1)
@@ -229,7 +229,7 @@ def test_validation_reports_coarse_progress(tmp_path):
 def test_exported_weights_state_their_whole_lineage(one_step, tmp_path):
     """A run initialised from another run's checkpoint: the sidecar lists both runs and sums
     their pairs (a curriculum's weights must say everything they were trained on)."""
-    from matcher.training.trainer import lineage
+    from orthonav.matcher.training.trainer import lineage
 
     out = one_step[0]
     trainer = Trainer(_cfg(init=str(out / "last.pt")), tmp_path / "phase2")

@@ -4,15 +4,15 @@ position off with a falsely small sigma; configuration of the bias state is vali
 
 import numpy as np
 import pytest
-from synthetic_flight import Flight, baro_samples, drawn_prior, fixes, imu_samples, run
 
-from nav.baro_model import BARO_BIAS_RANDOM_WALK
-from nav.errors import EstimatorError
-from nav.estimators.base import EstimatorConfig
-from nav.estimators.ekf import EkfEstimator
-from nav.estimators.gtsam_estimator import GtsamEstimator
-from nav.imu_model import imu_preset
-from nav.messages import BaroSample
+from orthonav.nav.baro_model import BARO_BIAS_RANDOM_WALK
+from orthonav.nav.errors import EstimatorError
+from orthonav.nav.estimators.base import EstimatorConfig
+from orthonav.nav.estimators.ekf import EkfEstimator
+from orthonav.nav.estimators.gtsam_estimator import GtsamEstimator
+from orthonav.nav.imu_model import imu_preset
+from orthonav.nav.messages import BaroSample
+from orthonav.nav.synthetic_flight import Flight, baro_samples, drawn_prior, fixes, imu_samples, run
 
 ESTIMATORS = {"gtsam": GtsamEstimator, "ekf": EkfEstimator}
 NOISE = imu_preset("industrial")
@@ -63,6 +63,6 @@ def test_baro_bias_config_defaults_and_validation():
 
 
 def test_simulator_default_matches_the_estimator_default():
-    from sim.sensors import BaroConfig
+    from orthonav.sim.sensors import BaroConfig
 
     assert BaroConfig().bias_random_walk == EstimatorConfig.__dataclass_fields__["baro_bias_random_walk"].default

@@ -3,13 +3,13 @@ accuracy, Monte-Carlo consistency, outlier rejection and late fixes, for both es
 
 import numpy as np
 import pytest
-from synthetic_flight import fix_scenario
 
-from nav.estimators.base import EstimatorConfig, GateConfig
-from nav.estimators.ekf import EkfEstimator
-from nav.estimators.gtsam_estimator import GtsamEstimator
-from nav.imu_model import imu_preset
-from nav.metrics import error_stats, monte_carlo_nees, nees
+from orthonav.nav.estimators.base import EstimatorConfig, GateConfig
+from orthonav.nav.estimators.ekf import EkfEstimator
+from orthonav.nav.estimators.gtsam_estimator import GtsamEstimator
+from orthonav.nav.imu_model import imu_preset
+from orthonav.nav.metrics import error_stats, monte_carlo_nees, nees
+from orthonav.nav.synthetic_flight import fix_scenario
 
 ESTIMATORS = {"gtsam": GtsamEstimator, "ekf": EkfEstimator}
 NOISE = imu_preset("industrial")

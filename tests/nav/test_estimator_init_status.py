@@ -3,14 +3,14 @@ while fixes are missing."""
 
 import numpy as np
 import pytest
-from synthetic_flight import Flight, gps_fixes, heading_samples, imu_samples, run
 
-from nav.estimators.base import EstimatorConfig, GpsInit
-from nav.estimators.ekf import EkfEstimator
-from nav.estimators.gtsam_estimator import GtsamEstimator
-from nav.imu_model import imu_preset
-from nav.messages import EstimatorStatus
-from nav.rotation import euler_from_quat, wrap_angle
+from orthonav.nav.estimators.base import EstimatorConfig, GpsInit
+from orthonav.nav.estimators.ekf import EkfEstimator
+from orthonav.nav.estimators.gtsam_estimator import GtsamEstimator
+from orthonav.nav.imu_model import imu_preset
+from orthonav.nav.messages import EstimatorStatus
+from orthonav.nav.rotation import euler_from_quat, wrap_angle
+from orthonav.nav.synthetic_flight import Flight, gps_fixes, heading_samples, imu_samples, run
 
 ESTIMATORS = {"gtsam": GtsamEstimator, "ekf": EkfEstimator}
 

@@ -3,15 +3,15 @@ or (for a solver failure) turns the status to failed with the solver's message."
 
 import numpy as np
 import pytest
-from synthetic_flight import Flight, imu_samples
 
-from nav.errors import EstimatorError
-from nav.estimators import base
-from nav.estimators.base import EstimatorConfig, GateConfig, GpsInit, PriorInit
-from nav.estimators.ekf import EkfEstimator
-from nav.estimators.gtsam_estimator import GtsamConfig, GtsamEstimator
-from nav.imu_model import ImuNoise, imu_preset
-from nav.messages import AbsoluteFix, BaroSample, CameraFrame, EstimatorStatus, HeadingSample, ImuSample
+from orthonav.nav.errors import EstimatorError
+from orthonav.nav.estimators import base
+from orthonav.nav.estimators.base import EstimatorConfig, GateConfig, GpsInit, PriorInit
+from orthonav.nav.estimators.ekf import EkfEstimator
+from orthonav.nav.estimators.gtsam_estimator import GtsamConfig, GtsamEstimator
+from orthonav.nav.imu_model import ImuNoise, imu_preset
+from orthonav.nav.messages import AbsoluteFix, BaroSample, CameraFrame, EstimatorStatus, HeadingSample, ImuSample
+from orthonav.nav.synthetic_flight import Flight, imu_samples
 
 ESTIMATORS = {"gtsam": GtsamEstimator, "ekf": EkfEstimator}
 FLIGHT = Flight()

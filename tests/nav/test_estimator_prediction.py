@@ -3,16 +3,16 @@ with a noisy IMU their position error grows the way their own covariance says.""
 
 import numpy as np
 import pytest
-from synthetic_flight import Flight, G, imu_samples, run
 
-from nav.estimators.base import EstimatorConfig, PriorInit
-from nav.estimators.ekf import EkfEstimator
-from nav.estimators.gtsam_estimator import GtsamEstimator
-from nav.estimators.strapdown import earth_rate_ned
-from nav.imu_model import imu_preset
-from nav.metrics import chi2_band, nees
-from nav.rotation import quat_conjugate, quat_multiply, quat_to_rotvec
-from nav.messages import ImuSample
+from orthonav.nav.estimators.base import EstimatorConfig, PriorInit
+from orthonav.nav.estimators.ekf import EkfEstimator
+from orthonav.nav.estimators.gtsam_estimator import GtsamEstimator
+from orthonav.nav.estimators.strapdown import earth_rate_ned
+from orthonav.nav.imu_model import imu_preset
+from orthonav.nav.messages import ImuSample
+from orthonav.nav.metrics import chi2_band, nees
+from orthonav.nav.rotation import quat_conjugate, quat_multiply, quat_to_rotvec
+from orthonav.nav.synthetic_flight import Flight, G, imu_samples, run
 
 ESTIMATORS = {"gtsam": GtsamEstimator, "ekf": EkfEstimator}
 

@@ -6,12 +6,12 @@ import dataclasses
 
 import numpy as np
 import pytest
-from synthetic_flight import Flight, baro_samples, fixes, heading_samples, imu_samples, run
 
-from nav.estimators.base import EstimatorConfig, PriorInit
-from nav.estimators.ekf import EkfEstimator
-from nav.estimators.gtsam_estimator import GtsamEstimator
-from nav.imu_model import imu_preset
+from orthonav.nav.estimators.base import EstimatorConfig, PriorInit
+from orthonav.nav.estimators.ekf import EkfEstimator
+from orthonav.nav.estimators.gtsam_estimator import GtsamEstimator
+from orthonav.nav.imu_model import imu_preset
+from orthonav.nav.synthetic_flight import Flight, baro_samples, fixes, heading_samples, imu_samples, run
 
 ESTIMATORS = {"gtsam": GtsamEstimator, "ekf": EkfEstimator}
 NOISE = imu_preset("industrial")

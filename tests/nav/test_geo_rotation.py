@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from nav.errors import ConfigError
-from nav.geo import LocalFrame, crs_to_wgs84, ecef_to_ned_rotation, ned_to_ecef_quat, wgs84_to_crs
-from nav.rotation import (
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.geo import LocalFrame, crs_to_wgs84, ecef_to_ned_rotation, ned_to_ecef_quat, wgs84_to_crs
+from orthonav.nav.rotation import (
     dcm_to_quat,
     euler_from_quat,
     quat_from_euler,

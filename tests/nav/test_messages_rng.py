@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from nav.errors import ConfigError, MeasurementError
-from nav.imu_model import IMU_PRESETS, ImuNoise, imu_preset
-from nav.messages import AbsoluteFix, CameraFrame, ImuSample, NavEstimate
-from nav.rng import rng_for
+from orthonav.nav.errors import ConfigError, MeasurementError
+from orthonav.nav.imu_model import IMU_PRESETS, ImuNoise, imu_preset
+from orthonav.nav.messages import AbsoluteFix, CameraFrame, ImuSample, NavEstimate
+from orthonav.nav.rng import rng_for
 
 
 def test_imu_sample_rejects_bad_fields():

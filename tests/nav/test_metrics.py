@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from nav.errors import LogError, MetricsError
-from nav.messages import NavEstimate
-from nav.metrics import (
+from orthonav.nav.errors import LogError, MetricsError
+from orthonav.nav.messages import NavEstimate
+from orthonav.nav.metrics import (
     chi2_band,
     chi2_summary,
     denial_growth,
@@ -18,8 +18,8 @@ from nav.metrics import (
     nees,
     reconvergence_time,
 )
-from nav.rotation import quat_from_euler
-from nav.tum import read_tum, write_estimates, write_tum
+from orthonav.nav.rotation import quat_from_euler
+from orthonav.nav.tum import read_tum, write_estimates, write_tum
 
 
 def test_error_stats_known_answer():

@@ -1,15 +1,14 @@
 """The georeferenced map: georeferencing, crops, pyramid, DEM, bad input."""
 
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from nav.camera import PinholeCamera, camera_pose, ground_to_image, image_to_ground, project
-from nav.errors import ConfigError, MapError
-from nav.maps import load_map, shipped_maps
-from nav.rotation import quat_from_euler
+from orthonav.nav.camera import PinholeCamera, camera_pose, ground_to_image, image_to_ground, project
+from orthonav.nav.errors import ConfigError, MapError
+from orthonav.nav.maps import load_map, shipped_maps
+from orthonav.nav.rotation import quat_from_euler
 
 
 @pytest.fixture(scope="module")

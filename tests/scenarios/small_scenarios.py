@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from scenarios.loader import scenario_from_dict
+from orthonav.scenarios.loader import scenario_from_dict
 
 BASE = {
     "name": "test",

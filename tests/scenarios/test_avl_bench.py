@@ -14,13 +14,13 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from matcher.training.data import holdout_split_north
-from nav.camera import camera_pose, image_to_ground
-from nav.errors import ConfigError
-from nav.maps import load_map
-from nav.rotation import euler_from_quat
-from scenarios.avl_bench import BANDS, AvlConfig, draw_priors, load_frame_folder, render_frames, run_avl_bench
-from scenarios.cli_avl import avl_bench
+from orthonav.matcher.training.data import holdout_split_north
+from orthonav.nav.camera import camera_pose, image_to_ground
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.maps import load_map
+from orthonav.nav.rotation import euler_from_quat
+from orthonav.scenarios.avl_bench import BANDS, AvlConfig, draw_priors, load_frame_folder, render_frames, run_avl_bench
+from orthonav.scenarios.cli_avl import avl_bench
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,7 @@ def test_tiny_bench_writes_table_json_and_plot(tmp_path, vienna):
     rows = {(r["matcher"], r.get("band")): r for r in data["rows"]}
     assert set(rows) == {("sift", "near"), ("sift", "hard"), ("orb", "near"), ("orb", "hard"), ("litesam", None)}
     assert "missing.safetensors" in rows[("litesam", None)]["error"]
-    for (name, band), r in rows.items():
+    for (_name, band), r in rows.items():
         if band is None:
             continue
         assert r["frames"] == 2 and 0.0 <= r["hit5"] <= r["hit10"] <= r["hit30"] <= 1.0
@@ -152,7 +152,7 @@ def test_bad_settings_name_the_field(vienna):
 
 
 def test_effects_of_ones_own_render_like_the_preset_they_copy(vienna):
-    from sim.effects import Clouds, effects_preset
+    from orthonav.sim.effects import Clouds, effects_preset
 
     harsh = effects_preset("harsh")
     a = render_frames(vienna, AvlConfig(frames=2, effects="harsh"))
@@ -169,7 +169,7 @@ def test_effects_of_ones_own_render_like_the_preset_they_copy(vienna):
 
 def test_effects_ablation_variants_take_out_one_effect_at_a_time():
     from benchmarks.avl_effects_ablation import variants
-    from sim.effects import EffectsConfig, effects_preset
+    from orthonav.sim.effects import EffectsConfig, effects_preset
 
     harsh, off = effects_preset("harsh"), EffectsConfig()
     v = variants("harsh")

@@ -4,8 +4,8 @@ import json
 
 from typer.testing import CliRunner
 
-from scenarios.cli import app
-from scenarios.loader import load_scenario
+from orthonav.scenarios.cli import app
+from orthonav.scenarios.loader import load_scenario
 
 
 def test_demo_scenario_is_short_and_gps_denied():

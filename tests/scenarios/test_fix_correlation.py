@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nav.metrics import chi2_band, nees
-from scenarios.loader import load_scenario
-from scenarios.report import scored_mask
-from scenarios.runner import run
+from orthonav.nav.metrics import chi2_band, nees
+from orthonav.scenarios.loader import load_scenario
+from orthonav.scenarios.report import scored_mask
+from orthonav.scenarios.runner import run
 
 # The shipped demo (90 s, 60 s denied, seed 0; the correlation time was measured on seeds 1-2).
 # Without the inflation (fix_correlation_time_s = 0) its mean NEES is 6.3, above the band [1.7, 4.6];

@@ -9,12 +9,12 @@ import json
 import numpy as np
 import pytest
 
-from logs.reader import read_flight
-from scenarios.loader import ScenarioError, load_scenario
-from scenarios.replay import replay
-from scenarios.report import compute_metrics, deterministic
-from scenarios.runner import run
-from small_scenarios import make_scenario
+from orthonav.logs.reader import read_flight
+from orthonav.scenarios.loader import ScenarioError, load_scenario
+from orthonav.scenarios.replay import replay
+from orthonav.scenarios.report import compute_metrics, deterministic
+from orthonav.scenarios.runner import run
+from tests.scenarios.small_scenarios import make_scenario
 
 SEARCH_SIGMA_M = 100.0
 

@@ -13,12 +13,10 @@ import cv2
 import pytest
 from typer.testing import CliRunner
 
-from scenarios.cli import app
-from scenarios.report import compute_metrics, write_outputs
-from scenarios.runner import run
-
-sys.path.insert(0, str(Path(__file__).parent))
-from small_scenarios import BASE, make_scenario  # noqa: E402
+from orthonav.scenarios.cli import app
+from orthonav.scenarios.report import compute_metrics, write_outputs
+from orthonav.scenarios.runner import run
+from tests.scenarios.small_scenarios import BASE, make_scenario
 
 REQUIRED = ("status", "duration_s", "rmse_h_m", "rmse_3d_m", "cep50_m", "cep95_m", "max_err_h_m", "final_err_h_m",
             "nees_pos_mean", "fix_accept_rate", "hit_rate_30m", "rmse_at_30m", "realtime_factor")

@@ -6,14 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from logs.reader import read_flight
-from matcher.litesam.inference import DEFAULT_WEIGHTS
-from nav.messages import AbsoluteFix, EstimatorStatus, NavEstimate
-from scenarios.fix_source import FaultInjector, FixAttempt, MatcherFixSource
-from scenarios.report import compute_metrics, deterministic
-from scenarios.runner import run
-from scenarios.world import build_world
-from small_scenarios import make_scenario
+from orthonav.logs.reader import read_flight
+from orthonav.matcher.litesam.inference import DEFAULT_WEIGHTS
+from orthonav.nav.messages import AbsoluteFix, EstimatorStatus, NavEstimate
+from orthonav.scenarios.fix_source import FaultInjector, FixAttempt, MatcherFixSource
+from orthonav.scenarios.report import compute_metrics, deterministic
+from orthonav.scenarios.runner import run
+from orthonav.scenarios.world import build_world
+from tests.scenarios.small_scenarios import make_scenario
 
 
 def _cross_track(result) -> np.ndarray:

@@ -8,10 +8,10 @@ import tomllib
 
 import pytest
 
-from scenarios.loader import LIBRARY, ScenarioError, apply_overrides, library, load_scenario, parse_override, scenario_from_dict
-from scenarios.schema import Scenario, effects_config
-from scenarios.world import build_world
-from sim.effects import EFFECT_PRESETS
+from orthonav.scenarios.loader import LIBRARY, ScenarioError, apply_overrides, library, load_scenario, parse_override, scenario_from_dict
+from orthonav.scenarios.schema import Scenario, effects_config
+from orthonav.scenarios.world import build_world
+from orthonav.sim.effects import EFFECT_PRESETS
 
 BASE = """
 name = "t"

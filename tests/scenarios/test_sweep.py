@@ -3,17 +3,14 @@ pool and on a local Ray, failed runs as rows with their error."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import polars as pl
 import pytest
 
-from scenarios.loader import ScenarioError
-from scenarios.sweep import RunSpec, check_runs, load_sweep, run_one, run_sweep
-
-sys.path.insert(0, str(Path(__file__).parent))
-from small_scenarios import BASE  # noqa: E402
+from orthonav.scenarios.loader import ScenarioError
+from orthonav.scenarios.sweep import RunSpec, check_runs, load_sweep, run_one, run_sweep
+from tests.scenarios.small_scenarios import BASE
 
 SCENARIO = "\n".join([
     f'name = "{BASE["name"]}"', "duration_s = 6.0", "[map]", 'name = "autzen"', "[route]", 'kind = "racetrack"',

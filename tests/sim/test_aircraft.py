@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nav.errors import ConfigError
-from nav.geo import LocalFrame
-from nav.rotation import euler_from_quat, quat_to_dcm
-from sim.aircraft import VEHICLES, Aircraft, StartState
-from sim.autopilot import ControlCommand
-from sim.units import M_PER_FT
-from sim.wind import Wind
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.geo import LocalFrame
+from orthonav.nav.rotation import euler_from_quat, quat_to_dcm
+from orthonav.sim.aircraft import VEHICLES, Aircraft, StartState
+from orthonav.sim.autopilot import ControlCommand
+from orthonav.sim.units import M_PER_FT
+from orthonav.sim.wind import Wind
 
 REPO = Path(__file__).resolve().parents[2]
 FRAME = LocalFrame(44.05613, -123.06896, 108.0)  # Autzen's centre, flat terrain at 108 m
@@ -30,8 +30,8 @@ def start(**kw):
 
 _SILENT_SCRIPT = """
 import math, sys
-from nav.geo import LocalFrame
-from sim.aircraft import Aircraft, StartState
+from orthonav.nav.geo import LocalFrame
+from orthonav.sim.aircraft import Aircraft, StartState
 frame = LocalFrame(44.05613, -123.06896, 108.0)
 for name in sys.argv[1:]:
     plane = Aircraft(name, StartState(44.0575, -123.0671, 228.0, math.radians(45.0), None, 108.0))
@@ -199,7 +199,7 @@ def test_the_frame_helpers_the_truth_relies_on():
     agree with the reference conversions."""
     import pymap3d
 
-    from nav.rotation import dcm_from_euler, quat_from_euler
+    from orthonav.nav.rotation import dcm_from_euler, quat_from_euler
 
     pts = np.array([[44.06, -123.07, 300.0], [44.05, -123.06, 90.0]])
     ecef = np.array([pymap3d.geodetic2ecef(*p) for p in pts])
@@ -213,7 +213,7 @@ def test_truth_is_a_complete_valid_truthstate():
     be exactly what the validating constructor makes of the same fields."""
     from dataclasses import fields
 
-    from nav.messages import TruthState
+    from orthonav.nav.messages import TruthState
 
     truth = Aircraft("J3Cub", start()).state(FRAME)
     again = TruthState(**{f.name: getattr(truth, f.name) for f in fields(TruthState)})

@@ -7,17 +7,17 @@ import sys
 import numpy as np
 import pytest
 
-from nav.errors import ConfigError, MeasurementError
-from nav.messages import NavEstimate
-from nav.rotation import quat_from_euler
-from sim.autopilot import (
+from orthonav.nav.errors import ConfigError, MeasurementError
+from orthonav.nav.messages import NavEstimate
+from orthonav.nav.rotation import quat_from_euler
+from orthonav.sim.autopilot import (
     ControlTrim,
     FixedWingAutopilot,
     MultirotorAutopilot,
     NavInput,
     circle_path,
 )
-from sim.routes import FlightPath
+from orthonav.sim.routes import FlightPath
 
 NORTH = FlightPath([[-1000.0, 0.0, -100.0], [1000.0, 0.0, -100.0]], closed=False)
 TRIM = ControlTrim(throttle=0.5, aileron=0.01, elevator=0.0, rudder=0.0, pitch_rad=0.02)
@@ -141,12 +141,12 @@ def test_bad_autopilot_parameters():
 
 def test_autopilot_does_not_depend_on_jsbsim():
     """The autopilot must run on an estimator's output: it cannot even import JSBSim."""
-    code = "import sys, sim.autopilot; assert 'jsbsim' not in sys.modules, 'jsbsim imported'"
+    code = "import sys, orthonav.sim.autopilot; assert 'jsbsim' not in sys.modules, 'jsbsim imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_navinput_from_truth_carries_the_truth():
-    from nav.messages import TruthState
+    from orthonav.nav.messages import TruthState
 
     truth = TruthState(2.5, np.array([1.0, 2, 3]), np.array([4.0, 5, 6]), np.array([1.0, 0, 0, 0]), np.array([0.1, 0, 0]),
                        np.array([0, 0, -9.8]), 44.0, -123.0, 228.0, 120.0, 25.0)

@@ -5,14 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from nav.camera import PinholeCamera, camera_pose, image_to_ground, project
-from nav.errors import ConfigError, MapError
-from nav.maps import load_map
-from nav.messages import TruthState
-from nav.rotation import quat_from_euler
-from sim.camera import CameraConfig, CameraRenderer
-from sim.effects import EffectsConfig, Haze, SensorNoise
-from sim.sensors import SensorSuite
+from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground, project
+from orthonav.nav.errors import ConfigError, MapError
+from orthonav.nav.maps import load_map
+from orthonav.nav.messages import TruthState
+from orthonav.nav.rotation import quat_from_euler
+from orthonav.sim.camera import CameraConfig, CameraRenderer
+from orthonav.sim.effects import EffectsConfig, Haze, SensorNoise
+from orthonav.sim.sensors import SensorSuite
 
 SIGMA_PX = 4.0  # marker blob sigma, level-0 map pixels
 # The requirement is 1 px; the renderer does ~0.1 px, and 0.2 px also catches the classic

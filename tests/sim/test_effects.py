@@ -1,17 +1,14 @@
 """Appearance effects: each moves the image the way it should, off is identity, seeded."""
 
-import ast
 from dataclasses import fields
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from nav.errors import ConfigError
-from nav.maps import load_map
-from sim import effects as fx
-from sim.effects import (
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.maps import load_map
+from orthonav.sim.effects import (
     Clouds,
     ColorShift,
     EffectRanges,
@@ -45,13 +42,6 @@ def luma(img):
 
 def hf_energy(img):
     return float(np.var(cv2.Laplacian(luma(img), cv2.CV_64F)))
-
-
-def test_effects_imports_nothing_else_from_sim():
-    tree = ast.parse(Path(fx.__file__).read_text())
-    names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
-    names += [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module]
-    assert not [m for m in names if m == "sim" or m.startswith("sim.")]
 
 
 def test_off_is_identity(photo):

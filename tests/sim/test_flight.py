@@ -22,12 +22,12 @@ import math
 import numpy as np
 import pytest
 
-from nav.errors import ConfigError
-from nav.maps import load_map
-from sim.autopilot import NavInput
-from sim.flight import FlightSim, TerrainGrid, fly
-from sim.routes import Route, distance_inside, lawnmower, racetrack
-from sim.wind import Wind
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.maps import load_map
+from orthonav.sim.autopilot import NavInput
+from orthonav.sim.flight import FlightSim, TerrainGrid, fly
+from orthonav.sim.routes import Route, distance_inside, lawnmower, racetrack
+from orthonav.sim.wind import Wind
 
 HEIGHT = 120.0
 

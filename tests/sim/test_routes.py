@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from nav.errors import ConfigError
-from nav.maps import load_map
-from sim.routes import FlightPath, Route, lawnmower, racetrack
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.maps import load_map
+from orthonav.sim.routes import FlightPath, Route, lawnmower, racetrack
 
 
 @pytest.fixture(scope="module")

@@ -6,11 +6,11 @@ from dataclasses import fields, replace
 import numpy as np
 import pytest
 
-from nav.errors import ConfigError, SimError
-from nav.imu_model import ImuNoise, imu_preset
-from nav.messages import BaroSample, GpsFix, HeadingSample, ImuSample, TruthState
-from nav.rotation import quat_from_euler
-from sim.sensors import (
+from orthonav.nav.errors import ConfigError, SimError
+from orthonav.nav.imu_model import ImuNoise, imu_preset
+from orthonav.nav.messages import BaroSample, GpsFix, HeadingSample, ImuSample, TruthState
+from orthonav.nav.rotation import quat_from_euler
+from orthonav.sim.sensors import (
     BaroConfig,
     BaroSensor,
     GpsConfig,

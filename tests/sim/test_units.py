@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from sim import units
+from orthonav.sim import units
 
 
 def test_constants_are_the_exact_definitions():

@@ -1,0 +1,124 @@
+"""Matching under a wrong heading and a wrong scale: homography AUC@3/5/10 of every matcher on
+the same held-out pairs, with image 1 turned by 0-180 deg (a heading error) or zoomed 0.5-2x (a
+height or focal-length error), nothing else changed.
+
+A real flight brings a heading 20-40 deg wrong (a disturbed magnetometer, a long outage, an
+unknown start); SIFT is rotation-invariant by construction, LiteSAM's coarse matching is not.
+
+    python -m benchmarks.bench_rotation --json runs/bench/bench_rotation.json [--pairs 24] [--matchers litesam,sift]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from benchmarks.machine import machine_info, write_json
+from orthonav.matcher.training.config import DataConfig
+from orthonav.matcher.training.data import load_maps
+from orthonav.matcher.training.evaluate import AUC_THRESHOLDS, heldout_pairs, score_matcher, turned_pair
+from orthonav.nav.errors import OrthonavError
+from orthonav.scenarios.avl_bench import build_matcher
+from orthonav.scenarios.matcher_eval import DEFAULT_MATCHERS
+
+ROTATIONS_DEG = (0.0, 15.0, 30.0, 45.0, 90.0, 180.0)
+SCALES = (0.5, 0.6, 0.8, 1.25, 1.6, 2.0)
+
+
+def base_pairs(n: int, size: int, seed: int):
+    """Held-out pairs with no heading error and no zoom of their own (tilt, shift and sim's
+    random effects stay), so each sweep point adds exactly its rotation or scale."""
+    cfg = DataConfig(size=size, heading_error_deg=0.0, scale_range=(1.0, 1.0))
+    return heldout_pairs(load_maps(cfg.maps), cfg, n, seed)
+
+
+def sweep_points(rotations, scales) -> list[tuple[float, float]]:
+    return [(r, 1.0) for r in rotations] + [(0.0, s) for s in scales if s != 1.0]
+
+
+def run(matchers, *, pairs: int, size: int, seed: int, threads: int | None, weights: str | None,
+        rotations=ROTATIONS_DEG, scales=SCALES, log=print) -> dict:
+    base = base_pairs(pairs, size, seed)
+    points = sweep_points(rotations, scales)
+    rows: list[dict] = []
+    for name in matchers:
+        try:
+            m = build_matcher(name, weights, threads)
+        except OrthonavError as exc:
+            log(f"{name}: unavailable ({exc})")
+            rows.append({"matcher": name, "error": str(exc)})
+            continue
+        for rot, scale in points:
+            t0 = time.perf_counter()
+            summary = score_matcher(m, [turned_pair(p, rot, scale) for p in base], name).summary()
+            rows.append({**summary, "rotation_deg": rot, "scale": scale})
+            log(f"{name:>17} rot {rot:5.0f} scale {scale:4.2f}: AUC@5 {100 * summary['auc@5']:5.1f} "
+                f"AUC@10 {100 * summary['auc@10']:5.1f} ({time.perf_counter() - t0:.0f} s)")
+    return {"benchmark": "rotation", "rows": rows,
+            "settings": {"pairs": pairs, "size": size, "seed": seed, "threads": threads, "weights": weights,
+                         "rotations_deg": list(rotations), "scales": list(scales), "auc_thresholds_px": list(AUC_THRESHOLDS)}}
+
+
+def table(result: dict) -> str:
+    lines = [f"{'matcher':<18}{'rot':>6}{'scale':>7}" + "".join(f"{'AUC@' + format(t, 'g'):>9}" for t in AUC_THRESHOLDS)]
+    for r in result["rows"]:
+        if "error" in r:
+            lines.append(f"{r['matcher']:<18} unavailable: {r['error']}")
+            continue
+        aucs = "".join(f"{100 * r[f'auc@{t:g}']:9.1f}" for t in AUC_THRESHOLDS)
+        lines.append(f"{r['matcher']:<18}{r['rotation_deg']:6.0f}{r['scale']:7.2f}{aucs}")
+    return "\n".join(lines)
+
+
+def plot(result: dict, path: Path) -> None:
+    """AUC@5 against rotation and against scale, one line per matcher."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_r, ax_s) = plt.subplots(1, 2, figsize=(10, 4))
+    names = sorted({r["matcher"] for r in result["rows"] if "error" not in r})
+    for name in names:
+        rows = [r for r in result["rows"] if r["matcher"] == name and "error" not in r]
+        rot = sorted((r["rotation_deg"], r["auc@5"]) for r in rows if r["scale"] == 1.0)
+        sc = sorted((r["scale"], r["auc@5"]) for r in rows if r["rotation_deg"] == 0.0)
+        ax_r.plot([x for x, _ in rot], [100 * y for _, y in rot], marker="o", label=name)
+        ax_s.plot([x for x, _ in sc], [100 * y for _, y in sc], marker="o", label=name)
+    ax_r.set(xlabel="rotation of image 1 (deg)", ylabel="AUC@5 (%)", ylim=(0, 100), title="heading error")
+    ax_s.set(xlabel="scale of image 1", ylabel="AUC@5 (%)", ylim=(0, 100), xscale="log", title="scale error")
+    ax_s.set_xticks(result["settings"]["scales"] + [1.0], labels=[f"{s:g}" for s in result["settings"]["scales"] + [1.0]])
+    ax_r.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, help="write results here (and the plot beside it, .png)")
+    ap.add_argument("--matchers", default=",".join(DEFAULT_MATCHERS))
+    ap.add_argument("--pairs", type=int, default=24)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--weights", default=None, help="LiteSAM weights (default: the shipped file)")
+    a = ap.parse_args(argv)
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
+    result = run([n for n in a.matchers.split(",") if n], pairs=a.pairs, size=a.size, seed=a.seed, threads=a.threads,
+                 weights=a.weights, log=lambda m: print(m, file=sys.stderr))
+    result["machine"] = machine_info()
+    print(table(result))
+    if a.json:
+        write_json(a.json, result)
+        plot(result, a.json.with_suffix(".png"))
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1350 @@
+"""The documentation of measured figures, generated from the committed results.
+
+    python -m benchmarks.make_docs          # write docs/benchmarks/*.md, docs/scenarios.md, docs/training.md
+                                            # and README.md's figures block (between its markers, when present)
+    python -m benchmarks.make_docs --check  # write nothing; exit 1 listing the files that are stale
+
+Every figure on the benchmark pages is read from `benchmarks/results/*.json`, one page per
+benchmark; `docs/scenarios.md` is generated from the scenario schema (`orthonav.scenarios.schema`)
+and the shipped scenario files, `docs/training.md` from the shipped LiteSAM weights' sidecar
+(`matcher/weights/litesam_ortho.json`) and the training configs. The only numbers written here
+are the targets (`TARGETS`: fixed design figures) and the prose saying what a column means.
+The output is deterministic (files and rows in a fixed order, fixed float formats), so a page
+regenerates byte for byte and `tests/test_docs.py` fails when a page is stale. A results file
+that lacks a field a page needs is a `ResultsError` naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import fnmatch
+import inspect
+import io
+import json
+import re
+import shlex
+import sys
+import tokenize
+import tomllib
+import types
+import typing
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path("benchmarks/results")  # relative to the repository root, as links and commands name it
+DOCS = Path("docs")
+BENCH_DOCS = DOCS / "benchmarks"
+SIDECAR = Path("matcher/weights/litesam_ortho.json")
+CONFIGS = Path("matcher/training/configs")
+SHIPPED_WEIGHTS = "matcher/weights/litesam_ortho.safetensors"
+BEGIN, END = "<!-- figures:begin -->", "<!-- figures:end -->"
+DASH = "–"
+MATCHER_ORDER = ("litesam", "litesam-opt", "aliked-lightglue", "sift", "orb")
+BAND_ORDER = ("near", "easy", "moderate", "hard")
+PAPER_BANDS = ("easy", "moderate", "hard")
+REFERENCE_DRAW = ("random", 0)  # the AVL table's draw: random effects per frame, seed 0
+
+# The design targets (fixed figures, not measurements).
+TARGETS = {
+    "sim_rtf_min": 100.0,  # JSBSim + autopilot + sensors, simulated s per wall s, every vehicle
+    "render_ms_max": 15.0,  # camera render, 640x480, flat ground, no effects, median
+    "fixed_lag_ms_max": 5.0,  # fixed-lag smoother update, median ...
+    "fixed_lag_fixes": 1000,  # ... once the graph holds 1000 keyframes
+    "closed_loop_rtf_min": 1.5,  # the whole loop with LiteSAM in it
+    "flight_rmse_h_max_m": {"fixedwing_denied_10min": 2.0, "appearance_shift": 5.0},  # with LiteSAM
+    "flight_converged_max_s": {"kidnapped": 60.0},  # with LiteSAM: converged_at_s of a kidnapped start
+    "matcher_ms_max": 250.0,  # litesam-opt, bf16, 384 x 384, and faster than aliked-lightglue there
+    "matcher_size": 384,
+    "avl_hit30_min": {"easy": 0.92, "moderate": 0.88, "hard": 0.77},  # litesam (the paper's Table 4, rounded)
+    "avl_frame_s_max": 5.0,  # litesam, hard band, median, mean and p95 on 2 cores
+    "eval_auc_min": {"auc@3": 0.67, "auc@5": 0.77, "auc@10": 0.86},  # litesam held-out (the paper's HPatches row)
+    "eval_localizer_min": 0.95,  # localizer success within 5 m
+}
+
+
+class ResultsError(ValueError):
+    """A results file (or the weights' sidecar) that cannot be documented; names the file and field."""
+
+
+# -- reading ---------------------------------------------------------------------------------------
+class Rec:
+    """A JSON object from a results file; a missing or mistyped field is a ResultsError naming both."""
+
+    def __init__(self, source: str, data: object, path: str = "") -> None:
+        if not isinstance(data, dict):
+            raise ResultsError(f"{source}: {path or 'top level'}: expected an object, got {type(data).__name__}")
+        self.source, self.data, self.path = source, data, path
+
+    @property
+    def file(self) -> str:
+        return Path(self.source).name
+
+    def _where(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def fail(self, key: str, problem: str) -> ResultsError:
+        return ResultsError(f"{self.source}: field {self._where(key)!r}: {problem}")
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.data
+
+    def __getitem__(self, key: str):
+        if key not in self.data:
+            raise self.fail(key, "missing")
+        return self.data[key]
+
+    def get(self, key: str, default=None):
+        return self.data.get(key, default)
+
+    def sub(self, key: str) -> Rec:
+        return Rec(self.source, self[key], self._where(key))
+
+    def items(self, key: str) -> list[Rec]:
+        value = self[key]
+        if not isinstance(value, list):
+            raise self.fail(key, f"expected a list, got {type(value).__name__}")
+        return [Rec(self.source, v, f"{self._where(key)}[{i}]") for i, v in enumerate(value)]
+
+    def num(self, key: str, optional: bool = False) -> float | None:
+        value = self[key]
+        if value is None and optional:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(key, f"expected a number, got {value!r}")
+        return float(value)
+
+
+class Results:
+    """The results folder: files by name, parsed on first use; remembers which files were read."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = Path(folder)
+        self.names = sorted(p.name for p in self.folder.glob("*.json"))
+        self.used: set[str] = set()
+        self._cache: dict[str, Rec] = {}
+
+    def load(self, name: str) -> Rec:
+        if name not in self.names:
+            raise ResultsError(f"{self.folder / name}: missing results file")
+        self.used.add(name)
+        if name not in self._cache:
+            path = self.folder / name
+            try:
+                data = json.loads(path.read_text(encoding="utf-8"))
+            except json.JSONDecodeError as exc:
+                raise ResultsError(f"{path}: not valid JSON: {exc}") from None
+            self._cache[name] = Rec(str(path), data)
+        return self._cache[name]
+
+    def glob(self, pattern: str, exclude: str | None = None) -> list[Rec]:
+        return [self.load(n) for n in self.names if fnmatch.fnmatch(n, pattern) and not (exclude and fnmatch.fnmatch(n, exclude))]
+
+    def png(self, rec: Rec) -> str | None:
+        name = Path(rec.file).with_suffix(".png").name
+        return name if (self.folder / name).is_file() else None
+
+
+def load_json(path: Path) -> Rec:
+    try:
+        return Rec(str(path), json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ResultsError(f"{path}: cannot read: {exc}") from None
+
+
+def shipped_sha256(root: Path = ROOT) -> str:
+    return load_json(root / SIDECAR)["sha256"]
+
+
+# -- formatting ------------------------------------------------------------------------------------
+def num(x: float | None, nd: int = 2) -> str:
+    return DASH if x is None else f"{x:.{nd}f}"
+
+
+def pct(x: float | None) -> str:
+    """A share as a percentage: whole numbers without decimals, others with one."""
+    if x is None:
+        return DASH
+    v = 100.0 * x
+    return f"{v:.0f}" if abs(v - round(v)) < 1e-6 else f"{v:.1f}"
+
+
+def status(ok: bool) -> str:
+    return "met" if ok else "missed"
+
+
+def code(text: object) -> str:
+    return f"`{text}`"
+
+
+def table(head: list[str], rows: Iterable[list[str]]) -> list[str]:
+    def line(cells):
+        return "| " + " | ".join(str(c).replace("|", "\\|").replace("\n", " ") for c in cells) + " |"
+
+    return [line(head), "| " + " | ".join("---" for _ in head) + " |", *(line(r) for r in rows), ""]
+
+
+def counts(d: dict) -> str:
+    """{"no_candidate": 19, ...} as "no_candidate 19, ...", sorted; – when empty."""
+    return ", ".join(f"{k} {v}" for k, v in sorted(d.items())) or DASH
+
+
+def matcher_key(name: str) -> tuple[int, str]:
+    return (MATCHER_ORDER.index(name) if name in MATCHER_ORDER else len(MATCHER_ORDER), name)
+
+
+def command(module: str, args: list[str], json_name: str) -> str:
+    return " ".join(["python -m benchmarks." + module, *args, "--json", str(RESULTS / json_name)])
+
+
+def opt(flag: str, value) -> list[str]:
+    """`--flag value` (a list joined by commas when `value` is one), or nothing for None."""
+    if value is None:
+        return []
+    if isinstance(value, list | tuple):
+        value = ",".join(str(v) for v in value)
+    return [flag, shlex.quote(str(value))]
+
+
+_MACHINE = (("cpu_model", "{}"), ("cpu", "{}"), ("cpu_count", "{} CPUs"), ("cores", "{} cores"), ("cpus_usable", "{} usable"),
+            ("cpu_capability", "{}"), ("torch", "torch {}"), ("torch_threads", "{} torch threads"),
+            ("threads_requested", "{} threads asked for"), ("device", "device {}"), ("opencv", "OpenCV {}"),
+            ("opencv_threads", "{} OpenCV threads"), ("numpy", "numpy {}"), ("gtsam", "GTSAM {}"), ("filterpy", "filterpy {}"),
+            ("scipy", "scipy {}"), ("jsbsim", "JSBSim {}"), ("python", "Python {}"), ("platform", "{}"),
+            ("orthonav", "orthonav {}"), ("git_commit", "commit {}"), ("load", "{}"), ("recorded", "{}"))
+
+
+def machine_text(rec: Rec) -> str:
+    """The machine record of a results file in one line (what it records, in a fixed order)."""
+    m = rec.sub("machine")
+    parts = [] if ("cpu_model" in m or "cpu" in m) else ["CPU model not recorded"]
+    for key, fmt in _MACHINE:
+        if m.get(key) is not None:
+            parts.append(fmt.format(m[key]))
+    if "cuda" in m:
+        parts.append("CUDA" if m["cuda"] else "no CUDA")
+    if m.get("git_dirty"):
+        parts.append("uncommitted changes")
+    known = {k for k, _ in _MACHINE} | {"cuda", "git_dirty"}
+    parts += [f"{k} {m[k]}" for k in sorted(set(m.data) - known)]
+    return "; ".join(parts)
+
+
+def weights_text(path: str | None, sha: str | None, shipped: str) -> str:
+    """Which LiteSAM weights a run used, against the file shipped today."""
+    if sha:
+        if sha == shipped:
+            return f"the shipped weights (sha256 {sha[:8]}…)"
+        return f"superseded weights (sha256 {sha[:8]}…; the shipped file is {shipped[:8]}…)"
+    if path in (None, SHIPPED_WEIGHTS):
+        return "the shipped file at the time of the run (no checksum recorded)"
+    return code(path)
+
+
+def header(title: str, source: str) -> list[str]:
+    return [f"# {title}", "", f"<!-- Generated by `python -m benchmarks.make_docs` from {source}; edit those, not this page. -->", ""]
+
+
+def file_block(results: Results, rec: Rec, cmd: str, embed_plot: bool = False, level: int = 3) -> list[str]:
+    """A results file's provenance: how to re-run it, the machine, its plot, its note."""
+    out = [f"{'#' * level} {code(rec.file)}", "", "```bash", cmd, "```", "", f"Machine: {machine_text(rec)}.", ""]
+    note = rec.get("settings", {}).get("note") if isinstance(rec.get("settings"), dict) else None
+    if note:
+        out += [f"Note: {note}.", ""]
+    png = results.png(rec)
+    if png:
+        link = f"../../{RESULTS}/{png}"
+        out += [f"![{png}]({link})" if embed_plot else f"Plot: [{png}]({link})", ""]
+    return out
+
+
+def run_section(results: Results, rec: Rec, cmd: str, level: int = 2) -> list[str]:
+    """The closing "Run" section of a one-file page: the re-run note and the file's provenance."""
+    return [f"{'#' * level} Run", "", *rerun_note(), *file_block(results, rec, cmd, level=level + 1)]
+
+
+def rerun_note() -> list[str]:
+    return ["Each command below re-runs one results file with the settings it records; what a file does not "
+            "record takes the script's default.", ""]
+
+
+# -- simulator -------------------------------------------------------------------------------------
+def sim_figures(results: Results) -> dict:
+    rec = results.load("bench_sim.json")
+    flights = rec.items("flights")
+    rtf: dict[str, dict[bool, float]] = {}
+    for f in flights:
+        rtf.setdefault(f["aircraft"], {})[bool(f["sensors"])] = f.num("realtime_factor")
+    renders = rec.items("renders")
+    flat = [r for r in renders if r["case"] == "flat"]
+    if not flat:
+        raise rec.fail("renders", "no 'flat' case (the render target's case)")
+    with_sensors = {a: v[True] for a, v in rtf.items() if True in v}
+    if not with_sensors:
+        raise rec.fail("flights", "no flight with sensors (the sim target's case)")
+    return {"rec": rec, "flights": flights, "renders": renders, "rtf": rtf, "with_sensors": with_sensors,
+            "render_ms": flat[0].num("median_ms")}
+
+
+def sim_page(results: Results) -> str:
+    s = sim_figures(results)
+    rec = s["rec"]
+    durations = sorted({f.num("sim_s") for f in s["flights"]})
+    repeats = sorted({int(r.num("repeats")) for r in s["renders"]})
+    cmd = command("bench_sim", [*opt("--duration", f"{durations[-1]:g}"), *opt("--repeats", repeats[-1])], rec.file)
+    out = header("Simulator benchmark", f"{RESULTS}/bench_sim.json")
+    out += ["How fast the simulated world runs: simulated seconds per wall second of JSBSim and the autopilot flying a "
+            "closed racetrack over Autzen, alone and with the IMU, GPS, barometer and heading sensors; and the median time "
+            "to render one camera frame, with and without sim's appearance effects.", "",
+            f"Targets: sim ≥ {TARGETS['sim_rtf_min']:g}× real time with the sensors, for every vehicle; "
+            f"camera render ≤ {TARGETS['render_ms_max']:g} ms (640×480, flat ground, no effects, median).", ""]
+    worst = min(s["with_sensors"].values())
+    out += [f"- Slowest vehicle with sensors: **{worst:.0f}×** real time — {status(worst >= TARGETS['sim_rtf_min'])}.",
+            f"- Flat-ground render: **{s['render_ms']:.2f} ms** — {status(s['render_ms'] <= TARGETS['render_ms_max'])}.", ""]
+    out += ["## Flight", "", "Simulated seconds per wall second (× real time) and the messages the sensors produced.", ""]
+    bare = {a: v.get(False) for a, v in s["rtf"].items()}
+    out += table(["vehicle", "JSBSim + autopilot", "+ sensors", "sim s", "sensor messages"],
+                 [[f["aircraft"], DASH if bare[f["aircraft"]] is None else f"{bare[f['aircraft']]:.0f}×",
+                   f"{f.num('realtime_factor'):.0f}×", f"{f.num('sim_s'):g}", f"{int(f.num('messages'))}"]
+                  for f in s["flights"] if f["sensors"]])
+    out += ["## Camera render", "", "Milliseconds per frame over the repeats (median, 90th percentile, fastest).", ""]
+    out += table(["case", "map", "terrain", "gray", "effects", "size", "median ms", "p90 ms", "min ms"],
+                 [[r["case"], r["map"], r["terrain"], "yes" if r["gray"] else "no", "yes" if r["effects"] else "no",
+                   "×".join(str(v) for v in r["size"]), num(r.num("median_ms")), num(r.num("p90_ms")), num(r.num("min_ms"))]
+                  for r in s["renders"]])
+    out += run_section(results, rec, cmd)
+    return "\n".join(out)
+
+
+# -- fusion ----------------------------------------------------------------------------------------
+def fusion_figures(results: Results) -> dict:
+    rec = results.load("bench_fusion.json")
+    res = rec.sub("results")
+    lag = [r for r in res.sub("fixed_lag").items("rows") if r.num("fixes_so_far") == TARGETS["fixed_lag_fixes"]]
+    if not lag:
+        raise res.fail("fixed_lag.rows", f"no row at {TARGETS['fixed_lag_fixes']} fixes (the target's size)")
+    return {"rec": rec, "res": res, "lag_ms": lag[0].num("update_ms_median"), "lag_p95": lag[0].num("update_ms_p95")}
+
+
+def fusion_page(results: Results) -> str:
+    f = fusion_figures(results)
+    rec, res = f["rec"], f["res"]
+    names = list(res.data)
+    sizes = sorted({int(r.num("fixes_so_far")) for n in names if n != "isam2_eager" for r in res.sub(n).items("rows")})
+    eager = [int(r.num("fixes_so_far")) for r in res.sub("isam2_eager").items("rows")] if "isam2_eager" in res else []
+    args = ["--sizes", *map(str, sizes), "--estimators", *names, *opt("--eager-max", max(eager) if eager else None)]
+    setup = rec.sub("setup")
+    out = header("Fusion benchmark", f"{RESULTS}/bench_fusion.json")
+    out += ["The cost of one absolute-fix update as the factor graph grows, on one long synthetic flight per estimator "
+            "(one keyframe per fix): the wall time of pushing a fix (gate, factor and update, marginals for GTSAM; gate and "
+            "Kalman update for the EKF) over the fixes just before the graph reaches each size, and the accuracy and "
+            "consistency of the same run. iSAM2 keeps the whole graph; the fixed-lag smoother keeps a bounded window.", "",
+            f"Target: fixed-lag update < {TARGETS['fixed_lag_ms_max']:g} ms (median) at {TARGETS['fixed_lag_fixes']} keyframes.", "",
+            f"- Fixed-lag at {TARGETS['fixed_lag_fixes']} keyframes: **{f['lag_ms']:.2f} ms** median (p95 {f['lag_p95']:.2f} ms) — "
+            f"{status(f['lag_ms'] < TARGETS['fixed_lag_ms_max'])}.", "", "Setup recorded with the run:", ""]
+    out += table(["setting", "value"], [[k, str(setup[k])] for k in setup.data])
+    out += ["## Update time against graph size", "", "`keyframes`: nodes in the graph when timed (– for the EKF, which has "
+            "none); `fixes`: fixes fused so far.", ""]
+    out += table(["estimator", "keyframes", "fixes", "update median ms", "update p95 ms"],
+                 [[n, DASH if r.get("graph_keyframes") is None else str(r["graph_keyframes"]), str(r["fixes_so_far"]),
+                   num(r.num("update_ms_median")), num(r.num("update_ms_p95"))] for n in names for r in res.sub(n).items("rows")])
+    out += ["## Accuracy and cost of the whole run", "", "`IMU push` and `estimate`: mean microseconds per call; RMSE_h: "
+            "horizontal error against the truth; NEES: mean normalised estimation error squared (3 position states).", ""]
+    rows = []
+    for n in names:
+        e = res.sub(n)
+        rows.append([n, num(e.num("imu_push_us"), 1), num(e.num("estimate_us"), 1), num(e.num("rmse_h_m")), num(e.num("nees_mean")),
+                     f"{int(e.num('fixes_accepted'))} / {int(e.num('fixes_rejected'))}", e["status"], num(e.num("wall_s"), 1)])
+    out += table(["estimator", "IMU push µs", "estimate µs", "RMSE_h m", "NEES", "fixes accepted / rejected", "status", "wall s"], rows)
+    out += run_section(results, rec, command("bench_fusion", args, rec.file))
+    return "\n".join(out)
+
+
+# -- closed loop -----------------------------------------------------------------------------------
+def _closed_loop_cases(root: Path = ROOT) -> dict[str, list[str]]:
+    """bench_closed_loop.CASES, read from the script's source (importing it would start the simulator's imports)."""
+    tree = ast.parse((root / "benchmarks" / "bench_closed_loop.py").read_text(encoding="utf-8"))
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "CASES" for t in node.targets):
+            return ast.literal_eval(node.value)
+    raise ResultsError("benchmarks/bench_closed_loop.py: no CASES")
+
+
+def _set_overrides(cmd: str) -> dict[str, str]:
+    words = shlex.split(cmd)
+    return dict(w.split("=", 1) for a, w in zip(words, words[1:]) if a == "--set" and "=" in w)
+
+
+def closed_loop_figures(results: Results) -> dict:
+    benches = results.glob("bench_closed_loop_*.json")
+    cases = []
+    for rec in benches:
+        for r in rec.items("results"):
+            cases.append((rec, r))
+    flights = results.glob("closed_loop_*.json")
+    for f in flights:
+        f["command"]  # every flight says how it was flown
+    litesam = [r for _, r in cases if r.get("matcher") == "litesam"]
+    return {"benches": benches, "cases": cases, "flights": flights, "litesam": litesam}
+
+
+def flight_label(f: Rec) -> str:
+    over = _set_overrides(f["command"])
+    matcher = f.get("matcher") or f["fix_source"]
+    size = f" {over['matcher.input_size']} px" if "matcher.input_size" in over else ""
+    return matcher + size + (f", effects {over['camera.effects']}" if "camera.effects" in over else "")
+
+
+def flight_target(f: Rec) -> tuple[str, bool] | None:
+    """(target text, met) for the flights that have one (LiteSAM in the loop)."""
+    if f.get("matcher") != "litesam":
+        return None
+    if f["scenario"] in TARGETS["flight_rmse_h_max_m"]:
+        limit = TARGETS["flight_rmse_h_max_m"][f["scenario"]]
+        return f"RMSE_h ≤ {limit:g} m", f.num("rmse_h_m") <= limit
+    if f["scenario"] in TARGETS["flight_converged_max_s"]:
+        limit = TARGETS["flight_converged_max_s"][f["scenario"]]
+        at = f.num("converged_at_s", optional=True)
+        return f"converged ≤ {limit:g} s", at is not None and at <= limit
+    return None
+
+
+def closed_loop_page(results: Results) -> str:
+    c = closed_loop_figures(results)
+    cases_def = _closed_loop_cases()
+    out = header("Closed-loop benchmark", f"{RESULTS}/bench_closed_loop_*.json and {RESULTS}/closed_loop_*.json")
+    out += ["Two measurements of the whole loop (JSBSim flight, sensors, camera render, matcher and localizer, estimator, "
+            "the dead-reckoning twin and the MCAP recording):", "",
+            "- **Real-time factor** (`benchmarks/bench_closed_loop.py`): a shipped scenario cut to a fixed length, once per fix "
+            "source, with the wall time of each stage.",
+            "- **Flights** (`orthonav run`, its `metrics.json`): the errors over the GPS-denied part of a whole scenario against "
+            "the dead-reckoning twin of the same flight (IMU, barometer and heading, no fixes).", "",
+            f"Targets: ≥ {TARGETS['closed_loop_rtf_min']:g}× real time with LiteSAM; with LiteSAM in the loop "
+            + ", ".join(f"{s} RMSE_h ≤ {v:g} m" for s, v in TARGETS["flight_rmse_h_max_m"].items())
+            + "; " + ", ".join(f"{s} converged within {v:g} s" for s, v in TARGETS["flight_converged_max_s"].items()) + ".", ""]
+    out += ["## Real-time factor", "", "`× real time`: simulated seconds per wall second; `ms per fix`: median matcher and "
+            "localizer time per frame; the stage shares are of the loop's wall time.", ""]
+    rows, shares = [], []
+    for rec, r in c["cases"]:
+        rtf = r.num("realtime_factor")
+        verdict = status(rtf >= TARGETS["closed_loop_rtf_min"]) if r.get("matcher") == "litesam" else DASH
+        rows.append([r["scenario"], r["case"], r.get("matcher") or DASH, f"{r.num('sim_s'):.0f}", num(r.num("wall_s"), 1),
+                     f"{rtf:.2f}×", num(r.num("matcher_ms_median", optional=True) if r.get("matcher") else None, 0), verdict,
+                     code(rec.file)])
+        st = r.sub("stage_share")
+        shares.append([r["case"], *(f"{100 * st.num(k):.0f} %" for k in st.data), f"{100 * r.num('other_share'):.0f} %", code(rec.file)])
+    out += table(["scenario", "case", "matcher", "sim s", "wall s", "× real time", "ms per fix", "target", "file"], rows)
+    stage_names = list(c["cases"][0][1].sub("stage_share").data) if c["cases"] else []
+    out += ["Stage shares:", "", *table(["case", *stage_names, "other", "file"], shares)]
+    below = " / ".join(f"{v:g}" for v in sorted({f.num("converged_error_m") for f in c["flights"]}))
+    out += ["## Flights", "", "Errors over the GPS-denied part of the flight. RMSE_h: horizontal RMS error; NEES: mean "
+            "position NEES (3 states); CEP95: 95 % circular error; dead reckoning: the same flight's twin without fixes; "
+            f"fixes: accepted / made; converged: from when the horizontal error stayed below {below} m to the end, and the "
+            "RMSE_h from then on.", ""]
+    rows = []
+    for f in c["flights"]:
+        tgt = flight_target(f)
+        dr = f.sub("dead_reckoning")
+        rows.append([f["scenario"], flight_label(f), f"{f.num('duration_s'):.0f}", num(f.num("rmse_h_m")),
+                     num(f.num("nees_pos_mean")), num(f.num("cep95_m")), num(dr.num("rmse_h_m"), 1),
+                     f"{int(f.num('fixes_accepted'))}/{int(f.num('fixes_made'))}", num(f.num("converged_at_s", optional=True), 1),
+                     num(f.num("rmse_h_after_convergence_m", optional=True)), num(f.num("final_err_h_m")),
+                     f"{f.num('realtime_factor'):.2f}×", f"{tgt[0]}: {status(tgt[1])}" if tgt else DASH, code(f.file)])
+    out += table(["scenario", "fix source", "s", "RMSE_h m", "NEES", "CEP95 m", "dead reckoning RMSE_h m", "fixes",
+                  "converged s", "RMSE_h after m", "final m", "× real time", "target", "file"], rows)
+    out += ["## Runs", "", *rerun_note()]
+    for rec in c["benches"]:
+        res = rec.items("results")
+        first = res[0]
+        extra = [o for o in first["overrides"] if not o.startswith("duration_s=") and o not in cases_def.get(first["case"], [])]
+        args = [*opt("--scenario", first["scenario"]), *opt("--duration", f"{first.num('sim_s'):.0f}"),
+                "--cases", *[r["case"] for r in res], *(w for o in extra for w in ("--set", shlex.quote(o)))]
+        out += file_block(results, rec, command("bench_closed_loop", args, rec.file))
+        if rec.get("litesam_weights_sha256"):
+            out += [f"LiteSAM weights: {weights_text(None, rec['litesam_weights_sha256'], shipped_sha256())}.", ""]
+    for f in c["flights"]:
+        out += file_block(results, f, f["command"])
+        if f.get("matcher") == "litesam":
+            out += [f"LiteSAM weights: {weights_text(None, f.get('litesam_weights_sha256'), shipped_sha256())}.", ""]
+    return "\n".join(out)
+
+
+# -- matcher throughput ----------------------------------------------------------------------------
+def matcher_figures(results: Results) -> dict:
+    rec = results.load("bench_matcher.json")
+    rows = rec.items("results")
+    at = {(r["matcher"], int(r.num("size"))): r for r in rows}
+    size = TARGETS["matcher_size"]
+    for m in ("litesam-opt", "aliked-lightglue"):
+        if (m, size) not in at:
+            raise rec.fail("results", f"no {m} row at {size} px (the target's case)")
+    return {"rec": rec, "rows": rows, "at": at, "opt_ms": at["litesam-opt", size].num("median_ms"),
+            "opt_precision": at["litesam-opt", size]["precision"], "aliked_ms": at["aliked-lightglue", size].num("median_ms"),
+            "bf16": bool(rec["bf16_supported"]) if "bf16_supported" in rec else None}
+
+
+def matcher_page(results: Results) -> str:
+    m = matcher_figures(results)
+    rec, rows = m["rec"], m["rows"]
+    sizes = sorted({int(r.num("size")) for r in rows})
+    names = sorted({r["matcher"] for r in rows}, key=matcher_key)
+    peak = rec.sub("peak_matmul_gflops")
+    args = [*opt("--threads", rec.sub("machine").get("torch_threads"))] + ([] if "aliked-lightglue" in names else ["--no-aliked"])
+    size = TARGETS["matcher_size"]
+    out = header("Matcher throughput benchmark", f"{RESULTS}/bench_matcher.json")
+    out += ["Latency of every matcher on the same Autzen pairs (a crop against a homography warp of the same ground) at each "
+            "size, LiteSAM's FLOPs (torch's FLOP counter) and its FLOP floor: the FLOPs over the peak matmul rate measured in "
+            "the same run. LiteSAM is timed with coarse matches planted (the cost a trained model pays); the `match()` column "
+            "is the plain call, which with random weights stops after the coarse stage.", "",
+            f"Target: litesam-opt in bf16 at {size}² ≤ {TARGETS['matcher_ms_max']:g} ms, and faster than aliked-lightglue at "
+            "the same size.", ""]
+    bf16 = {True: "the CPU has bf16", False: "the CPU has no bf16", None: "bf16 support not recorded"}[m["bf16"]]
+    out += [f"- litesam-opt at {size}² ({m['opt_precision']}; {bf16}): **{m['opt_ms']:.0f} ms** — "
+            f"{status(m['opt_ms'] <= TARGETS['matcher_ms_max'] and m['opt_precision'] == 'bf16')}.",
+            f"- Against aliked-lightglue at {size}² ({m['aliked_ms']:.0f} ms): "
+            f"{'faster' if m['opt_ms'] < m['aliked_ms'] else 'not faster'} — {status(m['opt_ms'] < m['aliked_ms'])}.",
+            "- Peak matmul rate of the run: " + ", ".join(f"{k} {peak.num(k):.0f} GFLOP/s" for k in peak.data) + ".", ""]
+    out += ["## Median latency", "", "Milliseconds per pair; `× floor`: latency over the FLOP floor.", ""]
+    out += table(["matcher", *(f"{s}² ms" for s in sizes), *(f"× floor {s}²" for s in sizes)],
+                 [[n, *(num(m["at"][n, s].num("median_ms"), 0) if (n, s) in m["at"] else DASH for s in sizes),
+                   *(num(m["at"][n, s].num("latency_over_floor", optional=True), 2) if (n, s) in m["at"] else DASH for s in sizes)]
+                  for n in names])
+    out += ["## Every row", ""]
+    out += table(["matcher", "precision", "size", "median ms", "match() ms", "GFLOP", "floor ms", "× floor", "parameters", "weights"],
+                 [[r["matcher"], r["precision"], str(r["size"]), num(r.num("median_ms"), 1), num(r.num("median_ms_match_call"), 1),
+                   num(r.num("gflops", optional=True), 1), num(r.num("floor_ms", optional=True), 1),
+                   num(r.num("latency_over_floor", optional=True)), DASH if r.get("params") is None else f"{r['params']:,}",
+                   r.get("weights") or DASH] for r in sorted(rows, key=lambda r: (matcher_key(r["matcher"]), r["size"]))])
+    out += run_section(results, rec, command("bench_matcher", args, rec.file))
+    return "\n".join(out)
+
+
+# -- matcher evaluation ----------------------------------------------------------------------------
+EVAL_COLUMNS = ("auc@3", "auc@5", "auc@10", "prec@1", "prec@3", "prec@5")
+
+
+def eval_figures(results: Results) -> dict:
+    rec = results.load("eval_matcher.json")
+    sets = rec.sub("sets")
+    held = {r["matcher"]: r for r in sets.items("heldout")}
+    cross = {r["matcher"]: r for r in sets.items("crossdate")} if "crossdate" in sets else {}
+    if "litesam" not in held:
+        raise sets.fail("heldout", "no litesam row (the target's row)")
+    return {"rec": rec, "held": held, "cross": cross, "loc": {r["matcher"]: r for r in rec.items("localizer")}}
+
+
+def eval_page(results: Results) -> str:
+    e = eval_figures(results)
+    rec, held, cross = e["rec"], e["held"], e["cross"]
+    s = rec.sub("settings")
+    names = sorted(held, key=matcher_key)
+    args = [*opt("--matchers", names), *opt("--pairs", s["pairs"]), *opt("--size", s["size"]), *opt("--seed", s["seed"]),
+            *opt("--localizer-frames", s["localizer_frames"]), *opt("--threads", rec.sub("machine").get("threads_requested"))]
+    args += ([] if cross else ["--no-crossdate"]) + ([] if s.get("litesam_weights") in (None, SHIPPED_WEIGHTS)
+                                                      else opt("--weights", s["litesam_weights"]))
+    lite = held["litesam"]
+    aucs = [lite.num(k) for k in TARGETS["eval_auc_min"]]
+    met = all(lite.num(k) >= v for k, v in TARGETS["eval_auc_min"].items())
+    behind = {o: [c for c in (*EVAL_COLUMNS, "matches_per_pair") if held[o].num(c) > lite.num(c)]
+              for o in ("aliked-lightglue", "sift") if o in held}
+    behind = {o: cols for o, cols in behind.items() if cols}
+    lite_loc = [e["loc"][n] for n in ("litesam", "litesam-opt") if n in e["loc"]]
+    out = header("Matcher evaluation", f"{RESULTS}/eval_matcher.json")
+    out += ["Every matcher on the same image pairs: held-out orthophoto pairs (the southern strip of each map, never trained "
+            "on) with sim's random appearance effects, and real cross-date pairs (WHU-CD Christchurch, two dates, evaluation "
+            "only) when present; plus the localizer's success rate within "
+            f"{s.num('success_m'):g} m on rendered frames. AUC@X: area under the cumulative pose-error curve up to X px "
+            "(percent); prec@X: share of matches within X px; matches: per pair.", "",
+            f"Settings: {int(s.num('pairs'))} held-out pairs, {s['size']} px, seed {s['seed']}, "
+            f"{int(s.num('localizer_frames'))} localizer frames, maps {', '.join(s['maps'])}; LiteSAM: "
+            f"{weights_text(s.get('litesam_weights'), s.get('litesam_weights_sha256'), shipped_sha256())}.", "",
+            "Targets: litesam held-out AUC@3 / 5 / 10 ≥ " + " / ".join(f"{100 * v:g}" for v in TARGETS["eval_auc_min"].values())
+            + f", ahead of aliked-lightglue and sift on every column; localizer success ≥ {100 * TARGETS['eval_localizer_min']:g} %.", "",
+            f"- litesam held-out AUC@3 / 5 / 10: **{' / '.join(f'{100 * a:.1f}' for a in aucs)}** — {status(met)}.",
+            "- Ahead of aliked-lightglue and sift on every held-out column: " + status(not behind)
+            + "".join(f"; behind {o} on {', '.join(cols)}" for o, cols in behind.items()) + ".",
+            "- LiteSAM's localizer success: " + ", ".join(f"{r['matcher']} {pct(r.num('success'))} %" for r in lite_loc)
+            + f" — {status(bool(lite_loc) and all(r.num('success') >= TARGETS['eval_localizer_min'] for r in lite_loc))}.", ""]
+
+    def pair_table(rows: dict[str, Rec]) -> list[str]:
+        return table(["matcher", "pairs", "AUC@3", "AUC@5", "AUC@10", "prec@1", "prec@3", "prec@5", "matches", "s per pair"],
+                     [[n, str(int(r.num("pairs"))), *(f"{100 * r.num(k):.1f}" for k in EVAL_COLUMNS), f"{r.num('matches_per_pair'):.0f}",
+                       num(r.num("s_per_pair"))] for n, r in sorted(rows.items(), key=lambda kv: matcher_key(kv[0]))])
+
+    out += ["## Held-out pairs", "", *pair_table(held)]
+    if cross:
+        out += ["## Real cross-date pairs", "", *pair_table(cross)]
+    out += ["## Localizer", "", f"Success: a fix within {s.num('success_m'):g} m; fix rate: any fix; errors: medians over the fixes.", ""]
+    out += table(["matcher", "frames", "success %", "fix rate %", "median h err m", "median v err m", "s per frame", "rejections"],
+                 [[n, str(int(r.num("frames"))), pct(r.num("success")), pct(r.num("fix_rate")), num(r.num("median_h_err_m", optional=True)),
+                   num(r.num("median_v_err_m", optional=True)), num(r.num("s_per_frame")),
+                   counts(r["rejections"])] for n, r in sorted(e["loc"].items(), key=lambda kv: matcher_key(kv[0]))])
+    out += run_section(results, rec, command("eval_matcher", args, rec.file))
+    return "\n".join(out)
+
+
+# -- absolute visual localization (AVL) ------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class AvlRow:
+    """One matcher on one band of one AVL results file, with its per-frame records."""
+
+    file: str
+    map: str
+    effects: str
+    seed: int
+    matcher: str
+    band: str
+    search_px: int | None
+    retry_px: int | None
+    row: Rec
+    offsets: tuple[float, ...]
+    errors: tuple[float | None, ...]
+    seconds: tuple[float, ...]
+
+    @property
+    def frames(self) -> int:
+        return len(self.offsets)
+
+    @property
+    def label(self) -> str:
+        return f"{self.matcher} (no retry)" if self.matcher.startswith("litesam") and self.retry_px is None else self.matcher
+
+    def hits(self, n: int | None = None) -> int:
+        return sum(e is not None and e <= 30.0 for e in self.errors[:n])
+
+    @property
+    def wrong(self) -> int:
+        return sum(e is not None and e > 30.0 for e in self.errors)
+
+    @property
+    def t_mean(self) -> float:
+        return sum(self.seconds) / len(self.seconds)
+
+    def share_within(self, limit_s: float) -> float:
+        return sum(t <= limit_s for t in self.seconds) / len(self.seconds)
+
+    def sort_key(self):
+        return (matcher_key(self.matcher), self.retry_px is None, -self.frames, BAND_ORDER.index(self.band), self.file)
+
+
+_DRAW = ("map", "effects", "seed", "agl_m", "max_tilt_deg", "heading_sigma_deg", "altitude_sigma_m", "holdout_fraction", "frames_dir")
+
+
+def avl_rows(recs: list[Rec]) -> list[AvlRow]:
+    """Every (file, matcher, band) row; checks that runs of one draw saw the same frames and priors."""
+    out: list[AvlRow] = []
+    first: dict[tuple, AvlRow] = {}
+    draws: dict[tuple, tuple[tuple, str]] = {}  # (map, effects, seed) -> the frame settings, the first file with them
+    for rec in recs:
+        s = rec.sub("settings")
+        draw = tuple(json.dumps(s[k]) for k in _DRAW) + (json.dumps(s["camera"], sort_keys=True),)
+        known = draws.setdefault((s["map"], s["effects"], s["seed"]), (draw, rec.file))
+        if known[0] != draw:  # the page names a draw by map, effects and seed
+            raise rec.fail("settings", f"frame settings differ from {known[1]}'s with the same map, effects and seed")
+        frames = rec.items("frames")
+        for r in rec.items("rows"):
+            if "error" in r:
+                continue
+            mine = sorted((f for f in frames if f["matcher"] == r["matcher"] and f["band"] == r["band"]), key=lambda f: f["frame"])
+            if len(mine) != r.num("frames"):
+                raise r.fail("frames", f"{len(mine)} frame records for {r['matcher']} {r['band']}, the row says {r['frames']}")
+            row = AvlRow(rec.file, s["map"], s["effects"], int(s.num("seed")), r["matcher"], r["band"], r.get("search_frame_px"),
+                         s.sub("relocalizer").get("retry_frame_px"), r, tuple(f.num("offset_m") for f in mine),
+                         tuple(f.num("error_h_m", optional=True) for f in mine), tuple(f.num("seconds") for f in mine))
+            key = (draw, row.band)
+            if key in first:
+                other = first[key]
+                n = min(other.frames, row.frames)
+                if any(abs(a - b) > 1e-6 for a, b in zip(other.offsets[:n], row.offsets[:n])):
+                    raise r.fail("frames", f"{row.band} priors differ from those of {other.file} with the same settings")
+            else:
+                first[key] = row
+            out.append(row)
+    return out
+
+
+def _reference(rows: list[AvlRow], map_name: str, band: str, matcher: str = "litesam") -> list[AvlRow]:
+    """The default-configuration rows (LiteSAM with the retry) of a matcher on the reference draw, most frames first."""
+    sel = [r for r in rows if (r.map, r.effects, r.seed, r.band, r.matcher) == (map_name, *REFERENCE_DRAW, band, matcher)]
+    with_retry = [r for r in sel if r.retry_px is not None or not matcher.startswith("litesam")]
+    return sorted(with_retry or sel, key=lambda r: (-r.frames, r.file))
+
+
+def avl_figures(results: Results) -> dict:
+    recs = results.glob("avl_*.json", exclude="avl_effects_ablation_*")
+    rows = avl_rows(recs)
+    maps = sorted({r.map for r in rows})
+    hit_targets, time_targets = {}, {}
+    for m in maps:
+        per_file: dict[str, dict[str, AvlRow]] = {}
+        for band in PAPER_BANDS:
+            for r in _reference(rows, m, band):
+                per_file.setdefault(r.file, {})[band] = r
+        full = sorted((f for f, b in per_file.items() if set(b) == set(PAPER_BANDS)), key=lambda f: (-per_file[f]["hard"].frames, f))
+        if full:
+            bands = per_file[full[0]]
+            hit_targets[m] = (bands, all(bands[b].row.num("hit30") >= TARGETS["avl_hit30_min"][b] for b in PAPER_BANDS))
+        time_targets[m] = _reference(rows, m, "hard")
+    return {"recs": recs, "rows": rows, "maps": maps, "hit": hit_targets, "time": time_targets, "ahead": avl_comparisons(rows)}
+
+
+def time_ok(r: AvlRow) -> bool:
+    limit = TARGETS["avl_frame_s_max"]
+    return max(r.row.num("t_median_s"), r.t_mean, r.row.num("t_p95_s")) <= limit
+
+
+def avl_comparisons(rows: list[AvlRow]) -> list[tuple]:
+    """(map, effects, seed, other matcher, frames, litesam hits, other's hits, litesam label) on the frames both ran,
+    hard band, per draw and then summed over the draws of a map and effects (seed None)."""
+    out, totals = [], {}
+    draws = sorted({(r.map, r.effects, r.seed) for r in rows if r.band == "hard"}, key=lambda d: (d[1] != REFERENCE_DRAW[0], d))
+    for m, fx, seed in draws:
+        hard = [r for r in rows if (r.map, r.effects, r.seed, r.band) == (m, fx, seed, "hard")]
+        lite = sorted((r for r in hard if r.matcher == "litesam"), key=lambda r: (r.retry_px is None, -r.frames, r.file))
+        if not lite:
+            continue
+        others = {}
+        for r in sorted(hard, key=lambda r: (-r.frames, r.file)):
+            if not r.matcher.startswith("litesam"):
+                others.setdefault(r.matcher, r)
+        for name in sorted(others, key=matcher_key):
+            o = others[name]
+            n = min(lite[0].frames, o.frames)
+            item = (m, fx, seed, name, n, lite[0].hits(n), o.hits(n), lite[0].label)
+            out.append(item)
+            t = totals.setdefault((m, fx, name), [0, 0, 0, set()])
+            t[0], t[1], t[2] = t[0] + n, t[1] + item[5], t[2] + item[6]
+            t[3].add(seed)
+    for (m, fx, name), (n, a, b, seeds) in sorted(totals.items(), key=lambda kv: (kv[0][1] != REFERENCE_DRAW[0], kv[0])):
+        if len(seeds) > 1:
+            out.append((m, fx, None, name, n, a, b, "litesam"))
+    return out
+
+
+def verdict(a: int, b: int) -> str:
+    return "ahead" if a > b else ("level" if a == b else "behind")
+
+
+def _band_table(group: list[AvlRow]) -> list[str]:
+    bands = [b for b in BAND_ORDER if any(r.band == b for r in group)]
+    runs: dict[tuple, dict[str, AvlRow]] = {}
+    for r in sorted(group, key=AvlRow.sort_key):
+        runs.setdefault((r.label, r.frames, r.file), {})[r.band] = r
+    return table(["matcher", "frames", *(f"hit@30 {b} %" for b in bands), "file"],
+                 [[label, str(n), *(pct(b[x].row.num("hit30")) if x in b else DASH for x in bands), code(f)]
+                  for (label, n, f), b in runs.items()])
+
+
+def _detail_table(group: list[AvlRow]) -> list[str]:
+    rows = []
+    for r in sorted(group, key=AvlRow.sort_key):
+        w = r.row
+        retry = "off" if r.retry_px is None else (str(r.retry_px) if r.search_px is None or r.retry_px > r.search_px else DASH)
+        rows.append([r.matcher, r.band, str(r.frames), f"{r.search_px or DASH} / {retry}", pct(w.num("hit5")),
+                     pct(w.num("hit10")), pct(w.num("hit30")), str(r.wrong), num(w.num("rmse30_m", optional=True)),
+                     f"{w.num('median_matches'):.0f}", pct(w.get("retried")), pct(w.get("tied")),
+                     f"{w.num('t_median_s'):.2f} / {r.t_mean:.2f} / {w.num('t_p95_s'):.2f}", f"{w.num('median_windows'):.0f}", code(r.file)])
+    return table(["matcher", "band", "frames", "search / retry px", "hit@5 %", "hit@10 %", "hit@30 %", "wrong", "RMSE@30 m",
+                  "matches", "retried %", "tied %", "t median / mean / p95 s", "windows", "file"], rows)
+
+
+def _common_frames(group: list[AvlRow]) -> list[str]:
+    out = []
+    for band in BAND_ORDER:
+        rs = sorted((r for r in group if r.band == band), key=AvlRow.sort_key)
+        if len({r.frames for r in rs}) > 1:
+            n = min(r.frames for r in rs)
+            seen = {}
+            for r in rs:
+                seen.setdefault(r.label, r.hits(n))
+            out += [f"On the first {n} {band} frames (those every matcher here ran), fixes within 30 m: "
+                    + ", ".join(f"{k} {v}" for k, v in seen.items()) + ".", ""]
+    return out
+
+
+def avl_page(results: Results) -> str:
+    a = avl_figures(results)
+    rows = a["rows"]
+    first = a["recs"][0].sub("settings")
+    bands = {b: v for rec in a["recs"] for b, v in rec.sub("settings")["bands"].items()}
+    out = header("Absolute visual localization (AVL) benchmark", f"{RESULTS}/avl_*.json")
+    out += ["Relocalization from a poor prior, in the form of the LiteSAM paper's Table 4: frames rendered over each map's "
+            "held-out strip, each registered against the map from a prior that is off by a distance drawn in the band "
+            "(3σ of the prior = the band's top), " + ", ".join(f"{b} {v[0]:g}–{v[1]:g} m" for b, v in sorted(bands.items(),
+                                                                                                       key=lambda kv: BAND_ORDER.index(kv[0])))
+            + ". Every matcher of one draw (map, effects, seed) sees the same frames and the same priors (checked here: a "
+            "shorter run's priors are the first of a longer run's). A prior whose region outgrows one crop is searched in "
+            "windows at a coarser resolution (`search px`: the frame's long side there), the best candidate refined at full "
+            "resolution; a LiteSAM search that finds no candidate runs again with the `retry` frame size.", "",
+            f"Frames: {first.num('agl_m'):g} m above the terrain, tilt up to ±{first.num('max_tilt_deg'):g}°, "
+            f"{first['camera']['width']}×{first['camera']['height']} px camera; effects `random` = sim's random effects per "
+            "frame, `harsh` = the harsh preset on every frame.", "",
+            "Columns: hit@X = share of frames with a fix within X m (no fix is a miss); wrong = fixes accepted but more than "
+            "30 m off; RMSE@30 over the hits; matches = median; retried = share searched again with the retry frame; tied = "
+            "share whose search refined places that scored alike at the search resolution; t = wall time per frame "
+            "(median / mean / p95); windows = median search windows of the searched frames; retry px – = not finer than the "
+            "search frame, so never used.", "",
+            "Targets: litesam hit@30 ≥ " + " / ".join(f"{100 * TARGETS['avl_hit30_min'][b]:g}" for b in PAPER_BANDS)
+            + " % (" + " / ".join(PAPER_BANDS) + ", the paper's own figures rounded), ahead of sift and aliked-lightglue at "
+            f"hard; time per hard frame ≤ {TARGETS['avl_frame_s_max']:g} s on 2 cores (median, mean and p95).", ""]
+    out += ["## Against the targets", "", f"On the reference draw (effects `{REFERENCE_DRAW[0]}`, seed {REFERENCE_DRAW[1]}), "
+            "LiteSAM with the retry.", ""]
+    out += table(["map", "litesam hit@30 " + " / ".join(PAPER_BANDS) + " %", "frames", "target", "file"],
+                 [[m, " / ".join(pct(b[x].row.num("hit30")) for x in PAPER_BANDS), str(b["hard"].frames), status(ok), code(b["hard"].file)]
+                  for m, (b, ok) in sorted(a["hit"].items())])
+    out += table(["map", "litesam hard frames", "t median / mean / p95 s", f"within {TARGETS['avl_frame_s_max']:g} s", "max s",
+                  "target", "file"],
+                 [[m, str(r.frames), f"{r.row.num('t_median_s'):.2f} / {r.t_mean:.2f} / {r.row.num('t_p95_s'):.2f}",
+                   f"{pct(r.share_within(TARGETS['avl_frame_s_max']))} %", num(max(r.seconds)), status(time_ok(r)), code(r.file)]
+                  for m in a["maps"] for r in a["time"][m]])
+    out += ["Hard band, litesam against the others on the frames both ran (the `all` rows add up the draws of a map):", ""]
+    out += table(["map", "effects", "seed", "against", "frames", "litesam fixes", "their fixes", "litesam is"],
+                 [[m, fx, "all" if seed is None else str(seed), name, str(n), f"{x} ({label})" if label != "litesam" else str(x),
+                   str(y), verdict(x, y)] for m, fx, seed, name, n, x, y, label in a["ahead"]])
+    out += ["## Time per frame against the search radius", "", "Median wall time per frame in seconds (median search windows in "
+            "brackets) per band's radius (the prior's 3σ), reference draw.", ""]
+    ref = sorted((r for r in rows if (r.effects, r.seed) == REFERENCE_DRAW and len({x.band for x in rows if x.file == r.file}) > 1),
+                 key=AvlRow.sort_key)
+    radii = sorted({r.row.num("radius_m") for r in ref})
+    by_run: dict[tuple, dict[float, AvlRow]] = {}
+    for r in ref:
+        by_run.setdefault((r.map, r.label, r.file), {})[r.row.num("radius_m")] = r
+    out += table(["map", "matcher", *(f"{x:g} m" for x in radii), "file"],
+                 [[m, label, *(f"{v[x].row.num('t_median_s'):.2f} ({v[x].row.num('median_windows'):.0f})" if x in v else DASH
+                               for x in radii), code(f)] for (m, label, f), v in sorted(by_run.items(), key=lambda kv: (kv[0][0],
+                                                                                                                      matcher_key(kv[0][1]), kv[0][2]))])
+    draws = sorted({(r.effects, r.seed, r.map) for r in rows}, key=lambda d: (d[0] != REFERENCE_DRAW[0], d))
+    out += ["## Every run", ""]
+    for fx, seed, m in draws:
+        group = [r for r in rows if (r.effects, r.seed, r.map) == (fx, seed, m)]
+        out += [f"### {m}, effects {fx}, seed {seed}", ""]
+        if len({r.band for r in group}) > 1:
+            out += _band_table(group)
+        out += _detail_table(group) + _common_frames(group)
+    out += ["## Files", "", *rerun_note()]
+    shipped = shipped_sha256()
+    for rec in a["recs"]:
+        s = rec.sub("settings")
+        multi = len(s["bands"]) > 1
+        out += file_block(results, rec, avl_command(rec), embed_plot=multi)
+        if any(x.startswith("litesam") for x in s["matchers"]):
+            out += [f"LiteSAM weights: {weights_text(s.get('litesam_weights'), s.get('litesam_weights_sha256'), shipped)}.", ""]
+    return "\n".join(out)
+
+
+def avl_command(rec: Rec) -> str:
+    """The command that re-runs an AVL file: benchmarks.bench_avl, or `orthonav avl-bench` where the run needs
+    relocalizer options that script does not take."""
+    s = rec.sub("settings")
+    reloc = s.sub("relocalizer")
+    args = [*opt("--map", s["map"]), *opt("--matchers", s["matchers"]), *opt("--frames", s["frames"]), *opt("--bands", list(s["bands"])),
+            *opt("--effects", s["effects"]), *opt("--seed", s["seed"]), *opt("--threads", s.get("threads")),
+            *opt("--litesam-weights", s.get("litesam_weights"))]
+    cli = [*opt("--search-frame-px", reloc.get("search_frame_px"))]
+    if "retry_frame_px" in reloc and reloc["retry_frame_px"] is None:
+        cli += ["--retry-frame-px", "0"]
+    if cli:
+        return " ".join(["orthonav avl-bench", *args, *cli, "--json", str(RESULTS / rec.file)])
+    return command("bench_avl", args, rec.file)
+
+
+# -- effects ablation ------------------------------------------------------------------------------
+def ablation_page(results: Results) -> str:
+    recs = results.glob("avl_effects_ablation_*.json")
+    out = header("AVL effects ablation", f"{RESULTS}/avl_effects_ablation_*.json")
+    out += ["Which of sim's appearance effects breaks a matcher's search: the AVL benchmark's frames and priors (one map, one "
+            "band) under an effects preset, the preset without each of its effects in turn, and each effect alone. Columns "
+            "as on the [AVL page](avl.md): hit@X within X m, wrong = fixes more than 30 m off, t = median wall time per frame.", ""]
+    for rec in recs:
+        s = rec.sub("settings")
+        matchers = sorted({r["matcher"] for r in rec.items("rows")}, key=matcher_key)
+        args = [*opt("--map", s["map"]), *opt("--matchers", matchers), *opt("--preset", s["preset"]), *opt("--band", s["band"]),
+                *opt("--frames", s["frames"])] + ([] if s["retry"] else ["--no-retry"])
+        out += [f"## {s['map']}, {s['band']} band, preset {s['preset']}", "",
+                f"{int(s.num('frames'))} frames; {'with' if s['retry'] else 'without'} the retry; LiteSAM: "
+                f"{weights_text(s.get('litesam_weights'), s.get('litesam_weights_sha256'), shipped_sha256())}.", ""]
+        out += table(["effects", "matcher", "hit@30 %", "hit@5 %", "wrong %", "RMSE@30 m", "t median s", "rejections"],
+                     [[r["effects"], r["matcher"], pct(r.num("hit30")), pct(r.num("hit5")), pct(r.num("wrong_fix")),
+                       num(r.num("rmse30_m", optional=True)), num(r.num("t_median_s")),
+                       counts(r["rejections"])] for r in rec.items("rows")])
+        out += run_section(results, rec, command("avl_effects_ablation", args, rec.file), level=3)
+    return "\n".join(out)
+
+
+# -- index and headline ----------------------------------------------------------------------------
+def benchmark_pages(results: Results) -> dict[Path, str]:
+    """docs/benchmarks/*.md: every page, then the index (which lists the results files each page read)."""
+    out, readers = {}, {}
+    for page in PAGES:
+        before = set(results.used)
+        out[BENCH_DOCS / page.name] = page.build(results)
+        readers |= {name: page for name in results.used - before}
+    out[BENCH_DOCS / "index.md"] = index_page(results, readers)
+    return out
+
+
+def index_page(results: Results, readers: dict[str, Page]) -> str:
+    out = header("Benchmarks", f"{RESULTS}/*.json")
+    out += ["One page per benchmark, generated from the committed results (`benchmarks/results/`, each file with its "
+            "machine record) by `python -m benchmarks.make_docs`. Also generated: the [scenario file reference](../scenarios.md) "
+            "and the [training lineage of the shipped LiteSAM weights](../training.md).", ""]
+    out += table(["page", "measures"], [[f"[{p.title}]({p.name})", p.what] for p in PAGES])
+    out += ["## Headline figures", "", *headline(results, link_prefix="").splitlines(), ""]
+    out += ["## Results files", ""]
+    pngs = {n: Path(n).with_suffix(".png").name for n in results.names}
+    out += table(["file", "page", "plot"],
+                 [[code(n), f"[{readers[n].title}]({readers[n].name})" if n in readers else DASH,
+                   f"[{pngs[n]}](../../{RESULTS}/{pngs[n]})" if (results.folder / pngs[n]).is_file() else DASH] for n in results.names])
+    return "\n".join(out)
+
+
+def headline(results: Results, link_prefix: str = "docs/benchmarks/") -> str:
+    """The key figure of each benchmark with its target: a short markdown table (README's figures block)."""
+    rows = []
+
+    def add(figure: str, value: str, target: str, ok: str, page: str) -> None:
+        rows.append([figure, value, target, ok, f"[{page}]({link_prefix}{page})"])
+
+    s = sim_figures(results)
+    worst = min(s["with_sensors"].values())
+    add("sim × real time with sensors", ", ".join(f"{a} {v:.0f}×" for a, v in s["with_sensors"].items()),
+        f"≥ {TARGETS['sim_rtf_min']:g}×", status(worst >= TARGETS["sim_rtf_min"]), "sim.md")
+    add("camera render, 640×480 flat", f"{s['render_ms']:.2f} ms", f"≤ {TARGETS['render_ms_max']:g} ms",
+        status(s["render_ms"] <= TARGETS["render_ms_max"]), "sim.md")
+    f = fusion_figures(results)
+    add(f"fixed-lag update at {TARGETS['fixed_lag_fixes']} keyframes", f"{f['lag_ms']:.2f} ms (p95 {f['lag_p95']:.2f})",
+        f"< {TARGETS['fixed_lag_ms_max']:g} ms", status(f["lag_ms"] < TARGETS["fixed_lag_ms_max"]), "fusion.md")
+    c = closed_loop_figures(results)
+    for r in c["litesam"]:
+        rtf = r.num("realtime_factor")
+        add("closed loop × real time, LiteSAM", f"{rtf:.2f}× ({r['scenario']}, {r.num('sim_s'):.0f} s)",
+            f"≥ {TARGETS['closed_loop_rtf_min']:g}×", status(rtf >= TARGETS["closed_loop_rtf_min"]), "closed_loop.md")
+    targeted = [(fl, flight_target(fl)) for fl in c["flights"]]
+    order = list(TARGETS["flight_rmse_h_max_m"])
+    rmse = sorted(((fl, t) for fl, t in targeted if t and fl["scenario"] in order), key=lambda x: (order.index(x[0]["scenario"]), x[0].file))
+    if rmse:
+        add("closed-loop RMSE_h, LiteSAM", ", ".join(f"{fl['scenario']} {fl.num('rmse_h_m'):.2f} m" for fl, _ in rmse),
+            ", ".join(t[0].replace("RMSE_h ", "") for _, t in rmse), status(all(t[1] for _, t in rmse)), "closed_loop.md")
+    conv = [(fl, t) for fl, t in targeted if t and fl["scenario"] in TARGETS["flight_converged_max_s"]]
+    if conv:
+        add("kidnapped start, LiteSAM: converged at", ", ".join(f"{num(fl.num('converged_at_s', optional=True), 1)} s ({flight_label(fl)})"
+                                                                for fl, _ in conv),
+            ", ".join(sorted({t[0].replace("converged ", "") for _, t in conv})), status(all(t[1] for _, t in conv)), "closed_loop.md")
+    a = avl_figures(results)
+    for m, (bands, ok) in sorted(a["hit"].items()):
+        others = []
+        for name in ("sift", "aliked-lightglue"):
+            cands = _reference(a["rows"], m, "hard", name)
+            x = next((r for r in cands if r.frames == bands["hard"].frames), cands[0] if cands else None)
+            if x is not None:
+                others.append(f"{x.matcher} {pct(x.row.num('hit30'))} %" + (f" ({x.frames} frames)" if x.frames != bands["hard"].frames else ""))
+        add(f"AVL {m}: litesam hit@30 " + " / ".join(PAPER_BANDS),
+            " / ".join(pct(bands[b].row.num("hit30")) for b in PAPER_BANDS) + " %" + ("; hard: " + ", ".join(others) if others else ""),
+            "≥ " + " / ".join(f"{100 * TARGETS['avl_hit30_min'][b]:g}" for b in PAPER_BANDS) + " %", status(ok), "avl.md")
+    times = [(m, bands["hard"]) for m, (bands, _) in sorted(a["hit"].items())]
+    if times:
+        add("AVL litesam time per hard frame, median / mean / p95",
+            "; ".join(f"{m} {r.row.num('t_median_s'):.2f} / {r.t_mean:.2f} / {r.row.num('t_p95_s'):.2f} s" for m, r in times),
+            f"≤ {TARGETS['avl_frame_s_max']:g} s", status(all(time_ok(r) for _, r in times)), "avl.md")
+    e = eval_figures(results)
+    for label, rows_ in (("held-out", e["held"]), ("cross-date", e["cross"])):
+        shown = [n for n in ("litesam", "sift", "aliked-lightglue") if n in rows_]
+        if not shown:
+            continue
+        value = "; ".join(f"{n} " + " / ".join(f"{100 * rows_[n].num(k):.1f}" for k in TARGETS["eval_auc_min"]) for n in shown)
+        if label == "held-out":
+            target = "litesam ≥ " + " / ".join(f"{100 * v:g}" for v in TARGETS["eval_auc_min"].values())
+            ok = status(all(rows_["litesam"].num(k) >= v for k, v in TARGETS["eval_auc_min"].items()))
+        else:
+            target, ok = DASH, DASH
+        add(f"eval-matcher AUC@3 / 5 / 10, {label} pairs", value, target, ok, "eval_matcher.md")
+    mf = matcher_figures(results)
+    add(f"litesam-opt latency at {TARGETS['matcher_size']}²", f"{mf['opt_ms']:.0f} ms {mf['opt_precision']} "
+        f"(aliked-lightglue {mf['aliked_ms']:.0f} ms)", f"≤ {TARGETS['matcher_ms_max']:g} ms bf16, faster than aliked-lightglue",
+        status(mf["opt_ms"] <= TARGETS["matcher_ms_max"] and mf["opt_precision"] == "bf16" and mf["opt_ms"] < mf["aliked_ms"]),
+        "matcher.md")
+    return "\n".join(table(["figure", "measured", "target", "status", "details"], rows))
+
+
+def readme_block(results: Results) -> str:
+    """What goes between README's figures markers: the headline table and a blank line."""
+    return headline(results) + "\n"
+
+
+def replace_block(text: str, block: str) -> str | None:
+    """`text` with the lines between the figures markers replaced by `block`; None without both markers."""
+    start = text.find(BEGIN)
+    end = text.find(END, start + len(BEGIN)) if start >= 0 else -1
+    if start < 0 or end < 0:
+        return None
+    return text[: start + len(BEGIN)] + "\n" + block + text[end:]
+
+
+@dataclasses.dataclass(frozen=True)
+class Page:
+    """A generated benchmark page: its file name, title, what it measures and its builder."""
+
+    name: str
+    title: str
+    what: str
+    build: Callable[[Results], str]
+
+
+PAGES = (
+    Page("sim.md", "Simulator", "JSBSim + autopilot + sensors real-time factor, camera render time", sim_page),
+    Page("fusion.md", "Fusion", "estimator update time against graph size, accuracy and consistency", fusion_page),
+    Page("closed_loop.md", "Closed loop", "the whole loop's real-time factor and stage shares; flights' errors", closed_loop_page),
+    Page("matcher.md", "Matcher throughput", "latency per matcher and size, FLOP floor", matcher_page),
+    Page("eval_matcher.md", "Matcher evaluation", "held-out and cross-date AUC, precision, localizer success", eval_page),
+    Page("avl.md", "Absolute visual localization", "relocalization from a poor prior: hit rates, wrong fixes, time per frame",
+         avl_page),
+    Page("effects_ablation.md", "AVL effects ablation", "which appearance effect breaks the search", ablation_page),
+)
+
+
+# -- scenarios reference ---------------------------------------------------------------------------
+def _comments(cls: type) -> dict[str, str]:
+    """Trailing `# ...` comments of a class's annotated fields (its source), type-checker comments left out."""
+    try:
+        src = inspect.cleandoc("\n" + inspect.getsource(cls))
+    except (OSError, TypeError):
+        return {}
+    node = ast.parse(src).body[0]
+    lines = {n.end_lineno: n.target.id for n in node.body if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)}
+    out = {}
+    for tok in tokenize.generate_tokens(io.StringIO(src).readline):
+        if tok.type == tokenize.COMMENT and tok.start[0] in lines:
+            text = tok.string.lstrip("#").strip()
+            if not text.startswith(("type:", "noqa")):
+                out[lines[tok.start[0]]] = text
+    return out
+
+
+def _doc(cls: type) -> str:
+    doc = cls.__dict__.get("__doc__")
+    return inspect.cleandoc(doc) if doc else ""
+
+
+def _literal(value) -> str:
+    """A default as it is written in TOML."""
+    from pydantic import BaseModel
+    from pydantic_core import PydanticUndefined
+
+    if value is PydanticUndefined:
+        return "required"
+    if value is None:
+        return "unset"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, BaseModel):
+        return "table"
+    if isinstance(value, float) and value in (float("inf"), float("-inf")):
+        return "inf" if value > 0 else "-inf"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_literal(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {_literal(v)}" for k, v in value.items()) + "}"
+    return json.dumps(value) if isinstance(value, str) else repr(value)
+
+
+def _constraints(meta: Iterable) -> list[str]:
+    out = []
+    for m in meta:
+        for attr, sym in (("gt", ">"), ("ge", "≥"), ("lt", "<"), ("le", "≤")):
+            v = getattr(m, attr, None)
+            if v is not None and type(m).__name__.lower() == attr:
+                out.append(f"{sym} {v:g}")
+        if type(m).__name__ == "AllowInfNan" and m.allow_inf_nan:
+            out.append("`inf` allowed")
+    return out
+
+
+def _lengths(meta: Iterable) -> tuple[int | None, int | None]:
+    lo = next((m.min_length for m in meta if type(m).__name__ == "MinLen"), None)
+    hi = next((m.max_length for m in meta if type(m).__name__ == "MaxLen"), None)
+    return lo, hi
+
+
+def _describe(tp, anchors: dict[type, tuple[str, str]], meta: Iterable = ()) -> tuple[str, list[str]]:
+    """(type text, constraints) of an annotation, models linked to their sections."""
+    from pydantic import BaseModel
+
+    meta = list(meta)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is typing.Annotated:
+        inner_meta = list(args[1:])
+        return _describe(args[0], anchors, [*meta, *inner_meta, *(x for m in inner_meta for x in getattr(m, "metadata", []))])
+    cons = _constraints(meta)
+    if origin in (typing.Union, types.UnionType):
+        members = [a for a in args if a is not type(None)]
+        parts = [_describe(a, anchors) for a in members]
+        seen: list[str] = []
+        for _, c in parts:
+            seen += [x for x in c if x not in seen]
+        text = " or ".join(t for t, _ in parts)
+        return (text + (" (optional)" if len(members) < len(args) else "")), cons + seen
+    if origin is typing.Literal:
+        return " or ".join(json.dumps(a) for a in args), cons
+    if origin is list:
+        item, item_cons = _describe(args[0], anchors)
+        lo, hi = _lengths(meta)
+        size = f"{lo} " if lo is not None and lo == hi else ""
+        extra = [f"{lo if lo is not None else 0}–{hi if hi is not None else '∞'} items"] if size == "" and (lo or hi) else []
+        return f"array of {size}{item}" + (f" ({', '.join(item_cons)})" if item_cons else ""), cons + extra
+    if origin is dict:
+        return f"table of {_describe(args[1], anchors)[0]}", cons
+    if isinstance(tp, type) and issubclass(tp, BaseModel):
+        return (f"[{anchors[tp][1]}](#{anchors[tp][0]})" if tp in anchors else "table"), cons
+    return getattr(tp, "__name__", str(tp)), cons
+
+
+def _anchor(heading: str) -> str:
+    return re.sub(r"[^a-z0-9 _-]", "", heading.lower()).replace(" ", "-")
+
+
+def _sections(root: type) -> list[tuple[str, type, str]]:
+    """(heading, model, link text) for the scenario and every table inside it, depth first, each model once."""
+    from pydantic import BaseModel
+
+    out: list[tuple[str, type, str]] = []
+    seen: set[type] = set()
+
+    def models(tp) -> list[type]:
+        if isinstance(tp, type) and issubclass(tp, BaseModel):
+            return [tp]
+        return [m for a in typing.get_args(tp) for m in models(a)]
+
+    def walk(path: str, cls: type, label: str = "") -> None:
+        seen.add(cls)
+        out.append((f"`{path}`" + (f" ({label})" if label else "") if path else "Top level", cls,
+                    f"{label.split(' = ')[-1].strip(chr(34))} table" if label else "table"))
+        for name, field in cls.model_fields.items():
+            found = [m for m in models(field.annotation) if m not in seen]
+            for m in found:
+                kind = m.model_fields.get(field.discriminator) if isinstance(field.discriminator, str) else None
+                walk(f"{path}.{name}" if path else name, m,
+                     f"{field.discriminator} = {json.dumps(typing.get_args(kind.annotation)[0])}" if kind else "")
+
+    walk("", root)
+    return out
+
+
+def scenarios_page(root: Path = ROOT) -> str:
+    from orthonav.scenarios import schema
+
+    sections = _sections(schema.Scenario)
+    anchors = {cls: (_anchor(heading), text) for heading, cls, text in sections}
+    out = header("Scenario files", "scenarios/schema.py, scenarios/*.toml and scenarios/sweeps/*.toml")
+    out += [_doc(schema), "",
+            "A scenario is a TOML file (`orthonav run FILE` or the name of a shipped one); `--set key.path=value` overrides "
+            "any field. Below, every table the file may hold and every field: its type, its default (`required`: no "
+            "default; `unset`: left out), its constraint and what it does. Fields taken from a component's configuration "
+            "(\"checked by X\") are range-checked by that component when the file is validated.", ""]
+    out += ["## Shipped scenarios", ""]
+    out += table(["scenario", "description", "duration s", "vehicle", "map"],
+                 [[code(p.stem), d.get("description", ""), f"{d.get('duration_s', DASH)}", d.get("vehicle", {}).get("aircraft", DASH),
+                   d.get("map", {}).get("name", DASH)] for p, d in _tomls(root / "scenarios", "*.toml")])
+    out += ["## Shipped sweeps", "", "`orthonav sweep FILE`: a base scenario, overrides, seeds and a grid of values.", ""]
+    out += table(["sweep", "description", "scenario", "seeds", "overrides", "grid"],
+                 [[code(f"sweeps/{p.name}"), d.get("description", ""), code(d.get("scenario", DASH)), _literal(d.get("seeds", [])),
+                   ", ".join(code(s) for s in d.get("set", [])) or DASH,
+                   "; ".join(f"{code(k)} {_literal(v)}" for k, v in d.get("grid", {}).items()) or DASH]
+                  for p, d in _tomls(root / "scenarios" / "sweeps", "*.toml")])
+    out += ["## Reference", ""]
+    for heading, cls, _ in sections:
+        comps = getattr(cls, "_components", ()) or ()
+        comments = _comments(cls)
+        owner: dict[str, type] = {}
+        for comp, exclude in comps:
+            comments = {**_comments(comp), **comments}
+            owner |= {f.name: comp for f in dataclasses.fields(comp) if f.name not in exclude}
+        out += [f"### {heading}", ""] + ([_doc(cls), ""] if _doc(cls) else [])
+        for comp, _ in comps:
+            out += [f"Fields from `{comp.__module__}.{comp.__qualname__}`: " + (_doc(comp) or ""), ""]
+        rows = []
+        for name, field in cls.model_fields.items():
+            kind, cons = _describe(field.annotation, anchors, field.metadata)
+            if name in owner:
+                cons.append(f"checked by `{owner[name].__name__}`")
+            default = "required" if field.is_required() else _literal(field.get_default())
+            rows.append([code(name), kind, default if default in ("required", "table") else code(default),
+                         ", ".join(cons) or DASH, field.description or comments.get(name, "")])
+        out += table(["field", "type", "default", "constraint", "description"], rows)
+    return "\n".join(out)
+
+
+def _tomls(folder: Path, pattern: str) -> list[tuple[Path, dict]]:
+    return [(p, tomllib.loads(p.read_text(encoding="utf-8"))) for p in sorted(folder.glob(pattern))]
+
+
+# -- training lineage ------------------------------------------------------------------------------
+_REWORD = ((re.compile(r"\bsessions\b", re.I), "runs"), (re.compile(r"\bsession\b", re.I), "run"))
+
+
+def reword(text: str) -> str:
+    """Text from the sidecar or a config in the words of what was measured (no mention of how the work was organised)."""
+    for pattern, repl in _REWORD:
+        text = pattern.sub(repl, text)
+    return text
+
+
+def _hardware(h) -> str:
+    if not isinstance(h, dict):
+        return str(h)
+    return ", ".join(str(x) for x in (h.get("cpu"), f"{h['cores']} cores" if "cores" in h else None, h.get("device"),
+                                       f"torch {h['torch']}" if "torch" in h else None,
+                                       f"{h['torch_threads']} threads" if "torch_threads" in h else None) if x)
+
+
+def _hardware_list(items: list) -> str:
+    texts = [_hardware(h) for h in items]
+    uniq = list(dict.fromkeys(texts))
+    return "; ".join(f"{texts.count(t)} × {t}" if texts.count(t) > 1 else t for t in uniq) or DASH
+
+
+def _flat(d: dict, prefix: str = "") -> list[tuple[str, str]]:
+    out = []
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out += _flat(v, f"{prefix}{k}.")
+        else:
+            out.append((f"{prefix}{k}", json.dumps(v, sort_keys=True)))
+    return out
+
+
+def _config_comment(text: str) -> str:
+    lines = []
+    for line in text.splitlines():
+        if not line.startswith("#"):
+            break
+        lines.append(line.lstrip("#").strip())
+    return reword(" ".join(x for x in lines if x))
+
+
+def training_page(root: Path = ROOT) -> str:
+    side = load_json(root / SIDECAR)
+    configs = _tomls(root / CONFIGS, "*.toml")
+    by_stage = {(c.get("train", {}).get("out_dir"), c.get("train", {}).get("init", "random")): p.name for p, c in configs}
+    hours = side.num("wall_s") / 3600.0
+    out = header("Training lineage of the shipped LiteSAM weights", f"{SIDECAR} and {CONFIGS}/*.toml")
+    out += [f"The shipped weights `{SHIPPED_WEIGHTS}` and how they were trained, from their sidecar `{SIDECAR}` (written "
+            "when the weights are exported; the sha256 is checked when they are loaded). Steps: optimizer steps; pairs: "
+            "training image pairs seen; wall time: the optimizer's wall time.", ""]
+    code_rec = side.sub("code")
+    out += table(["field", "value"], [["file", code(side["file"])], ["sha256", code(side["sha256"])], ["dtype / state", f"{side['dtype']} / {side['state']}"],
+                            ["weights", str(side["weights"])], ["from checkpoint", code(side["source_checkpoint"])],
+                            ["last stage", f"{int(side.num('step'))} steps, {int(side.num('pairs_seen')):,} pairs, {hours:.2f} h"],
+                            ["whole lineage", f"{int(side.num('pairs_seen_total')):,} pairs, {side.num('wall_h_total'):.2f} h"],
+                            ["code", f"{code(code_rec['commit'])}" + (" (uncommitted changes)" if code_rec.get("dirty") else "")],
+                            ["exported", str(side["exported"])]])
+    out += ["## Lineage", "", "Newest first: each stage was initialised from the one below it. `config`: the training config "
+            "whose `train.out_dir` and `train.init` match the stage (– where none does any more). A weights-file stage is "
+            "the file a stage started from, with its checksum; the stages below it come from that file's own sidecar.", ""]
+    rows = []
+    for i, st in enumerate(side.items("lineage")):
+        if "weights" in st:
+            rows.append([str(i), f"weights file {code(st['weights'])}", DASH, f"sha256 {code(st.get('sha256', DASH)[:16])}…", DASH,
+                         DASH, DASH, DASH])
+            continue
+        rows.append([str(i), code(st["out_dir"]), code(by_stage[st["out_dir"], st["init"]]) if (st["out_dir"], st["init"]) in by_stage
+                     else DASH, code(st["init"]), f"{int(st.num('step'))}", f"{int(st.num('pairs_seen')):,}",
+                     f"{st.num('wall_s') / 3600.0:.2f}", _hardware_list(st["hardware"])])
+    out += table(["#", "stage", "config", "initialised from", "steps", "pairs", "wall h", "hardware"], rows)
+    out += ["## The last stage's runs", "", "Each start or resume of the trainer.", ""]
+    out += table(["from step", "to step", "wall h", "precision", "hardware", "started"],
+                 [[f"{int(r.num('start_step'))}", f"{int(r.num('end_step'))}", f"{r.num('wall_s') / 3600.0:.2f}", r["precision"],
+                   _hardware(r["hardware"]), str(r["started"])] for r in side.items("sessions")])
+    out += ["## Validation during the last stage", "", "Held-out pairs at full difficulty; AUC and precision in percent, coarse "
+            "accuracy: share of coarse cells whose argmax is the true cell.", ""]
+    vals = [("last", side.sub("val_last")), ("best", side.sub("val_best"))]
+    out += table(["checkpoint", "step", "pairs", "AUC@3", "AUC@5", "AUC@10", "prec@1", "prec@3", "prec@5", "coarse accuracy"],
+                 [[k, str(int(v.num("step"))), str(int(v.num("pairs"))), *(f"{100 * v.num(c):.1f}" for c in EVAL_COLUMNS),
+                   f"{100 * v.num('coarse_acc'):.1f}"] for k, v in vals])
+    fp = side.sub("fp16_check")
+    out += ["## fp16 export check", "", f"{int(fp.num('pairs'))} pairs through the fp32 and the fp16 weights; largest drop "
+            f"{100 * fp.num('max_drop'):.2f} points: {'accepted' if fp['accepted'] else 'rejected'}.", ""]
+    out += table(["weights", "AUC@3", "AUC@5", "AUC@10", "prec@1", "prec@3", "prec@5"],
+                 [[k, *(f"{100 * fp.sub(k).num(c):.1f}" for c in EVAL_COLUMNS)] for k in ("fp32", "fp16")])
+    out += ["## Training configuration of the last stage", ""]
+    out += table(["setting", "value"], [[code(k), code(v)] for k, v in _flat(side["training_config"])])
+    out += ["## Model configuration", ""]
+    out += table(["setting", "value"], [[code(k), code(v)] for k, v in _flat(side["model_config"])])
+    out += [f"## Training configs (`{CONFIGS}/`)", "", "`orthonav train-matcher --config FILE`; each config's leading comment "
+            "says what it is for.", ""]
+    for p, c in configs:
+        t, o, d = c.get("train", {}), c.get("optim", {}), c.get("data", {})
+        facts = [f"{d['size']} px" if "size" in d else None, f"batch {o['batch_size']}" if "batch_size" in o else None,
+                 f"lr {o['lr']:g}" if "lr" in o else None, f"{o['total_steps']} steps" if "total_steps" in o else None,
+                 f"from `{t['init']}`" if "init" in t else None, f"to `{t['out_dir']}`" if "out_dir" in t else None]
+        out += [f"### `{p.name}`", "", _config_comment(p.read_text(encoding="utf-8")), "", "; ".join(x for x in facts if x) + ".", ""]
+    return "\n".join(out)
+
+
+# -- all outputs -----------------------------------------------------------------------------------
+_ORGANISATION = re.compile(r"session[- ]?[0-9]", re.I)
+
+
+def outputs(root: Path = ROOT) -> dict[Path, str]:
+    """Every generated file (path relative to `root`) and its text; README.md only when it holds both markers."""
+    results = Results(root / RESULTS)
+    out = benchmark_pages(results)
+    orphans = sorted(p.name for p in (root / RESULTS).glob("*.png") if not p.with_suffix(".json").is_file())
+    if orphans:
+        raise ResultsError(f"{root / RESULTS}: plots without their results file: " + ", ".join(orphans))
+    unused = sorted(set(results.names) - results.used)
+    if unused:
+        raise ResultsError(f"{root / RESULTS}: results files no page reads (name them by what they measure, or delete them): "
+                           + ", ".join(unused))
+    out[DOCS / "scenarios.md"] = scenarios_page(root)
+    out[DOCS / "training.md"] = training_page(root)
+    for path, text in out.items():
+        if _ORGANISATION.search(text):
+            raise ResultsError(f"{path}: mentions how the work was organised ({_ORGANISATION.search(text).group(0)!r}); "
+                               "reword the source")
+    out = {path: text.rstrip("\n") + "\n" for path, text in out.items()}
+    readme = root / "README.md"
+    if readme.is_file():
+        new = replace_block(readme.read_text(encoding="utf-8"), readme_block(results))
+        if new is not None:
+            out[Path("README.md")] = new
+    return out
+
+
+def stale(root: Path = ROOT, generated: dict[Path, str] | None = None) -> list[Path]:
+    """Generated files whose text on disk differs (or is missing), and pages under docs/benchmarks/ no longer generated."""
+    generated = outputs(root) if generated is None else generated
+    bad = [p for p, text in generated.items() if not (root / p).is_file() or (root / p).read_text(encoding="utf-8") != text]
+    extra = [p.relative_to(root) for p in sorted((root / BENCH_DOCS).glob("*.md")) if p.relative_to(root) not in generated]
+    return sorted(bad + extra)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="write nothing; exit 1 listing the stale files")
+    args = ap.parse_args(argv)
+    try:
+        generated = outputs(ROOT)
+    except ResultsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    todo = stale(ROOT, generated)
+    if args.check:
+        for p in todo:
+            print(f"stale: {p}")
+        return 1 if todo else 0
+    for p in todo:
+        path = ROOT / p
+        if p in generated:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(generated[p], encoding="utf-8")
+            print(f"wrote {p}")
+        else:
+            path.unlink()
+            print(f"removed {p} (no longer generated)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,51 @@
+"""What the `orthonav` commands share: the exit codes, the error exit and the run summary.
+
+scenarios.cli registers the commands of scenarios.cli_logs, cli_avl and cli_matcher, so these
+helpers live here, where every one of them imports them without importing scenarios.cli back.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+# Exit codes of `run` and `demo`: the run finished (0), ended early with a status such as
+# off_map or solver_failed (3: a result, with everything written), failed unexpectedly (1),
+# or the input was bad (2).
+EXIT_ENDED_EARLY, EXIT_ERROR, EXIT_BAD_INPUT = 3, 1, 2
+
+
+def fail(exc: Exception) -> None:
+    """Print `exc` as the error on stderr and exit with EXIT_BAD_INPUT (every command's answer
+    to a bad file, setting or option)."""
+    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=EXIT_BAD_INPUT)
+
+
+def print_summary(m: dict, out: Path) -> None:
+    """The headline figures of a run's metrics and where its report is (`run`, `demo` and
+    `replay` print the same lines)."""
+
+    def f(v, unit="m"):
+        return "–" if v is None else f"{v:.2f} {unit}".strip()
+
+    dr = m["dead_reckoning"]
+    color = typer.colors.GREEN if m["status"] == "completed" else typer.colors.YELLOW
+    typer.secho(f"{m['scenario']}: {m['status']}" + (f" ({m['reason']})" if m["reason"] else ""), fg=color, bold=True)
+    typer.echo(f"  flew {m['duration_s']:.0f} s at {m['realtime_factor']:.2f}x real time; scored over {m['scored_over']}")
+    typer.echo(f"  horizontal RMSE {f(m['rmse_h_m'])} (dead reckoning {f(dr['rmse_h_m'])}), CEP95 {f(m['cep95_m'])}, "
+               f"final {f(m['final_err_h_m'])}, NEES {f(m['nees_pos_mean'], '')}")
+    typer.echo(f"  fixes accepted {m['fixes_accepted']}/{m['frames']} frames, within 30 m: {f(m['hit_rate_30m'], '')}")
+    if m.get("relocalizations"):
+        typer.echo(f"  relocalizations {m['relocalizations']} ({m['relocalization_successes']} accepted); converged "
+                   f"(< {m['converged_error_m']:g} m to the end) at {f(m['converged_at_s'], 's')}")
+    typer.echo(f"  report: {out / 'report.md'}")
+
+
+def exit_code(metrics: dict) -> int:
+    """The exit code of a run from its metrics: 0 completed, EXIT_ERROR for an unexpected
+    error, EXIT_ENDED_EARLY for any other status (off_map, lost, solver_failed, ...)."""
+    if metrics["status"] == "completed":
+        return 0
+    return EXIT_ERROR if metrics["status"] == "error" else EXIT_ENDED_EARLY
