@@ -16,12 +16,12 @@ import time
 from pathlib import Path
 
 from benchmarks.machine import machine_info, write_json
+from benchmarks.options import add_matcher_options, matcher_names
+from orthonav import matcher
 from orthonav.matcher.training.config import DataConfig
 from orthonav.matcher.training.data import load_maps
 from orthonav.matcher.training.evaluate import AUC_THRESHOLDS, heldout_pairs, score_matcher, turned_pair
 from orthonav.nav.errors import OrthonavError
-from orthonav.scenarios.avl_bench import build_matcher
-from orthonav.scenarios.matcher_eval import DEFAULT_MATCHERS
 
 ROTATIONS_DEG = (0.0, 15.0, 30.0, 45.0, 90.0, 180.0)
 SCALES = (0.5, 0.6, 0.8, 1.25, 1.6, 2.0)
@@ -45,7 +45,7 @@ def run(matchers, *, pairs: int, size: int, seed: int, threads: int | None, weig
     rows: list[dict] = []
     for name in matchers:
         try:
-            m = build_matcher(name, weights, threads)
+            m = matcher.load_for_benchmark(name, weights, threads)
         except OrthonavError as exc:
             log(f"{name}: unavailable ({exc})")
             rows.append({"matcher": name, "error": str(exc)})
@@ -99,18 +99,10 @@ def plot(result: dict, path: Path) -> None:
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, help="write results here (and the plot beside it, .png)")
-    ap.add_argument("--matchers", default=",".join(DEFAULT_MATCHERS))
-    ap.add_argument("--pairs", type=int, default=24)
-    ap.add_argument("--size", type=int, default=256)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--weights", default=None, help="LiteSAM weights (default: the shipped file)")
+    add_matcher_options(ap, pairs=24)
     a = ap.parse_args(argv)
-    if a.threads:
-        import torch
-
-        torch.set_num_threads(a.threads)
-    result = run([n for n in a.matchers.split(",") if n], pairs=a.pairs, size=a.size, seed=a.seed, threads=a.threads,
+    names = matcher_names(a)
+    result = run(names, pairs=a.pairs, size=a.size, seed=a.seed, threads=a.threads,
                  weights=a.weights, log=lambda m: print(m, file=sys.stderr))
     result["machine"] = machine_info()
     print(table(result))

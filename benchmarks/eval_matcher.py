@@ -12,27 +12,21 @@ import sys
 from pathlib import Path
 
 from benchmarks.machine import machine_info, write_json
-from orthonav.scenarios.matcher_eval import DEFAULT_MATCHERS, run_eval
+from benchmarks.options import add_matcher_options, matcher_names
+from orthonav.scenarios.matcher_eval import run_eval
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, help="write results here")
-    ap.add_argument("--matchers", default=",".join(DEFAULT_MATCHERS))
-    ap.add_argument("--pairs", type=int, default=100)
-    ap.add_argument("--size", type=int, default=256)
-    ap.add_argument("--seed", type=int, default=0)
+    add_matcher_options(ap, pairs=100)
     ap.add_argument("--no-crossdate", action="store_true")
+    ap.add_argument("--crossdate-dir", type=Path, default=None, help="real two-date pairs (default: $ORTHONAV_CROSSDATE_DIR)")
     ap.add_argument("--localizer-frames", type=int, default=20)
-    ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--weights", default=None, help="LiteSAM weights (default: the shipped file)")
     a = ap.parse_args(argv)
-    if a.threads:
-        import torch
-
-        torch.set_num_threads(a.threads)
-    result = run_eval([n for n in a.matchers.split(",") if n], pairs=a.pairs, size=a.size, seed=a.seed,
-                      crossdate=not a.no_crossdate, localizer_frames=a.localizer_frames, threads=a.threads,
+    names = matcher_names(a)
+    result = run_eval(names, pairs=a.pairs, size=a.size, seed=a.seed, crossdate=not a.no_crossdate,
+                      crossdate_dir=a.crossdate_dir, localizer_frames=a.localizer_frames, threads=a.threads,
                       weights=a.weights, log=lambda m: print(m, file=sys.stderr))
     result["machine"] = machine_info()
     print(result["table"])

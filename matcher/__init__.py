@@ -78,4 +78,18 @@ def load(name: str, **opts) -> Matcher:
     return cls(**entry.fixed, **opts)
 
 
-__all__ = ["FixRejection", "Localizer", "LocalizerConfig", "Matcher", "Matches", "NavPrior", "available", "load", "options"]
+def load_for_benchmark(name: str, litesam_weights: str | None = None, threads: int | None = None) -> Matcher:
+    """`load(name)` with the LiteSAM weights (a path or "random"; other matchers ignore them)
+    and torch threads where the matcher takes them: one call for a benchmark over several
+    matchers."""
+    opts = options(name)
+    kw: dict = {}
+    if litesam_weights and name.startswith("litesam"):
+        kw["weights"] = litesam_weights
+    if threads and "num_threads" in opts:
+        kw["num_threads"] = threads
+    return load(name, **kw)
+
+
+__all__ = ["FixRejection", "Localizer", "LocalizerConfig", "Matcher", "Matches", "NavPrior", "available", "load",
+           "load_for_benchmark", "options"]

@@ -310,7 +310,7 @@ class Footprint:
 
 
 @dataclass(frozen=True)
-class _SearchWindow:
+class SearchWindow:
     center_ne: np.ndarray
     heading: float
     gsd: float
@@ -378,7 +378,7 @@ class CropLocalizer:
         with timed(trace.timings, "crop"):
             # A prior just off the map edge may still have its window on the map.
             ground_down = ground_down_near(prior, ortho)
-            window = self._search_window(camera, prior, ortho, ground_down)
+            window = self.search_window(camera, prior, ortho, ground_down)
             crop = ortho.crop(window.center_ne, window.heading, window.gsd, window.size)
             trace.crop, trace.frame_scale = crop, window.frame_scale
             valid_fraction = float(crop.valid.mean())
@@ -427,7 +427,7 @@ class CropLocalizer:
     def _fix_covariance(self, pnp: _Pnp) -> np.ndarray:
         return self.cov_inflation * pnp.cov + np.eye(3) * self.sigma_floor_m**2
 
-    def _search_window(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap, ground_down: float) -> _SearchWindow:
+    def search_window(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap, ground_down: float) -> SearchWindow:
         """Where to cut the map: the prior footprint (±n σ of heading and position), image-up
         along the frame's, at the frame's nadir GSD unless the map or `max_crop_px` forbid."""
         cfg = self.config
@@ -436,7 +436,7 @@ class CropLocalizer:
         gsd = max(foot.frame_gsd, ortho.gsd, float(extent.max()) / cfg.max_crop_px)
         size = (int(math.ceil(extent[0] / gsd)), int(math.ceil(extent[1] / gsd)))
         center = foot.to_ne((foot.lo + foot.hi) / 2)
-        return _SearchWindow(center, foot.heading, gsd, size, min(1.0, foot.frame_gsd / gsd))
+        return SearchWindow(center, foot.heading, gsd, size, min(1.0, foot.frame_gsd / gsd))
 
     def footprint(self, camera: PinholeCamera, prior: NavPrior, ground_down: float) -> Footprint:
         """The frame's ground footprint under the prior pose, widened by ±nσ of heading about

@@ -276,17 +276,6 @@ def draw_priors(frames: list[AvlFrame], cfg: AvlConfig) -> list[AvlPrior]:
 
 
 # -- running ------------------------------------------------------------------------------------
-def build_matcher(name: str, litesam_weights: str | None = None, threads: int | None = None):
-    """`matcher.load(name)` with the LiteSAM weights (a path or "random") and torch threads."""
-    opts = matcher.options(name)
-    kw: dict = {}
-    if litesam_weights and name.startswith("litesam"):
-        kw["weights"] = litesam_weights
-    if threads and "num_threads" in opts:
-        kw["num_threads"] = threads
-    return matcher.load(name, **kw)
-
-
 def localize_all(m, name: str, frames: list[AvlFrame], priors: list[AvlPrior], ortho: OrthoMap, cfg: AvlConfig,
                  camera: PinholeCamera, on_step=None) -> list[FrameResult]:
     """Every prior through the localizer (relocalization on) with matcher `m`."""
@@ -372,7 +361,7 @@ def run_avl_bench(map_name: str | Path, matchers=MATCHERS, cfg: AvlConfig | None
     with _progress(progress, len(names) * len(priors)) as step:
         for name in names:
             try:
-                m = build_matcher(name, litesam_weights, threads)
+                m = matcher.load_for_benchmark(name, litesam_weights, threads)
             except OrthonavError as exc:
                 log(f"{name}: unavailable ({type(exc).__name__}: {exc})")
                 rows.append({"matcher": name, "error": f"{type(exc).__name__}: {exc}"})

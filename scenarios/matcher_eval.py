@@ -99,7 +99,7 @@ def localizer_trials(maps: list[OrthoMap], n: int, seed: int, holdout_fraction: 
         trial = LocalizerTrial(m.name, np.array([north, east, down]), rpy, off, float(rng.normal(0, PRIOR_SIGMA[2])),
                                int(rng.integers(2**31)))
         prior = _prior(trial, cov)
-        window = probe._search_window(cam, prior, m, float(m.ground_down(*prior.position_ned[:2])))
+        window = probe.search_window(cam, prior, m, float(m.ground_down(*prior.position_ned[:2])))
         crop_ne = warp_points(m.crop_transform(window.center_ne, window.heading, window.gsd, window.size),
                               _box(*window.size))
         pose = camera_pose(cam, trial.position_ned, quat_from_euler(*rpy))
@@ -157,16 +157,6 @@ def score_localizer(m, trials: list[LocalizerTrial], maps: dict[str, OrthoMap], 
     return score
 
 
-def _build(name: str, threads: int | None, weights: str | None):
-    opts = matcher.options(name)
-    kw = {}
-    if threads and "num_threads" in opts:
-        kw["num_threads"] = threads
-    if weights and "weights" in opts:
-        kw["weights"] = weights
-    return matcher.load(name, **kw)
-
-
 def run_eval(matchers=DEFAULT_MATCHERS, *, pairs: int = 100, size: int = 256, seed: int = 0, crossdate: bool = True,
              crossdate_dir: str | Path | None = None, localizer_frames: int = 20, threads: int | None = None,
              weights: str | None = None, maps: list[str] | None = None, log=print) -> dict:
@@ -195,7 +185,7 @@ def run_eval(matchers=DEFAULT_MATCHERS, *, pairs: int = 100, size: int = 256, se
                                  "success_m": SUCCESS_M, "maps": [m.name for m in ortho]}}
     for name in matchers:
         try:
-            m = _build(name, threads, weights if name.startswith("litesam") else None)
+            m = matcher.load_for_benchmark(name, weights, threads)
         except OrthonavError as exc:
             log(f"{name}: unavailable ({exc})")
             for k in sets:

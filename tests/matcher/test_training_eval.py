@@ -14,8 +14,15 @@ from typer.testing import CliRunner
 from orthonav import matcher
 from orthonav.matcher.training.config import DataConfig
 from orthonav.matcher.training.data import warp_points
-from orthonav.matcher.training.evaluate import (EvalPair, corner_error, crossdate_pairs, heldout_pairs, homography_auc, score_matcher,
-                                               turned_pair)
+from orthonav.matcher.training.evaluate import (
+    EvalPair,
+    corner_error,
+    crossdate_pairs,
+    heldout_pairs,
+    homography_auc,
+    score_matcher,
+    turned_pair,
+)
 from orthonav.nav.camera import to_cv_index
 from orthonav.nav.errors import ConfigError
 from orthonav.scenarios.cli_matcher import eval_matcher, train_matcher
