@@ -4,6 +4,8 @@ height or focal-length error), nothing else changed.
 
 A real flight brings a heading 20-40 deg wrong (a disturbed magnetometer, a long outage, an
 unknown start); SIFT is rotation-invariant by construction, LiteSAM's coarse matching is not.
+The NAME+rotN rows run the matcher through `matcher.rotation_search` (N turns of image 0 scored
+by the search pass, the best matched in full), as the localizer does with rotation_hypotheses.
 
     python -m benchmarks.bench_rotation --json runs/bench/bench_rotation.json [--pairs 24] [--matchers litesam,sift]
 """
@@ -18,6 +20,7 @@ from pathlib import Path
 from benchmarks.machine import machine_info, write_json
 from benchmarks.options import add_matcher_options, matcher_names
 from orthonav import matcher
+from orthonav.matcher.rotation_search import RotationSearch
 from orthonav.matcher.training.config import DataConfig
 from orthonav.matcher.training.data import load_maps
 from orthonav.matcher.training.evaluate import AUC_THRESHOLDS, heldout_pairs, score_matcher, turned_pair
@@ -38,27 +41,39 @@ def sweep_points(rotations, scales) -> list[tuple[float, float]]:
     return [(r, 1.0) for r in rotations] + [(0.0, s) for s in scales if s != 1.0]
 
 
-def run(matchers, *, pairs: int, size: int, seed: int, threads: int | None, weights: str | None,
-        rotations=ROTATIONS_DEG, scales=SCALES, log=print) -> dict:
+def variants(matchers, hypotheses: int, wrapped: tuple[str, ...]) -> list[tuple[str, str, int]]:
+    """(label, matcher name, rotation hypotheses) of every row group: each matcher as it is,
+    and those in `wrapped` also through matcher.rotation_search (label NAME+rotN)."""
+    out = [(name, name, 1) for name in matchers]
+    if hypotheses > 1:
+        out += [(f"{name}+rot{hypotheses}", name, hypotheses) for name in matchers if name in wrapped]
+    return out
+
+
+def run(matchers, *, pairs: int, size: int, seed: int, threads: int | None, weights: str | None, hypotheses: int = 8,
+        wrapped: tuple[str, ...] = ("litesam", "litesam-opt"), rotations=ROTATIONS_DEG, scales=SCALES, log=print) -> dict:
     base = base_pairs(pairs, size, seed)
     points = sweep_points(rotations, scales)
     rows: list[dict] = []
-    for name in matchers:
+    for label, name, n in variants(matchers, hypotheses, wrapped):
         try:
             m = matcher.load_for_benchmark(name, weights, threads)
         except OrthonavError as exc:
-            log(f"{name}: unavailable ({exc})")
-            rows.append({"matcher": name, "error": str(exc)})
+            log(f"{label}: unavailable ({exc})")
+            rows.append({"matcher": label, "error": str(exc)})
             continue
+        if n > 1:
+            m = RotationSearch(m, n)
         for rot, scale in points:
             t0 = time.perf_counter()
-            summary = score_matcher(m, [turned_pair(p, rot, scale) for p in base], name).summary()
-            rows.append({**summary, "rotation_deg": rot, "scale": scale})
-            log(f"{name:>17} rot {rot:5.0f} scale {scale:4.2f}: AUC@5 {100 * summary['auc@5']:5.1f} "
+            summary = score_matcher(m, [turned_pair(p, rot, scale) for p in base], label).summary()
+            rows.append({**summary, "rotation_deg": rot, "scale": scale, "rotation_hypotheses": n})
+            log(f"{label:>17} rot {rot:5.0f} scale {scale:4.2f}: AUC@5 {100 * summary['auc@5']:5.1f} "
                 f"AUC@10 {100 * summary['auc@10']:5.1f} ({time.perf_counter() - t0:.0f} s)")
     return {"benchmark": "rotation", "rows": rows,
             "settings": {"pairs": pairs, "size": size, "seed": seed, "threads": threads, "weights": weights,
-                         "rotations_deg": list(rotations), "scales": list(scales), "auc_thresholds_px": list(AUC_THRESHOLDS)}}
+                         "rotation_hypotheses": hypotheses, "wrapped": list(wrapped), "rotations_deg": list(rotations),
+                         "scales": list(scales), "auc_thresholds_px": list(AUC_THRESHOLDS)}}
 
 
 def table(result: dict) -> str:
@@ -100,10 +115,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, help="write results here (and the plot beside it, .png)")
     add_matcher_options(ap, pairs=24)
+    ap.add_argument("--hypotheses", type=int, default=8, help="rotation hypotheses of the NAME+rotN rows (1: none)")
+    ap.add_argument("--wrapped", default="litesam,litesam-opt", help="matchers also run through the rotation search")
     a = ap.parse_args(argv)
     names = matcher_names(a)
-    result = run(names, pairs=a.pairs, size=a.size, seed=a.seed, threads=a.threads,
-                 weights=a.weights, log=lambda m: print(m, file=sys.stderr))
+    result = run(names, pairs=a.pairs, size=a.size, seed=a.seed, threads=a.threads, weights=a.weights,
+                 hypotheses=a.hypotheses, wrapped=tuple(n for n in a.wrapped.split(",") if n),
+                 log=lambda m: print(m, file=sys.stderr))
     result["machine"] = machine_info()
     print(table(result))
     if a.json:

@@ -50,6 +50,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from orthonav.matcher.rotation_search import RotationSearch
 from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground
 from orthonav.nav.errors import ConfigError, MatcherError
 from orthonav.nav.messages import AbsoluteFix, CameraFrame, NavEstimate
@@ -209,6 +210,10 @@ class LocalizerConfig:
     max_attitude_error_deg: float = 25.0  # PnP attitude vs prior attitude
     min_height_agl_m: float = 5.0
     relocalize: bool = True  # search (matcher.relocalize) when the ±nσ region does not fit one crop
+    # For a heading that cannot be trusted (matcher.rotation_search): the crop then covers the
+    # footprint at every turn. A fix found at a large turn still meets max_attitude_error_deg, so
+    # raise that too where the prior's heading may be that far off.
+    rotation_hypotheses: int = 1  # turns of the frame tried against the crop, 360/n apart (1 = off)
 
     def __post_init__(self) -> None:
         for name in ("latency_s", "crop_margin_m"):
@@ -226,7 +231,7 @@ class LocalizerConfig:
             v = non_negative(getattr(self, name), f"localizer.{name}", ConfigError)
             if v > 1.0:
                 raise ConfigError(f"localizer.{name}: expected a fraction in [0, 1], got {v}")
-        for name, lo in (("min_matches", 4), ("min_inliers", 6), ("max_crop_px", 64)):
+        for name, lo in (("min_matches", 4), ("min_inliers", 6), ("max_crop_px", 64), ("rotation_hypotheses", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ConfigError(f"localizer.{name}: expected an integer >= {lo}, got {v!r}")
@@ -343,9 +348,12 @@ class CropLocalizer:
             raise ConfigError(f"localizer.config: expected a LocalizerConfig, got {type(config).__name__}")
         if not isinstance(gate_prior, bool):
             raise ConfigError(f"localizer.gate_prior: expected a bool, got {gate_prior!r}")
-        self.matcher = matcher
         self.gate_prior = gate_prior
         self.config = config or LocalizerConfig()
+        n = self.config.rotation_hypotheses
+        if n > 1 and not isinstance(matcher, RotationSearch):  # the relocalizer hands on a wrapped one
+            matcher = RotationSearch(matcher, n)
+        self.matcher = matcher
         self.matcher_name = str(getattr(matcher, "name", type(matcher).__name__))
         self.cov_inflation, self.sigma_floor_m = self.config.fix_cov_terms(self.matcher_name)
 
@@ -456,7 +464,8 @@ class CropLocalizer:
         # Footprint corners rotated by the heading uncertainty about the camera's nadir point.
         nadir = pose.position_ned[:2]
         dpsi = cfg.search_sigma * prior.heading_sigma_rad
-        corners = np.vstack([(ground[:4] - nadir) @ _rot2(a).T for a in (-dpsi, 0.0, dpsi)])
+        turns = [math.radians(a) for a in getattr(self.matcher, "angles", ())]  # rotation hypotheses, if any
+        corners = np.vstack([(ground[:4] - nadir) @ _rot2(a).T for a in (-dpsi, 0.0, dpsi, *turns)])
         fwd = np.array([math.cos(heading), math.sin(heading)])
         right = np.array([-math.sin(heading), math.cos(heading)])
         local = np.c_[corners @ right, corners @ fwd]  # (right, forward) offsets from the nadir
