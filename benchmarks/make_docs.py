@@ -62,6 +62,7 @@ TARGETS = {
     "avl_frame_s_max": 5.0,  # litesam, hard band, median, mean and p95 on 2 cores
     "eval_auc_min": {"auc@3": 0.67, "auc@5": 0.77, "auc@10": 0.86},  # litesam held-out (the paper's HPatches row)
     "eval_localizer_min": 0.95,  # localizer success within 5 m
+    "rotation_scale_range": (0.6, 1.6),  # litesam AUC@5 >= sift's at every rotation and at these scales
 }
 
 
@@ -873,6 +874,75 @@ def ablation_page(results: Results) -> str:
     return "\n".join(out)
 
 
+# -- rotation and scale ----------------------------------------------------------------------------
+def rotation_figures(results: Results) -> dict:
+    rec = results.load("rotation.json")
+    rows = [r for r in rec.items("rows") if "error" not in r]
+    at = {(r["matcher"], r.num("rotation_deg"), r.num("scale")): r for r in rows}
+    names = sorted({r["matcher"] for r in rows}, key=lambda n: (matcher_key(n.split("+")[0]), n))
+    rotations = sorted({k[1] for k in at if k[2] == 1.0})
+    scales = sorted({k[2] for k in at if k[1] == 0.0})
+    return {"rec": rec, "at": at, "names": names, "rotations": rotations, "scales": scales}
+
+
+def _auc_grid(f: dict, key: str, points: list[tuple[float, float]], label) -> list[str]:
+    return table(["matcher", *(label(p) for p in points)],
+                 [[n, *(pct(f["at"][n, *p].num(key)) if (n, *p) in f["at"] else DASH for p in points)] for n in f["names"]])
+
+
+def rotation_page(results: Results) -> str:
+    f = rotation_figures(results)
+    rec, at = f["rec"], f["at"]
+    st = rec.sub("settings")
+    n_hyp = int(st.num("rotation_hypotheses"))
+    rot_points = [(r, 1.0) for r in f["rotations"]]
+    scale_points = [(0.0, s) for s in f["scales"]]
+    out = header("Rotation and scale benchmark", f"{RESULTS}/rotation.json")
+    out += ["Homography AUC (corner error within 3 / 5 / 10 px, as on the [matcher evaluation page](eval_matcher.md)) of every "
+            "matcher on the same held-out pairs, with image 1 turned by a heading error or zoomed by a scale error and nothing "
+            f"else changed ({int(st.num('pairs'))} pairs of {int(st.num('size'))} px, sim's random effects, seed "
+            f"{int(st.num('seed'))}). `NAME+rotN` rows run the matcher through `matcher.rotation_search` "
+            f"(N = {n_hyp} turns of image 0, 360/N apart, each scored by the matcher's search pass, the best matched in full: "
+            "what `localizer.rotation_hypotheses` does in the loop).", "",
+            f"Target: LiteSAM's AUC@5 at least SIFT's at every rotation to 180° and every scale in "
+            f"{TARGETS['rotation_scale_range'][0]:g}–{TARGETS['rotation_scale_range'][1]:g}×.", ""]
+    best = {}
+    for n in f["names"]:
+        if n.split("+")[0] == "litesam":
+            best[n] = [p for p in rot_points + scale_points
+                       if (n, *p) in at and ("sift", *p) in at and p[1] >= TARGETS["rotation_scale_range"][0] - 1e-9
+                       and p[1] <= TARGETS["rotation_scale_range"][1] + 1e-9 and at[n, *p].num("auc@5") < at["sift", *p].num("auc@5")]
+    for n, behind in best.items():
+        where = ", ".join(f"{p[0]:g}°" if p[1] == 1.0 else f"{p[1]:g}×" for p in behind)
+        if "sift" not in f["names"]:
+            out.append(f"- {n}: no SIFT rows in this run to compare with.")
+        else:
+            out.append(f"- {n}: " + ("at or above SIFT everywhere — met." if not behind else f"behind SIFT at {where} — missed."))
+    out.append("")
+    out += ["## AUC@5 against rotation (%)", ""] + _auc_grid(f, "auc@5", rot_points, lambda p: f"{p[0]:g}°")
+    out += ["## AUC@10 against rotation (%)", ""] + _auc_grid(f, "auc@10", rot_points, lambda p: f"{p[0]:g}°")
+    out += ["## AUC@5 against scale (%)", "", "Rotation 0°; scale 1 is the first column of the rotation tables.", ""]
+    out += _auc_grid(f, "auc@5", scale_points, lambda p: f"{p[1]:g}×")
+    out += ["## Cost", "", "Seconds per pair at rotation 0°, scale 1 (mean over the pairs); for a `+rotN` row the extra cost "
+            "per turn tried is its time less the plain matcher's, over N.", ""]
+    cost = []
+    for n in f["names"]:
+        r = at.get((n, 0.0, 1.0))
+        if r is None:
+            continue
+        base, _, hyp = n.partition("+rot")
+        extra = DASH
+        if hyp and (base, 0.0, 1.0) in at:
+            extra = num((r.num("s_per_pair") - at[base, 0.0, 1.0].num("s_per_pair")) / int(hyp), 3)
+        cost.append([n, num(r.num("s_per_pair"), 3), extra])
+    out += table(["matcher", "s per pair", "s per extra turn"], cost)
+    args = [*opt("--matchers", [n for n in f["names"] if "+" not in n]), *opt("--pairs", int(st.num("pairs"))), *opt("--size", int(st.num("size"))),
+            *opt("--seed", int(st.num("seed"))), *opt("--threads", st.get("threads")), *opt("--hypotheses", n_hyp),
+            *opt("--wrapped", st.get("wrapped"))]
+    out += run_section(results, rec, command("bench_rotation", args, rec.file))
+    return "\n".join(out)
+
+
 # -- index and headline ----------------------------------------------------------------------------
 def benchmark_pages(results: Results) -> dict[Path, str]:
     """docs/benchmarks/*.md: every page, then the index (which lists the results files each page read)."""
@@ -960,6 +1030,15 @@ def headline(results: Results, link_prefix: str = "docs/benchmarks/") -> str:
         else:
             target, ok = DASH, DASH
         add(f"eval-matcher AUC@3 / 5 / 10, {label} pairs", value, target, ok, "eval_matcher.md")
+    if "rotation.json" in results.names:
+        rf = rotation_figures(results)
+        shown = [n for n in rf["names"] if n.split("+")[0] in ("litesam", "sift")]
+        pts = [r for r in rf["rotations"] if r > 0]
+        auc = {n: [rf["at"][n, r, 1.0].num("auc@5") for r in pts] for n in shown}
+        value = "; ".join(f"{n} " + " / ".join(pct(a) for a in auc[n]) for n in shown)
+        ahead = [n for n in shown if n.startswith("litesam") and all(a >= b for a, b in zip(auc[n], auc["sift"]))]
+        add("AUC@5 at " + " / ".join(f"{r:g}" for r in pts) + "° rotation", value, "litesam ≥ sift at every rotation",
+            status(bool(ahead)), "rotation.md")
     mf = matcher_figures(results)
     add(f"litesam-opt latency at {TARGETS['matcher_size']}²", f"{mf['opt_ms']:.0f} ms {mf['opt_precision']} "
         f"(aliked-lightglue {mf['aliked_ms']:.0f} ms)", f"≤ {TARGETS['matcher_ms_max']:g} ms bf16, faster than aliked-lightglue",
@@ -1001,6 +1080,7 @@ PAGES = (
     Page("avl.md", "Absolute visual localization", "relocalization from a poor prior: hit rates, wrong fixes, time per frame",
          avl_page),
     Page("effects_ablation.md", "AVL effects ablation", "which appearance effect breaks the search", ablation_page),
+    Page("rotation.md", "Rotation and scale", "AUC against heading error (0-180 deg) and scale error, every matcher", rotation_page),
 )
 
 

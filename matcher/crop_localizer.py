@@ -15,7 +15,9 @@ navigation prior (the estimator's belief, never the truth) and the georeferenced
    the map crop is that box, rotated so that image-up matches the frame's and sampled at the
    frame's nadir GSD so both images have the same scale (the frame is downsampled instead
    when the crop would be finer than the map or larger than `max_crop_px`).
-2. The matcher registers frame and crop; matches on invalid (off-map) pixels are dropped.
+2. The matcher registers frame and crop; matches on invalid (off-map) pixels are dropped. With
+   `rotation_hypotheses` > 1 the matcher is `matcher.rotation_search.RotationSearch` around it
+   (the frame tried at n turns) and the crop of step 1 covers the footprint at every turn.
 3. A MAGSAC homography frame -> crop rejects outliers (the ground is nearly planar at this
    scale); inlier crop points become ground points (north, east, map down).
 4. PnP (SQPnP, then Levenberg-Marquardt) with the frame intrinsics gives the camera centre in
@@ -464,7 +466,7 @@ class CropLocalizer:
         # Footprint corners rotated by the heading uncertainty about the camera's nadir point.
         nadir = pose.position_ned[:2]
         dpsi = cfg.search_sigma * prior.heading_sigma_rad
-        turns = [math.radians(a) for a in getattr(self.matcher, "angles", ())]  # rotation hypotheses, if any
+        turns = [math.radians(a) for a in self.matcher.angles] if isinstance(self.matcher, RotationSearch) else []
         corners = np.vstack([(ground[:4] - nadir) @ _rot2(a).T for a in (-dpsi, 0.0, dpsi, *turns)])
         fwd = np.array([math.cos(heading), math.sin(heading)])
         right = np.array([-math.sin(heading), math.cos(heading)])
