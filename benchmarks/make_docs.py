@@ -938,9 +938,23 @@ def rotation_page(results: Results) -> str:
     out += table(["matcher", "s per pair", "s per extra turn"], cost)
     args = [*opt("--matchers", [n for n in f["names"] if "+" not in n]), *opt("--pairs", int(st.num("pairs"))), *opt("--size", int(st.num("size"))),
             *opt("--seed", int(st.num("seed"))), *opt("--threads", st.get("threads")), *opt("--hypotheses", n_hyp),
-            *opt("--wrapped", st.get("wrapped"))]
+            *opt("--wrapped", st.get("wrapped")), *opt("--weights", st.get("weights"))]
     out += run_section(results, rec, command("bench_rotation", args, rec.file))
     return "\n".join(out)
+
+
+def rotation_headline(f: dict) -> tuple[str, str, str, str] | None:
+    """(figure, value, target, status) of LiteSAM's AUC@5 against SIFT's at every rotation; None
+    when the run has no SIFT rows or misses a rotation."""
+    pts = [r for r in f["rotations"] if r > 0]
+    shown = [n for n in f["names"] if n.split("+")[0] in ("litesam", "sift") and all((n, r, 1.0) in f["at"] for r in pts)]
+    if "sift" not in shown:
+        return None
+    auc = {n: [f["at"][n, r, 1.0].num("auc@5") for r in pts] for n in shown}
+    ahead = [n for n in shown if n.startswith("litesam") and all(a >= b for a, b in zip(auc[n], auc["sift"]))]
+    return ("AUC@5 at " + " / ".join(f"{r:g}" for r in pts) + "° rotation",
+            "; ".join(f"{n} " + " / ".join(pct(a) for a in auc[n]) for n in shown), "litesam ≥ sift at every rotation",
+            status(bool(ahead)))
 
 
 # -- index and headline ----------------------------------------------------------------------------
@@ -1031,14 +1045,9 @@ def headline(results: Results, link_prefix: str = "docs/benchmarks/") -> str:
             target, ok = DASH, DASH
         add(f"eval-matcher AUC@3 / 5 / 10, {label} pairs", value, target, ok, "eval_matcher.md")
     if "rotation.json" in results.names:
-        rf = rotation_figures(results)
-        shown = [n for n in rf["names"] if n.split("+")[0] in ("litesam", "sift")]
-        pts = [r for r in rf["rotations"] if r > 0]
-        auc = {n: [rf["at"][n, r, 1.0].num("auc@5") for r in pts] for n in shown}
-        value = "; ".join(f"{n} " + " / ".join(pct(a) for a in auc[n]) for n in shown)
-        ahead = [n for n in shown if n.startswith("litesam") and all(a >= b for a, b in zip(auc[n], auc["sift"]))]
-        add("AUC@5 at " + " / ".join(f"{r:g}" for r in pts) + "° rotation", value, "litesam ≥ sift at every rotation",
-            status(bool(ahead)), "rotation.md")
+        row = rotation_headline(rotation_figures(results))
+        if row is not None:
+            add(*row, "rotation.md")
     mf = matcher_figures(results)
     add(f"litesam-opt latency at {TARGETS['matcher_size']}²", f"{mf['opt_ms']:.0f} ms {mf['opt_precision']} "
         f"(aliked-lightglue {mf['aliked_ms']:.0f} ms)", f"≤ {TARGETS['matcher_ms_max']:g} ms bf16, faster than aliked-lightglue",

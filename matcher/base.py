@@ -11,6 +11,7 @@ from __future__ import annotations
 import abc
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from orthonav.nav.errors import MatcherError
@@ -70,6 +71,30 @@ class Matches:
             return self
         idx = np.argsort(-self.conf, kind="stable")[:k]
         return Matches(self.kpts0[idx], self.kpts1[idx], self.conf[idx])
+
+
+def resample(gray: np.ndarray, scale: float) -> np.ndarray:
+    """Downsample by `scale` (continuous pixel coordinates scale by it, to within the rounding of
+    the size: the exact ratio is the shapes')."""
+    if scale >= 0.999:
+        return gray
+    h, w = gray.shape
+    return cv2.resize(gray, (max(16, round(w * scale)), max(16, round(h * scale))), interpolation=cv2.INTER_AREA)
+
+
+def fit_similarity(pts0: np.ndarray, pts1: np.ndarray, threshold_px: float, max_iters: int = 10000,
+                   confidence: float = 0.9999, refine_iters: int = 10) -> tuple[np.ndarray | None, np.ndarray]:
+    """Rotation + uniform scale + translation pts0 -> pts1 by RANSAC: the 3x3 and the inlier
+    mask; (None, no inliers) without a consensus or with fewer than two points."""
+    none = np.zeros(len(pts0), bool)
+    if len(pts0) < 2:
+        return None, none
+    a, mask = cv2.estimateAffinePartial2D(np.asarray(pts0, np.float64), np.asarray(pts1, np.float64), method=cv2.RANSAC,
+                                          ransacReprojThreshold=threshold_px, maxIters=max_iters, confidence=confidence,
+                                          refineIters=refine_iters)
+    if a is None or mask is None:
+        return None, none
+    return np.vstack([a, [0.0, 0.0, 1.0]]), mask.ravel().astype(bool)
 
 
 def check_image(img, name: str) -> np.ndarray:

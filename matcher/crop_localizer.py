@@ -5,7 +5,7 @@
 fixes and the relocalizer for larger priors), and the relocalizer's refine
 (`matcher.relocalize`) runs it at each candidate: it lives below both, so that neither module
 has to import the other back. The steps the search shares with it (`check_inputs`, `Trace`,
-`timed`, `Reject`, `resample`, `usable_matches`, the prior gate) are here for the same reason.
+`timed`, `Reject`, `usable_matches`, the prior gate) are here for the same reason.
 
 The localizer only ever sees what a real system sees: the camera frame, its intrinsics, the
 navigation prior (the estimator's belief, never the truth) and the georeferenced map. Steps:
@@ -52,13 +52,14 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from orthonav.matcher.rotation_search import RotationSearch
+from orthonav.matcher.base import resample
+from orthonav.matcher.rotation_search import MAX_ROTATION_HYPOTHESES, RotationSearch
 from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground
 from orthonav.nav.errors import ConfigError, MatcherError
 from orthonav.nav.messages import AbsoluteFix, CameraFrame, NavEstimate
 from orthonav.nav.metrics import horizontal_sigma
 from orthonav.nav.orthomap import Crop, OrthoMap
-from orthonav.nav.rotation import dcm_to_quat, euler_from_quat, quat_conjugate, quat_multiply, quat_to_rotvec
+from orthonav.nav.rotation import dcm_to_quat, euler_from_quat, quat_conjugate, quat_multiply, quat_to_dcm, quat_to_rotvec
 from orthonav.nav.validate import as_covariance, as_vector, non_negative, positive
 
 if TYPE_CHECKING:  # for one annotation (Localization.search): the relocalizer attaches its detail
@@ -213,8 +214,8 @@ class LocalizerConfig:
     min_height_agl_m: float = 5.0
     relocalize: bool = True  # search (matcher.relocalize) when the ±nσ region does not fit one crop
     # For a heading that cannot be trusted (matcher.rotation_search): the crop then covers the
-    # footprint at every turn. A fix found at a large turn still meets max_attitude_error_deg, so
-    # raise that too where the prior's heading may be that far off.
+    # footprint at any heading, the relocalizer accepts any window rotation, and
+    # max_attitude_error_deg gates the tilt only.
     rotation_hypotheses: int = 1  # turns of the frame tried against the crop, 360/n apart (1 = off)
 
     def __post_init__(self) -> None:
@@ -233,7 +234,7 @@ class LocalizerConfig:
             v = non_negative(getattr(self, name), f"localizer.{name}", ConfigError)
             if v > 1.0:
                 raise ConfigError(f"localizer.{name}: expected a fraction in [0, 1], got {v}")
-        for name, lo in (("min_matches", 4), ("min_inliers", 6), ("max_crop_px", 64), ("rotation_hypotheses", 1)):
+        for name, lo in (("min_matches", 4), ("min_inliers", 6), ("max_crop_px", 64)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ConfigError(f"localizer.{name}: expected an integer >= {lo}, got {v!r}")
@@ -241,6 +242,10 @@ class LocalizerConfig:
             raise ConfigError(f"localizer.max_crop_px: expected at most 8192 (OrthoMap.crop's limit), got {self.max_crop_px}")
         if not isinstance(self.relocalize, bool):
             raise ConfigError(f"localizer.relocalize: expected true or false, got {self.relocalize!r}")
+        n = self.rotation_hypotheses
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not (n == 1 or 2 <= n <= MAX_ROTATION_HYPOTHESES):
+            raise ConfigError(f"localizer.rotation_hypotheses: expected 1 (off) or an integer in [2, {MAX_ROTATION_HYPOTHESES}], got {n!r}")
+        object.__setattr__(self, "rotation_hypotheses", int(n))
 
     def fix_cov_terms(self, matcher_name: str) -> tuple[float, float]:
         """(cov_inflation, sigma_floor_m) for `matcher_name`: the configured values, else the
@@ -466,12 +471,15 @@ class CropLocalizer:
         # Footprint corners rotated by the heading uncertainty about the camera's nadir point.
         nadir = pose.position_ned[:2]
         dpsi = cfg.search_sigma * prior.heading_sigma_rad
-        turns = [math.radians(a) for a in self.matcher.angles] if isinstance(self.matcher, RotationSearch) else []
-        corners = np.vstack([(ground[:4] - nadir) @ _rot2(a).T for a in (-dpsi, 0.0, dpsi, *turns)])
+        corners = np.vstack([(ground[:4] - nadir) @ _rot2(a).T for a in (-dpsi, 0.0, dpsi)])
         fwd = np.array([math.cos(heading), math.sin(heading)])
         right = np.array([-math.sin(heading), math.cos(heading)])
         local = np.c_[corners @ right, corners @ fwd]  # (right, forward) offsets from the nadir
-        return Footprint(heading, nadir.copy(), local.min(axis=0), local.max(axis=0), camera.gsd_at(agl), agl)
+        lo, hi = local.min(axis=0), local.max(axis=0)
+        if isinstance(self.matcher, RotationSearch):  # any heading: the disc the corners sweep about the nadir
+            r = float(np.linalg.norm(ground[:4] - nadir, axis=1).max())
+            lo, hi = np.minimum(lo, -r), np.maximum(hi, r)
+        return Footprint(heading, nadir.copy(), lo, hi, camera.gsd_at(agl), agl)
 
     def homography_inliers(self, pts_small: np.ndarray, pts_crop: np.ndarray, trace: Trace,
                             threshold_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -546,10 +554,18 @@ class CropLocalizer:
         why = outside_gate(pnp.position_ned, self._fix_covariance(pnp), camera, prior, cfg.gate_sigma) if self.gate_prior else None
         if why:
             raise Reject(RejectReason.IMPLAUSIBLE, why)
-        dq = quat_multiply(quat_conjugate(prior.attitude), dcm_to_quat(pnp.r_cam_ned.T @ camera.r_cam_body))
-        ang = math.degrees(float(np.linalg.norm(quat_to_rotvec(dq))))
+        c_nb = pnp.r_cam_ned.T @ camera.r_cam_body  # body -> NED from PnP
+        if isinstance(self.matcher, RotationSearch):
+            # The heading is what the rotation search does not trust: gate the tilt only (the
+            # angle between the body's down axes).
+            ang = math.degrees(math.acos(float(np.clip(quat_to_dcm(prior.attitude)[:, 2] @ c_nb[:, 2], -1.0, 1.0))))
+            what = "tilt"
+        else:
+            dq = quat_multiply(quat_conjugate(prior.attitude), dcm_to_quat(c_nb))
+            ang = math.degrees(float(np.linalg.norm(quat_to_rotvec(dq))))
+            what = "attitude"
         if ang > cfg.max_attitude_error_deg:
-            raise Reject(RejectReason.IMPLAUSIBLE, f"PnP attitude is {ang:.1f} deg from the prior (max {cfg.max_attitude_error_deg})")
+            raise Reject(RejectReason.IMPLAUSIBLE, f"PnP {what} is {ang:.1f} deg from the prior (max {cfg.max_attitude_error_deg})")
 
 # -- helpers ------------------------------------------------------------------------------------
 def prior_mahalanobis(position_ned: np.ndarray, cov_position: np.ndarray, camera: PinholeCamera,
@@ -632,14 +648,6 @@ def usable_matches(matches, small_shape, scale: float, frame_valid, crop_valid) 
 def _fmt_bounds(ortho: OrthoMap) -> str:
     n0, n1, e0, e1 = ortho.bounds_ne
     return f"(N {n0:.0f}..{n1:.0f}, E {e0:.0f}..{e1:.0f} m)"
-
-
-def resample(gray: np.ndarray, scale: float) -> np.ndarray:
-    """Downsample by `scale` (continuous pixel coordinates scale exactly by it)."""
-    if scale >= 0.999:
-        return gray
-    h, w = gray.shape
-    return cv2.resize(gray, (max(16, round(w * scale)), max(16, round(h * scale))), interpolation=cv2.INTER_AREA)
 
 
 def _on_mask(pts: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -77,7 +77,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from orthonav.matcher.base import Matcher
+from orthonav.matcher.base import Matcher, fit_similarity, resample
 from orthonav.matcher.crop_localizer import (
     CropLocalizer,
     FixRejection,
@@ -94,10 +94,10 @@ from orthonav.matcher.crop_localizer import (
     mahalanobis,
     outside_gate,
     prior_mahalanobis,
-    resample,
     timed,
     usable_matches,
 )
+from orthonav.matcher.rotation_search import RotationSearch
 from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground
 from orthonav.nav.errors import ConfigError
 from orthonav.nav.messages import AbsoluteFix, CameraFrame
@@ -418,6 +418,8 @@ class Relocalizer:
         h, w = frame.gray.shape
         centre_small = np.array([w / 2.0, h / 2.0]) * scale
         max_rot = math.degrees(loc.config.search_sigma * prior.heading_sigma_rad) + cfg.rotation_margin_deg
+        if isinstance(self.matcher, RotationSearch):  # the heading is not trusted: any window rotation is plausible
+            max_rot = 180.0
         search, coarse = _search_pass(self.matcher)
         threshold = loc.config.homography_threshold_px + coarse
         out, errors = [], []
@@ -640,11 +642,10 @@ def _similarity_inliers(pts_small: np.ndarray, pts_crop: np.ndarray, threshold_p
     perspective, and a homography's 8 DOF then fit distorted consensus (an AVL frame whose true
     window had 48 homography inliers at scale 1.2 x 2.0, dropped, and no other candidate).
     Raises Reject."""
-    a, mask = cv2.estimateAffinePartial2D(pts_small, pts_crop, method=cv2.RANSAC, ransacReprojThreshold=threshold_px,
-                                          maxIters=10000, confidence=0.9999, refineIters=10)
-    if a is None or mask is None or int(mask.sum()) < min_inliers:
+    a, mask = fit_similarity(pts_small, pts_crop, threshold_px)
+    if a is None or int(mask.sum()) < min_inliers:
         raise Reject(RejectReason.TOO_FEW_INLIERS, "no similarity consensus among the search matches")
-    return np.vstack([a, [0.0, 0.0, 1.0]]), mask.ravel().astype(bool)
+    return a, mask
 
 
 def _merge(items: list, distance_m: float, where=lambda c: c.position_ne) -> list:

@@ -21,11 +21,12 @@ import math
 import cv2
 import numpy as np
 
-from orthonav.matcher.base import Matcher, Matches, check_image
+from orthonav.matcher.base import Matcher, Matches, check_image, fit_similarity, resample
 from orthonav.nav.camera import to_cv_index
 from orthonav.nav.errors import ConfigError
 
 MIN_FIT_POINTS = 3  # a similarity needs two points; three make its inlier count mean something
+MAX_ROTATION_HYPOTHESES = 72  # 5 deg apart: finer than any matcher needs
 
 
 def hypothesis_angles(n: int) -> list[float]:
@@ -64,9 +65,8 @@ def similarity_inliers(m: Matches, threshold_px: float) -> int:
     """Inliers of a RANSAC similarity (4 DOF) between the two point sets: how well a turn matched."""
     if len(m) < MIN_FIT_POINTS:
         return 0
-    _, mask = cv2.estimateAffinePartial2D(m.kpts0, m.kpts1, method=cv2.RANSAC, ransacReprojThreshold=threshold_px,
-                                          maxIters=2000, confidence=0.999, refineIters=0)
-    return 0 if mask is None else int(mask.sum())
+    _, mask = fit_similarity(m.kpts0, m.kpts1, threshold_px, max_iters=2000, confidence=0.999, refine_iters=0)
+    return int(mask.sum())
 
 
 def points_back(m: Matches, transform: np.ndarray, shape0: tuple[int, int]) -> Matches:
@@ -89,8 +89,9 @@ class RotationSearch(Matcher):
     def __init__(self, inner: Matcher, hypotheses: int = 8, score_px: int = 320) -> None:
         if not isinstance(inner, Matcher):
             raise ConfigError(f"rotation search: expected a Matcher to wrap, got {type(inner).__name__}")
-        if isinstance(hypotheses, bool) or not isinstance(hypotheses, int) or not 2 <= hypotheses <= 72:
-            raise ConfigError(f"localizer.rotation_hypotheses: expected an integer in [2, 72] (1 = off), got {hypotheses!r}")
+        if isinstance(hypotheses, bool) or not isinstance(hypotheses, int) or not 2 <= hypotheses <= MAX_ROTATION_HYPOTHESES:
+            raise ConfigError(f"localizer.rotation_hypotheses: expected 1 (off) or an integer in [2, {MAX_ROTATION_HYPOTHESES}], "
+                              f"got {hypotheses!r}")
         if isinstance(score_px, bool) or not isinstance(score_px, int) or score_px < 64:
             raise ConfigError(f"rotation search: score_px must be an integer >= 64, got {score_px!r}")
         self.inner = inner
@@ -103,26 +104,29 @@ class RotationSearch(Matcher):
         # A search-pass point sits up to search_point_error_px from where the full match puts it.
         self.fit_threshold_px = max(3.0, 1.5 * inner.search_point_error_px)
 
-    def best_turn(self, img0: np.ndarray, img1: np.ndarray) -> tuple[float, Matches, list[int]]:
-        """(best angle, its search matches in img0/img1 pixels, the score of every angle). The
-        turns are scored on copies shrunk to `score_px` on their longest side: only which turn
-        matches best is wanted here, and the search pass of a large crop costs its pixels."""
-        f = min(1.0, self.score_px / max(*img0.shape, *img1.shape))
-        if f < 1.0:
-            img0 = cv2.resize(img0, (max(16, round(img0.shape[1] * f)), max(16, round(img0.shape[0] * f))), interpolation=cv2.INTER_AREA)
-            img1 = cv2.resize(img1, (max(16, round(img1.shape[1] * f)), max(16, round(img1.shape[0] * f))), interpolation=cv2.INTER_AREA)
+    def best_turn(self, img0: np.ndarray, img1: np.ndarray, shrink: bool = True) -> tuple[float, Matches, list[int]]:
+        """(best angle, its search matches in img0/img1 pixels, the score of every angle). With
+        `shrink` the turns are scored on copies at most `score_px` on their longest side: only
+        which turn matches best is wanted then, and the search pass of a large crop costs its
+        pixels (the matches returned are then the small copies' in full-size pixels, coarser)."""
+        a, b = img0, img1
+        if shrink and max(*img0.shape, *img1.shape) > self.score_px:
+            f = self.score_px / max(*img0.shape, *img1.shape)
+            a, b = resample(img0, f), resample(img1, f)
+        sx0, sy0 = img0.shape[1] / a.shape[1], img0.shape[0] / a.shape[0]  # exact per-axis ratios back
+        sx1, sy1 = img1.shape[1] / b.shape[1], img1.shape[0] / b.shape[0]
         best: tuple[int, float, Matches] | None = None
         scores = []
         for angle in self.angles:
-            turned, transform = turn_image(img0, angle)
-            m = points_back(self.inner.search_match(turned, img1), transform, img0.shape)
+            turned, transform = turn_image(a, angle)
+            m = points_back(self.inner.search_match(turned, b), transform, a.shape)
             score = similarity_inliers(m, self.fit_threshold_px)
             scores.append(score)
             if best is None or score > best[0]:
                 best = (score, angle, m)
         _, angle, m = best
-        if f < 1.0 and len(m):
-            m = Matches(m.kpts0 / f, m.kpts1 / f, m.conf)
+        if (a is not img0) and len(m):
+            m = Matches(m.kpts0 * [sx0, sy0], m.kpts1 * [sx1, sy1], m.conf)
         return angle, m, scores
 
     def _match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
@@ -131,7 +135,9 @@ class RotationSearch(Matcher):
         return points_back(self.inner.match(turned, img1), transform, img0.shape)
 
     def search_match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
-        """The best turn's search matches (no full match): what the relocalizer scores windows by."""
+        """The best turn's search matches (no full match): what the relocalizer scores windows by.
+        Not shrunk: the relocalizer has sized its frame and windows for the search pass already,
+        and its point-error allowance (`search_point_error_px`) is the inner matcher's."""
         img0 = check_image(img0, f"{self.name}.search_match img0")
         img1 = check_image(img1, f"{self.name}.search_match img1")
-        return self.best_turn(img0, img1)[1]
+        return self.best_turn(img0, img1, shrink=False)[1]

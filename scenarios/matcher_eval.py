@@ -23,8 +23,14 @@ from orthonav import matcher
 from orthonav.matcher import Localizer, NavPrior
 from orthonav.matcher.training.config import DataConfig
 from orthonav.matcher.training.data import holdout_split_north, load_maps, warp_points
-from orthonav.matcher.training.evaluate import CROSSDATE_ENV, crossdate_pairs, format_table, heldout_pairs, score_matcher
-from orthonav.matcher.training.evaluate import crossdate_dir as crossdate_dir_from_env
+from orthonav.matcher.training.evaluate import (
+    CROSSDATE_ENV,
+    crossdate_dir_from_env,
+    crossdate_pairs,
+    format_table,
+    heldout_pairs,
+    score_matcher,
+)
 from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground
 from orthonav.nav.errors import ConfigError, OrthonavError
 from orthonav.nav.messages import AbsoluteFix

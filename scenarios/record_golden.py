@@ -18,7 +18,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-FLIGHTS_DIR = Path(__file__).resolve().parents[1] / "logs" / "flights"
+FLIGHTS_DIR = Path(__file__).resolve().parents[1] / "logs" / "flights"  # a developer tool: run it in the checkout
 
 # Small, GPS-denied, oracle fixes at 1 Hz: what each golden flight is.
 COMMON = ['fix_source.kind="oracle"', "record.camera_every_n=0", "record.rerun=false"]

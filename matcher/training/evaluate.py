@@ -40,7 +40,7 @@ RANSAC_PX = 3.0
 CROSSDATE_ENV = "ORTHONAV_CROSSDATE_DIR"
 
 
-def crossdate_dir() -> Path | None:
+def crossdate_dir_from_env() -> Path | None:
     """The cross-date pair folder named by $ORTHONAV_CROSSDATE_DIR, None when it is unset."""
     value = os.environ.get(CROSSDATE_ENV, "").strip()
     return Path(value) if value else None

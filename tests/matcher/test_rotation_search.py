@@ -83,8 +83,10 @@ def test_the_matching_turn_is_found_and_points_come_back_in_image_0():
         RotationSearch(_Upright(), hypotheses=1)
     with pytest.raises(ConfigError, match="Matcher to wrap"):
         RotationSearch(object(), hypotheses=4)
-    with pytest.raises(ConfigError, match="rotation_hypotheses: expected an integer >= 1"):
-        LocalizerConfig(rotation_hypotheses=0)
+    for bad in (0, 73, 2.5, True):
+        with pytest.raises(ConfigError, match="rotation_hypotheses: expected 1"):
+            LocalizerConfig(rotation_hypotheses=bad)
+    assert type(LocalizerConfig(rotation_hypotheses=np.int64(8)).rotation_hypotheses) is int
 
 
 @pytest.fixture(scope="module")
@@ -98,11 +100,24 @@ def _localize(localizer, ortho, heading_error_deg):
     return localizer.localize(frame, CAMERA, prior, ortho)
 
 
-@pytest.mark.parametrize("heading_error_deg", [90.0, 180.0])
+@pytest.mark.parametrize("heading_error_deg", [90.0, 110.0, 180.0])
 def test_litesam_localizes_a_frame_turned_far_from_its_prior(autzen, litesam, heading_error_deg):
     plain = Localizer(litesam, LocalizerConfig(max_attitude_error_deg=180.0))
     assert not isinstance(_localize(plain, autzen, heading_error_deg), AbsoluteFix)  # what the hypotheses are for
-    turned = Localizer(litesam, LocalizerConfig(rotation_hypotheses=8, max_attitude_error_deg=180.0))
+    turned = Localizer(litesam, LocalizerConfig(rotation_hypotheses=8))  # the default attitude gate: tilt only now
     fix = _localize(turned, autzen, heading_error_deg)
     assert isinstance(fix, AbsoluteFix), fix
     assert np.linalg.norm(fix.position_ned[:2] - TRUTH[:2]) < 5.0
+
+
+def test_the_relocalizer_searches_with_the_turns_too(autzen, litesam):
+    """A prior too wide for one crop (σ 80 m) and the heading 90 deg off: the search's windows are
+    scored through the rotation search, and a window rotated by the heading error is plausible."""
+    loc = Localizer(litesam, LocalizerConfig(rotation_hypotheses=8))
+    frame = CameraRenderer(autzen, CAMERA).render(TRUTH, quat_from_euler(0.0, 0.0, PRIOR_YAW + math.radians(90.0))).frame
+    prior = NavPrior(TRUTH + [60.0, -40.0, 3.0], quat_from_euler(0.0, 0.0, PRIOR_YAW), np.diag([80.0, 80.0, 5.0]) ** 2,
+                     math.radians(3.0))
+    assert loc.needs_search(CAMERA, prior, autzen)
+    out = loc.localize_detailed(frame, CAMERA, prior, autzen)
+    assert out.search is not None and isinstance(out.result, AbsoluteFix), out.result
+    assert np.linalg.norm(out.result.position_ned[:2] - TRUTH[:2]) < 5.0

@@ -33,11 +33,12 @@ def test_installed_copy_inside_a_users_repository_reports_the_build_stamp(tmp_pa
     git(user, "-c", "user.name=u", "-c", "user.email=u@x", "commit", "-q", "-m", "user commit")
     users_commit = git(user, "rev-parse", "HEAD")
 
+    # git run where the copy lives would answer with the user's commit; provenance must not
+    assert git(pkg, "rev-parse", "HEAD") == users_commit
     assert pv.source_commit(pkg) == {"commit": None, "dirty": None, "source": None}
     (pkg / pv.BUILD_INFO).write_text(json.dumps({"version": "9.9.9", "commit": "abc123", "dirty": False}))
     commit = pv.source_commit(pkg)
     assert commit == {"commit": "abc123", "dirty": False, "source": "build"}
-    assert commit["commit"] != users_commit
     # The user's own repository root is not orthonav's checkout either.
     assert not pv.is_orthonav_checkout(user)
 
