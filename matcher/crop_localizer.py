@@ -361,6 +361,9 @@ class CropLocalizer:
         if n > 1 and not isinstance(matcher, RotationSearch):  # the relocalizer hands on a wrapped one
             matcher = RotationSearch(matcher, n)
         self.matcher = matcher
+        # The prior's heading is not trusted when the frame is searched over turns: the crop, the
+        # attitude gate and the relocalizer's window rotations then allow any heading.
+        self.heading_searched = isinstance(matcher, RotationSearch)
         self.matcher_name = str(getattr(matcher, "name", type(matcher).__name__))
         self.cov_inflation, self.sigma_floor_m = self.config.fix_cov_terms(self.matcher_name)
 
@@ -476,7 +479,7 @@ class CropLocalizer:
         right = np.array([-math.sin(heading), math.cos(heading)])
         local = np.c_[corners @ right, corners @ fwd]  # (right, forward) offsets from the nadir
         lo, hi = local.min(axis=0), local.max(axis=0)
-        if isinstance(self.matcher, RotationSearch):  # any heading: the disc the corners sweep about the nadir
+        if self.heading_searched:  # any heading: the disc the corners sweep about the nadir
             r = float(np.linalg.norm(ground[:4] - nadir, axis=1).max())
             lo, hi = np.minimum(lo, -r), np.maximum(hi, r)
         return Footprint(heading, nadir.copy(), lo, hi, camera.gsd_at(agl), agl)
@@ -555,9 +558,7 @@ class CropLocalizer:
         if why:
             raise Reject(RejectReason.IMPLAUSIBLE, why)
         c_nb = pnp.r_cam_ned.T @ camera.r_cam_body  # body -> NED from PnP
-        if isinstance(self.matcher, RotationSearch):
-            # The heading is what the rotation search does not trust: gate the tilt only (the
-            # angle between the body's down axes).
+        if self.heading_searched:  # gate the tilt only: the angle between the body's down axes
             ang = math.degrees(math.acos(float(np.clip(quat_to_dcm(prior.attitude)[:, 2] @ c_nb[:, 2], -1.0, 1.0))))
             what = "tilt"
         else:

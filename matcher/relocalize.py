@@ -97,7 +97,6 @@ from orthonav.matcher.crop_localizer import (
     timed,
     usable_matches,
 )
-from orthonav.matcher.rotation_search import RotationSearch
 from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground
 from orthonav.nav.errors import ConfigError
 from orthonav.nav.messages import AbsoluteFix, CameraFrame
@@ -418,7 +417,7 @@ class Relocalizer:
         h, w = frame.gray.shape
         centre_small = np.array([w / 2.0, h / 2.0]) * scale
         max_rot = math.degrees(loc.config.search_sigma * prior.heading_sigma_rad) + cfg.rotation_margin_deg
-        if isinstance(self.matcher, RotationSearch):  # the heading is not trusted: any window rotation is plausible
+        if loc.heading_searched:  # the heading is not trusted: any window rotation is plausible
             max_rot = 180.0
         search, coarse = _search_pass(self.matcher)
         threshold = loc.config.homography_threshold_px + coarse
