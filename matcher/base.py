@@ -123,6 +123,10 @@ class Matcher(abc.ABC):
     # keypoint detectors need the pixels (SIFT on the AVL benchmark's hard band: 80 % hits at 192,
     # 74 % at 128 on Autzen, 100 vs 80 % on Vienna).
     search_frame_px: int = 192
+    # Whether matches do not depend on how the two images are turned to each other (oriented
+    # keypoints: SIFT, ORB). A fix's heading then owes nothing to the prior's (see
+    # matcher.crop_localizer: no heading gate, the fix marked as heading-free for the estimator).
+    rotation_invariant: bool = False
 
     def match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
         """Correspondences between `img0` and `img1` (HxW uint8 grayscale, any size)."""

@@ -53,6 +53,7 @@ class SiftMatcher(_OpenCVMatcher):
     """OpenCV SIFT, L2 brute force, ratio test. `max_keypoints` caps detections per image."""
 
     name = "sift"
+    rotation_invariant = True
 
     def __init__(self, ratio: float = 0.8, max_keypoints: int = 4000, contrast_threshold: float = 0.02) -> None:
         ratio, max_keypoints = _check_options(self.name, ratio, max_keypoints)
@@ -67,6 +68,7 @@ class OrbMatcher(_OpenCVMatcher):
     """OpenCV ORB (oriented FAST + rotated BRIEF), Hamming brute force, ratio test."""
 
     name = "orb"
+    rotation_invariant = True
 
     def __init__(self, ratio: float = 0.8, max_keypoints: int = 4000, fast_threshold: int = 10) -> None:
         ratio, max_keypoints = _check_options(self.name, ratio, max_keypoints)

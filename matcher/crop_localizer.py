@@ -31,7 +31,12 @@ navigation prior (the estimator's belief, never the truth) and the georeferenced
    truth on rendered frames: mean NEES ≈ dof, ≤ 10 % beyond the 95 % χ² bound); a matcher
    not in the table gets the conservative `UNCALIBRATED_FIX_COV`. Frames rendered from the
    map itself carry no georeferencing error: against a real map with its own error, set
-   `sigma_floor_m` to that error.
+   `sigma_floor_m` to that error. The vehicle heading the PnP attitude implies goes into the
+   fix too (`AbsoluteFix.yaw_rad`), its σ from the same Jacobian (inflated alike, with the
+   floor `yaw_sigma_floor_deg`); the fix's tilt is gated against the prior's by
+   `max_attitude_error_deg`, its heading against the prior's heading σ (`gate_sigma`), and not
+   at all when the heading owes nothing to the prior's (rotation hypotheses, or a
+   rotation-invariant matcher: SIFT, ORB), which the fix then says (`prior_yaw_sigma_rad`).
 
 Step 6 (time correlation of consecutive fixes) and the hand-over to the relocalizer are the
 Localizer's: see `matcher.localizer`.
@@ -56,10 +61,10 @@ from orthonav.matcher.base import resample
 from orthonav.matcher.rotation_search import MAX_ROTATION_HYPOTHESES, RotationSearch
 from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground
 from orthonav.nav.errors import ConfigError, MatcherError
-from orthonav.nav.messages import AbsoluteFix, CameraFrame, NavEstimate
+from orthonav.nav.messages import UNKNOWN_YAW_SIGMA, AbsoluteFix, CameraFrame, NavEstimate
 from orthonav.nav.metrics import horizontal_sigma
 from orthonav.nav.orthomap import Crop, OrthoMap
-from orthonav.nav.rotation import dcm_to_quat, euler_from_quat, quat_conjugate, quat_multiply, quat_to_dcm, quat_to_rotvec
+from orthonav.nav.rotation import dcm_to_quat, euler_from_quat, quat_to_dcm
 from orthonav.nav.validate import as_covariance, as_vector, non_negative, positive
 
 if TYPE_CHECKING:  # for one annotation (Localization.search): the relocalizer attaches its detail
@@ -210,7 +215,11 @@ class LocalizerConfig:
     fix_correlation_time_s: float | None = None
     max_sigma_m: float = 50.0  # a fix less certain than this is degenerate
     gate_sigma: float = 5.0  # Mahalanobis gate of fix vs prior (combined covariance)
-    max_attitude_error_deg: float = 25.0  # PnP attitude vs prior attitude
+    max_attitude_error_deg: float = 25.0  # PnP tilt vs the prior's (the heading: see below)
+    # the heading PnP gives goes into the fix (AbsoluteFix.yaw_rad) with its σ: the PnP variance
+    # times the inflation above and this floor in quadrature
+    fix_heading: bool = True
+    yaw_sigma_floor_deg: float = 0.2
     min_height_agl_m: float = 5.0
     relocalize: bool = True  # search (matcher.relocalize) when the ±nσ region does not fit one crop
     # For a heading that cannot be trusted (matcher.rotation_search): the crop then covers the
@@ -240,8 +249,10 @@ class LocalizerConfig:
                 raise ConfigError(f"localizer.{name}: expected an integer >= {lo}, got {v!r}")
         if self.max_crop_px > 8192:
             raise ConfigError(f"localizer.max_crop_px: expected at most 8192 (OrthoMap.crop's limit), got {self.max_crop_px}")
-        if not isinstance(self.relocalize, bool):
-            raise ConfigError(f"localizer.relocalize: expected true or false, got {self.relocalize!r}")
+        for name in ("relocalize", "fix_heading"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"localizer.{name}: expected true or false, got {getattr(self, name)!r}")
+        non_negative(self.yaw_sigma_floor_deg, "localizer.yaw_sigma_floor_deg", ConfigError)
         n = self.rotation_hypotheses
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not (n == 1 or 2 <= n <= MAX_ROTATION_HYPOTHESES):
             raise ConfigError(f"localizer.rotation_hypotheses: expected 1 (off) or an integer in [2, {MAX_ROTATION_HYPOTHESES}], got {n!r}")
@@ -337,6 +348,7 @@ class _Pnp:
     cov: np.ndarray  # camera-centre covariance before inflation and floor, m²
     inliers: np.ndarray
     rms_px: float
+    yaw_var: float = 0.0  # variance of the vehicle heading it implies before inflation and floor, rad²
 
 
 class CropLocalizer:
@@ -364,6 +376,9 @@ class CropLocalizer:
         # The prior's heading is not trusted when the frame is searched over turns: the crop, the
         # attitude gate and the relocalizer's window rotations then allow any heading.
         self.heading_searched = isinstance(matcher, RotationSearch)
+        # The fix's heading owes nothing to the prior's (searched, or the matcher is invariant):
+        # no heading gate here, and the fix says so (AbsoluteFix.prior_yaw_sigma_rad).
+        self.heading_free = self.heading_searched or bool(getattr(matcher, "rotation_invariant", False))
         self.matcher_name = str(getattr(matcher, "name", type(matcher).__name__))
         self.cov_inflation, self.sigma_floor_m = self.config.fix_cov_terms(self.matcher_name)
 
@@ -438,12 +453,20 @@ class CropLocalizer:
             n_matches=trace.n_matches,
             n_inliers=trace.quality.n_inliers,
             score=trace.quality.inlier_ratio,
+            yaw_rad=vehicle_yaw(pnp.r_cam_ned, camera.r_cam_body) if cfg.fix_heading else 0.0,
+            yaw_sigma_rad=self._yaw_sigma(pnp) if cfg.fix_heading else 0.0,
+            prior_yaw_sigma_rad=UNKNOWN_YAW_SIGMA if cfg.fix_heading and self.heading_free else 0.0,
         )
         c_nb = pnp.r_cam_ned.T @ camera.r_cam_body
         return fix, dcm_to_quat(c_nb), pnp.position_ned - c_nb @ camera.lever_arm_body
 
     def _fix_covariance(self, pnp: _Pnp) -> np.ndarray:
         return self.cov_inflation * pnp.cov + np.eye(3) * self.sigma_floor_m**2
+
+    def _yaw_sigma(self, pnp: _Pnp) -> float:
+        """The fix heading's 1σ: the PnP variance times `cov_inflation`, with the configured
+        floor (`yaw_sigma_floor_deg`) in quadrature."""
+        return math.sqrt(self.cov_inflation * pnp.yaw_var + math.radians(self.config.yaw_sigma_floor_deg) ** 2)
 
     def search_window(self, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap, ground_down: float) -> SearchWindow:
         """Where to cut the map: the prior footprint (±n σ of heading and position), image-up
@@ -531,10 +554,11 @@ class CropLocalizer:
                     f"{trace.n_inliers} PnP inliers of {trace.n_matches} matches (need {cfg.min_inliers})",
                 )
         r_cn = cv2.Rodrigues(rvec)[0]
-        cov, rms = _pnp_covariance(obj[inliers], pts[inliers], rvec, tvec, k)
+        cov, cov_pose, rms = _pnp_covariance(obj[inliers], pts[inliers], rvec, tvec, k)
         if cov is None:
             raise Reject(RejectReason.DEGENERATE_GEOMETRY, "PnP is ill-conditioned (singular normal matrix)")
-        return _Pnp(origin - r_cn.T @ tvec.ravel(), r_cn, cov, inliers, rms)
+        return _Pnp(origin - r_cn.T @ tvec.ravel(), r_cn, cov, inliers, rms,
+                    _yaw_variance(rvec, cov_pose, camera.r_cam_body))
 
     def _check_fix(self, pnp: _Pnp, quality: FixQuality, prior: NavPrior, camera: PinholeCamera, world: np.ndarray) -> None:
         cfg = self.config
@@ -558,15 +582,20 @@ class CropLocalizer:
         if why:
             raise Reject(RejectReason.IMPLAUSIBLE, why)
         c_nb = pnp.r_cam_ned.T @ camera.r_cam_body  # body -> NED from PnP
-        if self.heading_searched:  # gate the tilt only: the angle between the body's down axes
-            ang = math.degrees(math.acos(float(np.clip(quat_to_dcm(prior.attitude)[:, 2] @ c_nb[:, 2], -1.0, 1.0))))
-            what = "tilt"
-        else:
-            dq = quat_multiply(quat_conjugate(prior.attitude), dcm_to_quat(c_nb))
-            ang = math.degrees(float(np.linalg.norm(quat_to_rotvec(dq))))
-            what = "attitude"
-        if ang > cfg.max_attitude_error_deg:
-            raise Reject(RejectReason.IMPLAUSIBLE, f"PnP {what} is {ang:.1f} deg from the prior (max {cfg.max_attitude_error_deg})")
+        tilt = math.degrees(math.acos(float(np.clip(quat_to_dcm(prior.attitude)[:, 2] @ c_nb[:, 2], -1.0, 1.0))))
+        if tilt > cfg.max_attitude_error_deg:
+            raise Reject(RejectReason.IMPLAUSIBLE, f"PnP tilt is {tilt:.1f} deg from the prior's (max {cfg.max_attitude_error_deg})")
+        if self.heading_free:  # the fix's heading does not come from the prior's
+            return
+        # The heading against the prior's own uncertainty: a heading well outside it is evidence
+        # that the prior is wrong only when the estimator says so (it gates the fix's heading too).
+        d_yaw = math.degrees(abs(math.remainder(vehicle_yaw(pnp.r_cam_ned, camera.r_cam_body) - prior.yaw, 2 * math.pi)))
+        allowed = max(cfg.max_attitude_error_deg,
+                      cfg.gate_sigma * math.degrees(math.hypot(prior.heading_sigma_rad, self._yaw_sigma(pnp))))
+        if d_yaw > allowed:
+            raise Reject(RejectReason.IMPLAUSIBLE, f"PnP heading is {d_yaw:.1f} deg from the prior's (max {allowed:.1f}: "
+                                                   f"{cfg.gate_sigma} σ of the prior's and the fix's, at least "
+                                                   f"max_attitude_error_deg)")
 
 # -- helpers ------------------------------------------------------------------------------------
 def prior_mahalanobis(position_ned: np.ndarray, cov_position: np.ndarray, camera: PinholeCamera,
@@ -666,8 +695,9 @@ def _reprojection(obj, pts, rvec, tvec, k) -> np.ndarray:
     return np.linalg.norm(proj.reshape(-1, 2) - pts, axis=1)
 
 
-def _pnp_covariance(obj, pts, rvec, tvec, k) -> tuple[np.ndarray | None, float]:
-    """Camera-centre covariance (3x3) σ² J_C (JᵀJ)⁻¹ J_Cᵀ and the residual RMS (px)."""
+def _pnp_covariance(obj, pts, rvec, tvec, k) -> tuple[np.ndarray | None, np.ndarray | None, float]:
+    """Camera-centre covariance (3x3) σ² J_C (JᵀJ)⁻¹ J_Cᵀ, the pose's σ² (JᵀJ)⁻¹ (6x6: rvec,
+    tvec) and the residual RMS (px)."""
     proj, jac = cv2.projectPoints(obj, rvec, tvec, k, None)
     r = (proj.reshape(-1, 2) - pts).ravel()
     j = jac[:, :6]
@@ -675,7 +705,7 @@ def _pnp_covariance(obj, pts, rvec, tvec, k) -> tuple[np.ndarray | None, float]:
     sigma2 = float(r @ r) / dof
     jtj = j.T @ j
     if np.linalg.cond(jtj) > 1e14:
-        return None, math.sqrt(float(r @ r) / len(r))
+        return None, None, math.sqrt(float(r @ r) / len(r))
     cov_p = sigma2 * np.linalg.inv(jtj)
     # C = -R(r)ᵀ t: derivative in r by central differences, in t exactly.
     t = tvec.ravel()
@@ -688,7 +718,25 @@ def _pnp_covariance(obj, pts, rvec, tvec, k) -> tuple[np.ndarray | None, float]:
         jc[:, i] = (-rp.T @ t + rm.T @ t) / 2e-6
     jc[:, 3:] = -cv2.Rodrigues(rvec)[0].T
     cov = jc @ cov_p @ jc.T
-    return 0.5 * (cov + cov.T), math.sqrt(float(r @ r) / len(r))
+    return 0.5 * (cov + cov.T), cov_p, math.sqrt(float(r @ r) / len(r))
+
+
+def vehicle_yaw(r_cam_ned: np.ndarray, r_cam_body: np.ndarray) -> float:
+    """The vehicle heading (body x-axis from north, rad) of a camera attitude (NED -> camera)."""
+    c_nb = r_cam_ned.T @ r_cam_body
+    return math.atan2(c_nb[1, 0], c_nb[0, 0])
+
+
+def _yaw_variance(rvec: np.ndarray, cov_pose: np.ndarray, r_cam_body: np.ndarray) -> float:
+    """Variance of `vehicle_yaw` under the pose covariance (central differences in rvec)."""
+    jy = np.zeros(6)
+    for i in range(3):
+        dr = np.zeros(3)
+        dr[i] = 1e-6
+        plus = vehicle_yaw(cv2.Rodrigues(rvec.ravel() + dr)[0], r_cam_body)
+        minus = vehicle_yaw(cv2.Rodrigues(rvec.ravel() - dr)[0], r_cam_body)
+        jy[i] = math.remainder(plus - minus, 2 * math.pi) / 2e-6
+    return float(jy @ cov_pose @ jy)
 
 
 def _quality(pnp: _Pnp, pts_frame: np.ndarray, n_matches: int, camera: PinholeCamera) -> FixQuality:

@@ -107,7 +107,8 @@ class Localizer(CropLocalizer):
         self._last_fix_t = fix.t
         if g == 1.0:
             return out
-        return dataclasses.replace(out, result=dataclasses.replace(fix, cov_position=fix.cov_position * g))
+        return dataclasses.replace(out, result=dataclasses.replace(fix, cov_position=fix.cov_position * g,
+                                                                   yaw_sigma_rad=fix.yaw_sigma_rad * math.sqrt(g)))
 
     def _one_crop_or_search(self, frame: CameraFrame, camera: PinholeCamera, prior: NavPrior, ortho: OrthoMap) -> Localization:
         """The one-crop pipeline, or the relocalizer where the prior's region outgrows one crop

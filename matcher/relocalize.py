@@ -417,7 +417,7 @@ class Relocalizer:
         h, w = frame.gray.shape
         centre_small = np.array([w / 2.0, h / 2.0]) * scale
         max_rot = math.degrees(loc.config.search_sigma * prior.heading_sigma_rad) + cfg.rotation_margin_deg
-        if loc.heading_searched:  # the heading is not trusted: any window rotation is plausible
+        if loc.heading_free:  # the matcher does not rely on the prior heading: any window rotation is plausible
             max_rot = 180.0
         search, coarse = _search_pass(self.matcher)
         threshold = loc.config.homography_threshold_px + coarse

@@ -99,6 +99,7 @@ class RotationSearch(Matcher):
         self.score_px = score_px
         self.angles = hypothesis_angles(hypotheses)
         self.name = inner.name
+        self.rotation_invariant = True
         self.search_point_error_px = inner.search_point_error_px
         self.search_frame_px = inner.search_frame_px
         # A search-pass point sits up to search_point_error_px from where the full match puts it.

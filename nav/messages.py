@@ -165,6 +165,9 @@ class CameraFrame:
         return np.clip(rgb @ np.array([0.299, 0.587, 0.114], np.float32) + 0.5, 0, 255).astype(np.uint8)
 
 
+UNKNOWN_YAW_SIGMA = math.pi / math.sqrt(3.0)  # 1σ of a heading uniform over the circle (rad)
+
+
 @dataclass(frozen=True)
 class AbsoluteFix:
     """An absolute horizontal(+vertical) position of the camera from map matching.
@@ -176,7 +179,14 @@ class AbsoluteFix:
     `prior_sigma_m` > 0 marks a relocalization fix searched around a prior WIDER than the
     estimator's own covariance (the estimator went too long without a fix, so its covariance
     is not to be trusted): the estimator widens its horizontal position uncertainty to at least
-    this 1σ before gating and fusing the fix (see nav.estimators.fusion). 0: an ordinary fix."""
+    this 1σ before gating and fusing the fix (see nav.estimators.fusion). 0: an ordinary fix.
+
+    `yaw_rad` / `yaw_sigma_rad` > 0: the vehicle's heading (body x-axis from north, rad) that
+    the camera pose gave (PnP), an absolute heading independent of the compass; sigma 0: the
+    fix carries no heading. `prior_yaw_sigma_rad` > 0 marks a heading found without trusting
+    the prior's (the localizer tried every heading): when the prior's heading disagrees beyond
+    the gate, the estimator widens its heading uncertainty to this 1σ before gating, as it does
+    the position for `prior_sigma_m`. 0: the heading is gated against the prior as it is."""
 
     t: float
     position_ned: np.ndarray
@@ -187,15 +197,28 @@ class AbsoluteFix:
     n_inliers: int = 0
     score: float = 0.0
     prior_sigma_m: float = 0.0
+    yaw_rad: float = 0.0
+    yaw_sigma_rad: float = 0.0
+    prior_yaw_sigma_rad: float = 0.0
 
     def __post_init__(self) -> None:
         _time(self)
         _time(self, "t_arrival")
         _vec(self, "position_ned")
         _mat(self, "cov_position")
-        _scalar(self, "prior_sigma_m")
-        if self.prior_sigma_m < 0:
-            raise MeasurementError(f"AbsoluteFix.prior_sigma_m: expected >= 0 (0: an ordinary fix), got {self.prior_sigma_m}")
+        for name, meaning in (("prior_sigma_m", "an ordinary fix"), ("yaw_sigma_rad", "no heading"),
+                              ("prior_yaw_sigma_rad", "the heading gated as it is")):
+            _scalar(self, name)
+            if getattr(self, name) < 0:
+                raise MeasurementError(f"AbsoluteFix.{name}: expected >= 0 (0: {meaning}), got {getattr(self, name)}")
+        _scalar(self, "yaw_rad")
+        if self.t_arrival < self.t:
+            raise MeasurementError(f"AbsoluteFix.t_arrival ({self.t_arrival}) is before its capture time t ({self.t})")
+
+    @property
+    def has_yaw(self) -> bool:
+        """Whether the fix carries a heading (`yaw_sigma_rad` > 0)."""
+        return self.yaw_sigma_rad > 0
         if self.t_arrival < self.t:
             raise MeasurementError(f"AbsoluteFix.t_arrival ({self.t_arrival}) is before its capture time t ({self.t})")
 

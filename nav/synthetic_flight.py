@@ -122,8 +122,10 @@ def imu_samples(flight: Flight, t0: float, t1: float, rate: float, noise: ImuNoi
 
 
 def fixes(flight: Flight, times: np.ndarray, sigma: float, rng: np.random.Generator, latency: float = 0.0,
-          outlier_fraction: float = 0.0, outlier_range: tuple[float, float] = (100.0, 500.0)) -> list[AbsoluteFix]:
-    """Absolute fixes with isotropic sigma; a fraction replaced by gross horizontal outliers."""
+          outlier_fraction: float = 0.0, outlier_range: tuple[float, float] = (100.0, 500.0),
+          yaw_sigma: float = 0.0, prior_yaw_sigma: float = 0.0) -> list[AbsoluteFix]:
+    """Absolute fixes with isotropic sigma; a fraction replaced by gross horizontal outliers.
+    `yaw_sigma` > 0: each carries the true heading plus noise of that sigma (a camera's)."""
     times = np.asarray(times, float)
     truth = flight.position(times)
     z = truth + rng.standard_normal(truth.shape) * sigma
@@ -133,7 +135,10 @@ def fixes(flight: Flight, times: np.ndarray, sigma: float, rng: np.random.Genera
     z[bad, 0] += dist[bad] * np.cos(ang[bad])
     z[bad, 1] += dist[bad] * np.sin(ang[bad])
     cov = np.eye(3) * sigma**2
-    return [AbsoluteFix(float(ti), z[i], cov, float(ti + latency), source="synthetic") for i, ti in enumerate(times)]
+    yaw = flight.euler(times)[0][:, 2] + rng.standard_normal(len(times)) * yaw_sigma if yaw_sigma > 0 else np.zeros(len(times))
+    yaw = (yaw + np.pi) % (2 * np.pi) - np.pi
+    return [AbsoluteFix(float(ti), z[i], cov, float(ti + latency), source="synthetic", yaw_rad=float(yaw[i]),
+                        yaw_sigma_rad=yaw_sigma, prior_yaw_sigma_rad=prior_yaw_sigma) for i, ti in enumerate(times)]
 
 
 def gps_fixes(flight: Flight, times: np.ndarray, sigma: float, sigma_v: float, rng: np.random.Generator) -> list[GpsFix]:
@@ -149,9 +154,12 @@ def baro_samples(flight: Flight, times: np.ndarray, sigma: float, rng: np.random
     return [BaroSample(float(ti), float(h[i]), sigma) for i, ti in enumerate(times)]
 
 
-def heading_samples(flight: Flight, times: np.ndarray, sigma: float, rng: np.random.Generator) -> list[HeadingSample]:
+def heading_samples(flight: Flight, times: np.ndarray, sigma: float, rng: np.random.Generator,
+                    bias=0.0) -> list[HeadingSample]:
+    """Compass readings: true yaw + `bias` (rad; a number, or a function of time) + noise."""
     times = np.asarray(times, float)
-    yaw = flight.euler(times)[0][:, 2] + rng.standard_normal(len(times)) * sigma
+    offset = bias(times) if callable(bias) else bias
+    yaw = flight.euler(times)[0][:, 2] + offset + rng.standard_normal(len(times)) * sigma
     yaw = (yaw + np.pi) % (2 * np.pi) - np.pi
     return [HeadingSample(float(ti), float(yaw[i]), sigma) for i, ti in enumerate(times)]
 

@@ -6,7 +6,8 @@ A `FixSource` turns one camera trigger into a `FixAttempt`: an `AbsoluteFix` (ca
 - `MatcherFixSource`: the real pipeline. The rendered frame is matched against the map around
   the navigation ESTIMATE at capture time (`NavPrior.from_estimate`); it never sees the truth.
 - `OracleFixSource`: the true camera centre plus Gaussian noise (its own stream,
-  "fix_source.oracle"), for isolating fusion from matching.
+  "fix_source.oracle") and the true heading plus noise ("fix_source.oracle.yaw"), for
+  isolating fusion from matching.
 
 `RelocalizationPolicy` (scenario `[relocalization]`, matcher source only) turns the estimator's
 relocalization signal into the prior the localizer searches around: after a fix timeout the
@@ -38,6 +39,7 @@ from orthonav.nav.messages import AbsoluteFix, CameraFrame, EstimatorStatus, Nav
 from orthonav.nav.metrics import horizontal_sigma
 from orthonav.nav.orthomap import OrthoMap
 from orthonav.nav.rng import rng_for
+from orthonav.nav.rotation import euler_from_quat
 from orthonav.nav.validate import non_negative, positive
 
 MIN_REPORTED_SIGMA_M = 0.01  # a perfect oracle still states a positive covariance
@@ -197,7 +199,9 @@ class OracleFixSource(FixSource):
     name = "oracle"
 
     def __init__(self, sigma_horizontal_m: float, sigma_vertical_m: float, reported_sigma_scale: float, latency_s: float,
-                 camera: PinholeCamera, nav_map: OrthoMap, seed: int) -> None:
+                 camera: PinholeCamera, nav_map: OrthoMap, seed: int, sigma_yaw_rad: float = 0.0) -> None:
+        self.sigma_yaw = non_negative(sigma_yaw_rad, "oracle.sigma_yaw_deg", ConfigError)
+        self._yaw_rng = rng_for(seed, "fix_source.oracle.yaw")
         self.sigma = np.array([non_negative(sigma_horizontal_m, "oracle.sigma_horizontal_m", ConfigError)] * 2
                               + [non_negative(sigma_vertical_m, "oracle.sigma_vertical_m", ConfigError)])
         scale = positive(reported_sigma_scale, "oracle.reported_sigma_scale", ConfigError)
@@ -208,10 +212,14 @@ class OracleFixSource(FixSource):
 
     def attempt(self, t: float, estimate: NavEstimate, frame: CameraFrame | None, truth: TruthState) -> FixAttempt:
         z = self._rng.standard_normal(3)  # drawn for every trigger (stream stays aligned to frames)
+        z_yaw = float(self._yaw_rng.standard_normal())
         centre = camera_pose(self.camera, truth.position_ned, truth.attitude).position_ned
         if not self.map.contains(centre[0], centre[1]):
             return FixAttempt(t, None, "off_map", f"camera (N {centre[0]:.0f}, E {centre[1]:.0f}) m is off the map")
-        fix = AbsoluteFix(t, centre + z * self.sigma, self.cov, t + self.latency, source="oracle")
+        yaw = math.remainder(euler_from_quat(truth.attitude)[2] + z_yaw * self.sigma_yaw, 2 * math.pi)
+        fix = AbsoluteFix(t, centre + z * self.sigma, self.cov, t + self.latency, source="oracle",
+                          yaw_rad=yaw if self.sigma_yaw > 0 else 0.0, yaw_sigma_rad=max(self.sigma_yaw, 1e-4)
+                          if self.sigma_yaw > 0 else 0.0)
         return FixAttempt(t, fix)
 
 

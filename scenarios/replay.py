@@ -50,7 +50,17 @@ from orthonav.nav.errors import ConfigError, LogError
 from orthonav.nav.messages import AbsoluteFix, BaroSample, CameraFrame, GpsFix, HeadingSample, ImuSample, TruthState
 from orthonav.scenarios.fix_source import localize_trigger
 from orthonav.scenarios.loader import parse_override, scenario_from_dict
-from orthonav.scenarios.runner import STAGES, FixRecord, FrameRecord, RunResult, Track, refused_outcome, settle_fixes
+from orthonav.scenarios.runner import (
+    STAGES,
+    FixRecord,
+    FrameRecord,
+    HeadingTrack,
+    RunResult,
+    Track,
+    refused_outcome,
+    restart_counts,
+    settle_fixes,
+)
 from orthonav.scenarios.schema import Scenario
 from orthonav.scenarios.world import build_world
 
@@ -130,6 +140,7 @@ class _Replay:
         self.counts: dict[str, int] = {}
         self.timers = dict.fromkeys(STAGES, 0.0)  # a replay spends its time in the estimators (and matcher)
         self.main_track, self.dr_track = Track(), Track()
+        self.heading_track = HeadingTrack()
         self.times: list[float] = []
         self.truth: list[np.ndarray] = []
         self.queue: list[tuple[float, int, AbsoluteFix, int]] = []
@@ -188,6 +199,7 @@ class _Replay:
             estimate_status=self.main_track.status, dead_reckoning=dr_pos, dead_reckoning_cov=dr_cov,
             fixes=self.fixes, frames=self.frames, stage_seconds=self.timers, counts=self.counts,
             estimator_log=self.est.log.summary(), dead_reckoning_log=self.dr.log.summary(), world=self.world,
+            heading=self.heading_track.arrays(), heading_widenings=restart_counts(self.est),
         )
 
     # -- what the live loop does per message -------------------------------------------------------
@@ -292,6 +304,7 @@ class _Replay:
         self.times.append(truth.t)
         self.truth.append(truth.position_ned)
         self.main_track.add(est, self.est.initialized)
+        self.heading_track.add(est, self.est, truth, self.world.compass_bias_at(truth.t))
         self.dr_track.add(dr, self.dr.initialized)
         if self.hook is not None and self.est.initialized:
             self.hook(truth, est)

@@ -11,6 +11,9 @@ epochs: a kidnapped start is judged from take-off; null if it never settles), an
 `rmse_h_after_convergence_m` the RMSE over the scored epochs from then on. Relocalization
 figures count the camera frames that were relocalization attempts (the estimator asked for one,
 or the localizer searched), the fixes they made and those the estimator accepted.
+`heading` holds the estimate's heading error (RMSE, max, NEES of yaw: 1 dof) over the scored
+epochs and the compass bias state against the simulated bias: its error at the end, and, with
+a denial, `BIAS_SETTLE_S` after the first denial starts and its largest error from then on.
 Plots use matplotlib's Agg backend; the rerun recording is written headless when rerun-sdk is
 installed.
 """
@@ -31,6 +34,7 @@ from orthonav.scenarios.runner import STAGES, RunResult
 HIT_RADIUS_M = 30.0
 CONVERGED_ERROR_M = 10.0  # "fix-level accuracy": well above a fix's metre, far below a search's region
 # Keys whose values depend on the machine, not on the scenario and seed.
+BIAS_SETTLE_S = 60.0  # the compass bias is judged this long after the denial starts
 TIMING_KEYS = ("realtime_factor", "wall_s", "setup_s", "stage_seconds", "stage_share", "matcher_ms_median")
 
 
@@ -84,6 +88,33 @@ def relocalization_figures(r: RunResult) -> dict:
             "relocalization_outcomes": dict(sorted(Counter(f.reason or "fix" for f in attempts).items()))}
 
 
+def heading_figures(r: RunResult, mask: np.ndarray) -> dict:
+    """The estimate's heading over `mask` and the compass bias state (see the module docstring)."""
+    h = r.heading
+    if not h:
+        return {}
+    deg = math.degrees
+    err, sig = h["yaw_error"], h["yaw_sigma"]
+    m = mask & np.isfinite(err) & np.isfinite(sig) & (sig > 0)
+    out: dict = dict.fromkeys(("yaw_rmse_deg", "yaw_max_error_deg", "yaw_nees_mean"))
+    if m.any():
+        out.update(yaw_rmse_deg=deg(float(np.sqrt(np.mean(err[m] ** 2)))), yaw_max_error_deg=deg(float(np.abs(err[m]).max())),
+                   yaw_nees_mean=float(np.mean((err[m] / sig[m]) ** 2)))
+    bias_err = np.abs(np.remainder(h["bias"] - h["bias_true"] + math.pi, 2 * math.pi) - math.pi)
+    ok = np.isfinite(bias_err)
+    out["bias_true_deg_end"] = deg(float(h["bias_true"][-1])) if len(bias_err) else None
+    out["bias_error_deg_end"] = deg(float(bias_err[ok][-1])) if ok.any() else None
+    out["bias_error_deg_after_settle"] = out["bias_error_max_deg_after_settle"] = None
+    if r.denial:
+        late = ok & (r.t >= r.denial[0][0] + BIAS_SETTLE_S)
+        if late.any():
+            out["bias_error_deg_after_settle"] = deg(float(bias_err[late][0]))
+            out["bias_error_max_deg_after_settle"] = deg(float(bias_err[late].max()))
+    out["bias_settle_s"] = BIAS_SETTLE_S
+    out["restarts"] = dict(r.heading_widenings)
+    return out
+
+
 def scored_mask(r: RunResult) -> tuple[np.ndarray, str]:
     if r.denial:
         return _in_windows(r.t, r.denial), "gps_denied"
@@ -131,6 +162,7 @@ def compute_metrics(r: RunResult) -> dict:
         "fix_outcomes": dict(sorted(Counter(f.outcome.split(":")[0] for f in r.fixes).items())),
         "faults_injected": dict(sorted(Counter(f.fault for f in r.frames if f.fault).items())),
         **relocalization_figures(r),
+        "heading": heading_figures(r, mask),
         "estimator_log": r.estimator_log,
         "counts": r.counts,
         "realtime_factor": r.realtime_factor, "wall_s": r.wall_s, "setup_s": r.setup_s,

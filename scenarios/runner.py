@@ -43,6 +43,7 @@ from orthonav.nav.estimators import Estimator
 from orthonav.nav.maps import MAPS_DIR, map_meta, shipped_maps
 from orthonav.nav.messages import AbsoluteFix, EstimatorStatus, ImuSample, NavEstimate, TruthState
 from orthonav.nav.provenance import provenance
+from orthonav.nav.rotation import euler_from_quat
 from orthonav.scenarios.fix_source import FixAttempt, localize_trigger
 from orthonav.scenarios.schema import Scenario
 from orthonav.scenarios.world import World, build_world
@@ -83,6 +84,32 @@ class Track:
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array(self.position).reshape(-1, 3), np.array(self.cov).reshape(-1, 3, 3)
+
+
+@dataclass
+class HeadingTrack:
+    """The estimate's heading error against the truth with its 1σ, and the compass bias state
+    against the simulated bias, at the recording rate (rad; NaN before initialization)."""
+
+    yaw_error: list[float] = field(default_factory=list)
+    yaw_sigma: list[float] = field(default_factory=list)
+    bias: list[float] = field(default_factory=list)
+    bias_sigma: list[float] = field(default_factory=list)
+    bias_true: list[float] = field(default_factory=list)
+
+    def add(self, est: NavEstimate, estimator: Estimator, truth: TruthState, true_bias: float) -> None:
+        ok = estimator.initialized and est.status != EstimatorStatus.FAILED
+        nan = math.nan
+        err = math.remainder(euler_from_quat(est.attitude)[2] - euler_from_quat(truth.attitude)[2], 2 * math.pi)
+        bias, bias_sigma = estimator.heading_bias if ok else (nan, nan)
+        self.yaw_error.append(err if ok else nan)
+        self.yaw_sigma.append(math.sqrt(max(float(est.covariance[8, 8]), 0.0)) if ok else nan)
+        self.bias.append(bias)
+        self.bias_sigma.append(bias_sigma)
+        self.bias_true.append(true_bias)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.array(v, float) for k, v in vars(self).items()}
 
 
 @dataclass
@@ -149,6 +176,8 @@ class RunResult:
     world: World
     out_dir: Path | None = None
     thumbnails: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    heading: dict[str, np.ndarray] = field(default_factory=dict)  # HeadingTrack.arrays() at the times `t`
+    heading_widenings: dict[str, int] = field(default_factory=dict)  # the estimator's restarts by kind
 
     @property
     def realtime_factor(self) -> float:
@@ -219,6 +248,7 @@ class _Loop:
         self.times: list[float] = []
         self.truth: list[np.ndarray] = []
         self.main_track, self.dr_track = Track(), Track()
+        self.heading_track = HeadingTrack()
         self.recorder: Recorder | None = None
         self.on_sample: SampleHook | None = None
         self._last_status: str | None = None
@@ -276,7 +306,8 @@ class _Loop:
             estimate_status=self.main_track.status, dead_reckoning=dr_pos, dead_reckoning_cov=dr_cov,
             fixes=self.fixes, frames=self.frames, stage_seconds={k: self.timers[k] for k in STAGES},
             counts=dict(self.counts), estimator_log=self.est.log.summary(), dead_reckoning_log=self.dr.log.summary(),
-            world=self.world, out_dir=self.out, thumbnails=self.thumbnails,
+            world=self.world, out_dir=self.out, thumbnails=self.thumbnails, heading=self.heading_track.arrays(),
+            heading_widenings=restart_counts(self.est),
         )
 
     def _step(self) -> None:
@@ -378,6 +409,7 @@ class _Loop:
         self.truth.append(truth.position_ned)
         self.main_track.add(est, self.est.initialized)
         self.dr_track.add(dr, self.dr.initialized)
+        self.heading_track.add(est, self.est, truth, self.world.compass_bias_at(truth.t))
         if self.on_sample is not None and self.est.initialized:
             self.on_sample(truth, est)
         if self.recorder is not None:
@@ -471,6 +503,12 @@ class _Loop:
     def _event(self, t: float, kind: str, detail: dict) -> None:
         if self.recorder is not None:
             self.recorder.write_event(t, kind, detail)
+
+
+def restart_counts(est: Estimator) -> dict[str, int]:
+    """How often the estimator restarted widened, by kind (position for a relocalization fix,
+    heading for a heading-free fix, compass bias after persistent rejection)."""
+    return {k: len(getattr(est, k, [])) for k in ("widenings", "heading_widenings", "bias_widenings")}
 
 
 def refused_outcome(est: Estimator) -> str:

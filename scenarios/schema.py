@@ -391,11 +391,14 @@ class MatcherSection(Section):
 
 class Oracle(Section):
     """Fixes from the truth (camera centre at capture) plus Gaussian noise of these sigmas,
-    reported with covariance (scale · sigma)²: scale != 1 states a wrong covariance."""
+    reported with covariance (scale · sigma)²: scale != 1 states a wrong covariance. Like a
+    matcher's fix each carries the vehicle heading, the true one plus noise of `sigma_yaw_deg`
+    (0: no heading)."""
 
     sigma_horizontal_m: NonNeg = 2.0
     sigma_vertical_m: NonNeg = 3.0
     reported_sigma_scale: Pos = 1.0
+    sigma_yaw_deg: NonNeg = 0.5
 
 
 class FixSource(Section):
@@ -415,7 +418,10 @@ class PriorSection(Section):
     `horizontal_offset_m`: instead of a drawn horizontal error, put the prior exactly this far
     from the truth (a kidnapped start), toward `offset_bearing_deg` (clockwise from north) or,
     unset, a bearing drawn uniformly from the seed (stream "estimator.init.offset"); the
-    vertical error is still drawn. State a `position_sigma_m` that covers it."""
+    vertical error is still drawn. State a `position_sigma_m` that covers it.
+    `heading_offset_deg`: likewise the prior heading exactly this far from the true one
+    (clockwise positive) instead of drawn; its stated sigma is `attitude_sigma_rad[2]`, which
+    need not cover it (a compass or an operator that is confidently wrong)."""
 
     position_sigma_m: Pos | Annotated[list[Pos], Field(min_length=3, max_length=3)] = 5.0
     velocity_sigma_mps: Pos = 0.5
@@ -423,6 +429,7 @@ class PriorSection(Section):
         0.02, 0.02, 0.05]
     horizontal_offset_m: NonNeg | None = None
     offset_bearing_deg: float | None = None
+    heading_offset_deg: Annotated[float, Field(ge=-180.0, le=180.0)] | None = None
 
     @model_validator(mode="after")
     def _offset(self):
@@ -459,8 +466,9 @@ class Estimator(_EstimatorBase):  # type: ignore[valid-type,misc]
     def _check(self):
         if self.name != "gtsam" and self.gtsam is not None:
             raise ValueError(f"gtsam: only applies to name = 'gtsam' (this is {self.name!r})")
-        if self.init != "prior" and self.prior.horizontal_offset_m is not None:
-            raise ValueError(f"prior.horizontal_offset_m: only applies with init = 'prior' (this is {self.init!r})")
+        for name in ("horizontal_offset_m", "heading_offset_deg"):
+            if self.init != "prior" and getattr(self.prior, name) is not None:
+                raise ValueError(f"prior.{name}: only applies with init = 'prior' (this is {self.init!r})")
         try:  # EstimatorConfig's own range checks (imu and init are placeholders here)
             self.config(IMU_PRESETS[DEFAULT_IMU], GpsInit(), self.max_latency_s or 0.0)
         except OrthonavError as exc:
@@ -486,7 +494,8 @@ SearchSection = component_section("SearchSection", (RelocalizerConfig, ()), doc=
 class Relocalization(Section):
     """Relocalization in the loop (matcher fix source). The localizer searches by itself
     whenever the prior's ±nσ region outgrows one crop (`matcher.localizer.relocalize`), with
-    the settings in `search`. With `enabled`, the runner also acts on the estimator's signal
+    the settings in `search`. With `enabled` (the default; `false` turns it off), the runner
+    also acts on the estimator's signal
     (`estimator.fix_timeout_s` without an accepted fix, or a horizontal 1σ above
     `estimator.max_horizontal_sigma_m`): after a fix timeout the estimator's covariance has
     outlived its last fix and may be far too small, so the prior handed to the localizer is
@@ -496,7 +505,7 @@ class Relocalization(Section):
     that was a relocalization attempt is counted in metrics.json and recorded as a
     "relocalization" event."""
 
-    enabled: bool = False
+    enabled: bool = True
     search_sigma_m: Pos = 150.0
     search: SearchSection = SearchSection()  # type: ignore[valid-type]
 

@@ -60,6 +60,10 @@ class World:
     def kind(self) -> str:
         return vehicle_spec(self.scenario.vehicle.aircraft).kind
 
+    def compass_bias_at(self, t: float) -> float:
+        """The simulated compass bias at `t` (rad; 0 without a compass): scoring only."""
+        return self.heading.bias_at(t) if self.heading is not None else 0.0
+
     def flight(self, nav_source: NavSource | None = None) -> FlightSim:
         v = self.scenario.vehicle
         return FlightSim.from_route(self.route, self.nav_map, aircraft=v.aircraft, speed_mps=v.speed_mps, wind=self.wind,
@@ -96,7 +100,10 @@ class World:
                        else float(rng_for(self.scenario.seed, "estimator.init.offset").uniform(0.0, 2.0 * math.pi)))
             position[:2] = truth.position_ned[:2] + p.horizontal_offset_m * np.array([math.cos(bearing), math.sin(bearing)])
         # attitude error: roll/pitch about the body axes, yaw about down (small angles)
-        dq = quat_from_euler(*(z[6:9] * att))
+        d_att = z[6:9] * att
+        if p.heading_offset_deg is not None:  # a confidently wrong heading: exactly this far off
+            d_att[2] = math.radians(p.heading_offset_deg)
+        dq = quat_from_euler(*d_att)
         return PriorInit(position, truth.velocity_ned + z[3:6] * p.velocity_sigma_mps,
                          quat_multiply(truth.attitude, dq), pos_sigma, p.velocity_sigma_mps, att, t=truth.t)
 
@@ -109,7 +116,7 @@ class World:
         if s.fix_source.kind == "oracle":
             o = s.fix_source.oracle
             return OracleFixSource(o.sigma_horizontal_m, o.sigma_vertical_m, o.reported_sigma_scale, s.fix_source.latency_s,
-                                   self.camera, self.nav_map, s.seed)
+                                   self.camera, self.nav_map, s.seed, sigma_yaw_rad=math.radians(o.sigma_yaw_deg))
         m = s.matcher
         opts = dict(m.options)
         if m.name == "litesam":

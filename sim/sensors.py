@@ -393,19 +393,34 @@ class BaroSensor(_ClockedSensor):
 
 @dataclass(frozen=True)
 class HeadingConfig:
-    """Heading (magnetometer/compass after declination): true yaw + constant bias + noise."""
+    """Heading (magnetometer/compass after declination): true yaw + bias + noise. The bias is
+    `bias_rad`, plus `disturbance_bias_rad` inside `disturbance_window_s` (start, end; a
+    magnetic disturbance such as flying past a power line or a steel structure)."""
 
     rate_hz: float = 10.0
     sigma_rad: float = math.radians(2.0)
     bias_rad: float = 0.0
+    disturbance_bias_rad: float = 0.0
+    disturbance_window_s: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rate_hz", positive(self.rate_hz, "heading.rate_hz", ConfigError))
         object.__setattr__(self, "sigma_rad", non_negative(self.sigma_rad, "heading.sigma_rad", ConfigError))
-        bias = finite(self.bias_rad, "heading.bias_rad", ConfigError)
-        if abs(bias) > math.pi:
-            raise ConfigError(f"heading.bias_rad: expected a bias in [-pi, pi] rad, got {bias}")
-        object.__setattr__(self, "bias_rad", bias)
+        for name in ("bias_rad", "disturbance_bias_rad"):
+            bias = finite(getattr(self, name), f"heading.{name}", ConfigError)
+            if abs(bias) > math.pi:
+                raise ConfigError(f"heading.{name}: expected a bias in [-pi, pi] rad, got {bias}")
+            object.__setattr__(self, name, bias)
+        window = tuple(float(finite(v, "heading.disturbance_window_s", ConfigError)) for v in self.disturbance_window_s)
+        if len(window) != 2 or window[1] < window[0]:
+            raise ConfigError(f"heading.disturbance_window_s: expected [start, end] with end >= start, got "
+                              f"{list(self.disturbance_window_s)}")
+        object.__setattr__(self, "disturbance_window_s", window)
+
+    def bias_at(self, t: float) -> float:
+        """The compass bias at time `t` (rad)."""
+        t0, t1 = self.disturbance_window_s
+        return self.bias_rad + (self.disturbance_bias_rad if t0 <= t < t1 else 0.0)
 
 
 class HeadingSensor(_ClockedSensor):
@@ -419,7 +434,7 @@ class HeadingSensor(_ClockedSensor):
         t = self.clock.take(truth.t)
         yaw = euler_from_quat_floats(*truth.attitude.tolist())[2]
         z = self._normals.row()[0]
-        yaw_meas = float(wrap_angle(yaw + self.config.bias_rad + z * self.config.sigma_rad))
+        yaw_meas = float(wrap_angle(yaw + self.config.bias_at(t) + z * self.config.sigma_rad))
         return trusted(HeadingSample, t=t, yaw_rad=yaw_meas, sigma_rad=self._sigma_report)
 
 

@@ -105,9 +105,10 @@ class GpsInit:
     """Wait for GPS before a denial window: initialize once `min_fixes` GpsFix span at least
     `min_span_s`. Position and velocity come from the last fix (its covariances), roll and
     pitch from aligning the mean specific force with the GPS-derived acceleration, yaw from
-    the latest HeadingSample (or, without one, the GPS course when the horizontal speed is
-    at least `min_course_speed_mps`; a fixed-wing's course differs from its heading by the
-    crab angle, hence the larger `course_yaw_sigma_rad`)."""
+    the latest HeadingSample (its sigma widened by the compass bias prior) or, without one,
+    the GPS course when the horizontal speed is at least `min_course_speed_mps` (a
+    fixed-wing's course differs from its heading by the crab angle, hence the larger
+    `course_yaw_sigma_rad`)."""
 
     min_fixes: int = 3
     min_span_s: float = 1.0
@@ -182,7 +183,16 @@ class EstimatorConfig:
     Without it thousands of averaged baro samples shrink the vertical sigma far below the
     drifting bias. The density defaults to the simulator's (nav.baro_model); the prior sigma
     must be > 0 (a real baro's turn-on offset relative to the initial height is metres; the
-    simulator's default turn-on spread is 0, so the default is a small floor)."""
+    simulator's default turn-on spread is 0, so the default is a small floor).
+    `heading_bias_sigma_rad` (rad) / `heading_bias_random_walk` (rad/sqrt(s)): the compass bias
+    state (HeadingSample = yaw + bias + noise), a random walk from a zero-mean prior of that
+    sigma. A compass near steel, motors or power lines, or poorly calibrated, is tens of degrees
+    off; without the state the estimator trusts it over GPS and the camera. The bias is observed
+    by GPS velocity in manoeuvres and by the visual yaw of fixes (`AbsoluteFix.yaw_rad`).
+    `heading_reject_widen_s`: when every HeadingSample for this long was gated out (the bias
+    changed: a disturbance, a wrong prior), the bias is widened to an unknown heading
+    (`UNKNOWN_YAW_SIGMA`) so that the compass is re-learnt instead of ignored for ever; the
+    attitude itself is not widened (0 disables)."""
 
     imu: ImuNoise
     init: PriorInit | GpsInit
@@ -200,6 +210,9 @@ class EstimatorConfig:
     min_fix_sigma_m: float = 1e-3
     baro_bias_random_walk: float = BARO_BIAS_RANDOM_WALK
     baro_bias_sigma_m: float = 0.05
+    heading_bias_sigma_rad: float = 0.35
+    heading_bias_random_walk: float = 1e-3
+    heading_reject_widen_s: float = 5.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.imu, ImuNoise):
@@ -216,10 +229,11 @@ class EstimatorConfig:
         positive(self.gravity_mps2, "gravity_mps2", EstimatorError)
         object.__setattr__(self, "earth_rate_ned", tuple(as_vector(self.earth_rate_ned, 3, "earth_rate_ned",
                                                                    EstimatorError).tolist()))
-        for name in ("max_latency_s", "max_extrapolation_s", "max_lead_s"):
+        for name in ("max_latency_s", "max_extrapolation_s", "max_lead_s", "heading_reject_widen_s"):
             non_negative(getattr(self, name), name, EstimatorError)
         for name in ("fix_timeout_s", "max_horizontal_sigma_m", "max_imu_gap_s", "max_specific_force_mps2",
-                     "max_angular_rate_rps", "min_fix_sigma_m", "baro_bias_random_walk", "baro_bias_sigma_m"):
+                     "max_angular_rate_rps", "min_fix_sigma_m", "baro_bias_random_walk", "baro_bias_sigma_m",
+                     "heading_bias_sigma_rad", "heading_bias_random_walk"):
             positive(getattr(self, name), name, EstimatorError)
 
     def bias_sigmas(self) -> tuple[float, float]:
@@ -319,3 +333,8 @@ class Estimator(ABC):
     @property
     def nis(self) -> list[NisRecord]:
         return self.log.nis
+
+    @property
+    def heading_bias(self) -> tuple[float, float]:
+        """The compass bias estimate and its 1σ (rad); (0, NaN) where it is not modelled."""
+        return 0.0, math.nan

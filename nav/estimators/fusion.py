@@ -19,6 +19,14 @@ still rejects a fix outside the widened region. Only when the fix passes does th
 take effect: the backend is restarted from its prediction at the fix time with the widened
 covariance (process noise for the drift it did not model; the barometer bias is carried over),
 then the fix is fused as usual (`widenings` lists each (t, sigma)).
+
+A fix's heading (`AbsoluteFix.yaw_rad`) is gated with its position (one NIS, dof 4). A fix whose
+heading was found without the prior's (`prior_yaw_sigma_rad` > 0: the localizer tried every
+heading) and that disagrees with the prior's heading beyond the 1-dof gate is evidence that the
+prior heading is wrong: the heading and the compass bias are widened to that 1σ in the same
+way before the joint gate. When every compass sample for `heading_reject_widen_s` was gated out,
+the compass bias alone is widened (`bias_widenings` lists the times), so a compass whose bias
+changed is re-learnt rather than ignored for ever or let to turn the estimate.
 """
 
 from __future__ import annotations
@@ -29,16 +37,34 @@ import itertools
 import math
 from abc import ABC, abstractmethod
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
 from orthonav.nav.errors import EstimatorError
 from orthonav.nav.estimators import base
-from orthonav.nav.estimators.base import Estimator, EstimatorConfig, MeasurementLog, NisRecord, PriorInit, Relocalization
+from orthonav.nav.estimators.base import (
+    Estimator,
+    EstimatorConfig,
+    MeasurementLog,
+    NisRecord,
+    PriorInit,
+    Relocalization,
+)
 from orthonav.nav.estimators.initialization import GpsAligner, InitialState, from_prior
-from orthonav.nav.estimators.measurements import Checked, Innovation, Rejected, check, gate_threshold, innovation, kind_of
-from orthonav.nav.estimators.strapdown import Mechanization, NominalState
-from orthonav.nav.messages import EstimatorStatus, NavEstimate
+from orthonav.nav.estimators.measurements import (
+    HEADING_BIAS,
+    N_AUGMENTED,
+    Checked,
+    Innovation,
+    Rejected,
+    check,
+    gate_threshold,
+    innovation,
+    kind_of,
+)
+from orthonav.nav.estimators.strapdown import ATT, Mechanization, NominalState, yaw_of
+from orthonav.nav.messages import UNKNOWN_YAW_SIGMA, EstimatorStatus, NavEstimate
 from orthonav.nav.metrics import horizontal_sigma
 from orthonav.nav.rotation import dcm_to_quat
 
@@ -83,13 +109,43 @@ class Backend(Predictor):
         s, p = self.prediction()
         return innovation(m, s, p)
 
-    def baro_bias(self) -> tuple[float, float]:
-        """Barometer bias estimate and its 1-sigma (m); NaN sigma when not modelled."""
-        return 0.0, math.nan
+    def sensor_biases(self) -> tuple[np.ndarray, np.ndarray]:
+        """(barometer m, compass rad) bias estimates and their 1σ; NaN sigmas when not modelled."""
+        return np.zeros(2), np.full(2, math.nan)
+
+    def prediction_augmented(self) -> tuple[NominalState, np.ndarray]:
+        """Nominal state and the 17x17 covariance (STATE_ORDER, then the barometer and compass
+        biases) at `self.t`."""
+        s, p = self.prediction()
+        _, sig = self.sensor_biases()
+        full = np.zeros((N_AUGMENTED, N_AUGMENTED))
+        full[:15, :15] = p
+        full[15:, 15:] = np.diag(np.nan_to_num(sig) ** 2)
+        return s, full
 
     def take_pending(self, old: Backend) -> None:
         """Adopt what `old` accepted but has not yet put into its estimate (a restart at the
         same time and nominal state); nothing to adopt by default."""
+
+
+@dataclass(frozen=True)
+class Widening:
+    """How a restart widens the covariance: the horizontal position (2x2 m² to add, None: not),
+    the heading (rad² about down) and the compass bias (rad²)."""
+
+    position: np.ndarray | None = None
+    yaw_var: float = 0.0
+    bias_var: float = 0.0
+    yaw_to: float | None = None  # with yaw_var: turn the nominal heading to this (rad) first
+
+    @property
+    def any(self) -> bool:
+        return self.position is not None or self.yaw_var > 0 or self.bias_var > 0
+
+    def describe(self, m: Checked) -> str:
+        parts = ([f"covariance widened to {m.prior_sigma:.0f} m"] if self.position is not None else []) + \
+                ([f"heading widened to {math.degrees(m.prior_yaw_sigma):.0f} deg"] if self.yaw_var > 0 else [])
+        return f" ({', '.join(parts)})" if parts else ""
 
 
 class FusionEstimator(Estimator):
@@ -118,6 +174,9 @@ class FusionEstimator(Estimator):
         self._last_good: tuple[NominalState, np.ndarray] | None = None
         self._aligner = GpsAligner(config.init, config) if not isinstance(config.init, PriorInit) else None
         self.widenings: list[tuple[float, float]] = []  # (t, horizontal 1σ) of relocalization restarts
+        self.heading_widenings: list[tuple[float, float]] = []  # (t, heading 1σ) of heading restarts
+        self.bias_widenings: list[float] = []  # times the compass bias was widened after persistent rejection
+        self._heading_rejected_since: float | None = None  # first of the current run of gated compass samples
         if isinstance(config.init, PriorInit) and config.init.t is not None:
             self._start(from_prior(config.init, config.init.t, config))
 
@@ -148,7 +207,19 @@ class FusionEstimator(Estimator):
     def baro_bias(self) -> tuple[float, float]:
         """The barometer bias estimate and 1-sigma (m) at the fused horizon (it is not part of
         NavEstimate, whose covariance stays 15x15 in STATE_ORDER); (0, NaN) before init."""
-        return self._backend.baro_bias() if self._backend is not None else (0.0, math.nan)
+        return self._sensor_bias(0)
+
+    @property
+    def heading_bias(self) -> tuple[float, float]:
+        """The compass bias estimate and 1-sigma (rad) at the fused horizon (compass = yaw +
+        bias + noise); (0, NaN) before init."""
+        return self._sensor_bias(1)
+
+    def _sensor_bias(self, i: int) -> tuple[float, float]:
+        if self._backend is None:
+            return 0.0, math.nan
+        means, sigmas = self._backend.sensor_biases()
+        return float(means[i]), float(sigmas[i])
 
     def push(self, measurement) -> bool:
         t = _safe_time(measurement)
@@ -300,11 +371,11 @@ class FusionEstimator(Estimator):
             else:
                 self.log.reject(m.t, m.kind, base.NOT_INITIALIZED, f"{m.kind} at t={m.t:.3f} arrived before initialization")
             return
-        delta = None
+        widening = Widening()
         try:
             inn = self._backend.innovation(m)
-            if m.prior_sigma > 0:
-                inn, delta = self._widened(inn, m.prior_sigma)
+            if m.prior_sigma > 0 or m.prior_yaw_sigma > 0:
+                inn, widening = self._widened(inn, m)
         except Rejected as r:
             self.log.reject(m.t, m.kind, r.code, r.message)
             return
@@ -313,46 +384,93 @@ class FusionEstimator(Estimator):
             return
         threshold = gate_threshold(self.cfg.gate.probability, inn.dof)
         if not inn.nis <= threshold:
-            widened = f" (covariance widened to {m.prior_sigma:.0f} m)" if delta is not None else ""
             self.log.reject(m.t, m.kind, base.GATE, f"{m.kind} at t={m.t:.3f}: NIS {inn.nis:.1f} above the "
                                                     f"{self.cfg.gate.probability} gate {threshold:.1f} (dof {inn.dof})"
-                                                    + widened)
+                                                    + widening.describe(m))
+            if m.kind == "heading":
+                self._heading_gated(m)
             return
         try:
-            if delta is not None:
-                self._restart_widened(delta)
-                self.widenings.append((m.t, m.prior_sigma))
+            if widening.any:
+                self._restart_widened(widening)
+                if widening.position is not None:
+                    self.widenings.append((m.t, m.prior_sigma))
+                if widening.yaw_var > 0:
+                    self.heading_widenings.append((m.t, m.prior_yaw_sigma))
                 inn = self._backend.innovation(m)
             self._backend.fuse(m, inn)
         except Exception as exc:
             self._fail(exc)
             return
+        if m.kind == "heading":
+            self._heading_rejected_since = None
         self.log.accept(m.kind)
         if m.kind in ("fix", "gps"):
             self.log.nis.append(NisRecord(m.t, m.kind, inn.nis, inn.dof))
             self._last_fix_t = max(self._last_fix_t, m.t)
 
-    def _widened(self, inn: Innovation, sigma: float) -> tuple[Innovation, np.ndarray | None]:
-        """The fix's innovation against the prediction with the horizontal position covariance
-        widened to `sigma` (and the 2x2 widening), or unchanged when it is already that wide."""
-        _, p = self._backend.prediction()
-        delta = horizontal_widening(p[:2, :2], sigma)
-        if delta is None:
-            return inn, None
+    def _widened(self, inn: Innovation, m: Checked) -> tuple[Innovation, Widening]:
+        """The fix's innovation against the prediction widened as the fix asks: the horizontal
+        position covariance to `m.prior_sigma` (when it is smaller), the heading and the compass
+        bias to `m.prior_yaw_sigma` (only when the fix's heading fails the 1-dof gate as it is)."""
+        _, p = self._backend.prediction_augmented()
+        position = horizontal_widening(p[:2, :2], m.prior_sigma) if m.prior_sigma > 0 else None
+        yaw_var = 0.0
+        if m.has_yaw and m.prior_yaw_sigma > 0:
+            row = inn.dof - 1
+            if inn.y[row] ** 2 / inn.s[row, row] > gate_threshold(self.cfg.gate.probability, 1):
+                yaw_var = max(m.prior_yaw_sigma**2 - float(inn.s[row, row] - inn.r[row, row]), 0.0)
+        widening = Widening(position, yaw_var, max(m.prior_yaw_sigma**2 - p[HEADING_BIAS, HEADING_BIAS], 0.0)
+                            if yaw_var > 0 else 0.0, float(m.z[3]) if yaw_var > 0 else None)
+        if not widening.any:
+            return inn, widening
         s = inn.s.copy()
-        s[:2, :2] += delta
-        return dataclasses.replace(inn, s=s, nis=float(inn.y @ np.linalg.solve(s, inn.y))), delta
+        if position is not None:
+            s[:2, :2] += position
+        if yaw_var > 0:
+            s[inn.dof - 1, inn.dof - 1] += yaw_var
+        return dataclasses.replace(inn, s=s, nis=float(inn.y @ np.linalg.solve(s, inn.y))), widening
 
-    def _restart_widened(self, delta: np.ndarray) -> None:
-        """A new backend at the current one's time and prediction, horizontal position
-        covariance widened by `delta` (m²), barometer bias carried over."""
+    def _heading_gated(self, m: Checked) -> None:
+        """A compass sample failed the gate: after `heading_reject_widen_s` of nothing but
+        failures, widen the compass bias to an unknown heading (and take this sample)."""
+        if self._heading_rejected_since is None:
+            self._heading_rejected_since = m.t
+        window = self.cfg.heading_reject_widen_s
+        if window <= 0 or m.t - self._heading_rejected_since < window:
+            return
+        _, p = self._backend.prediction_augmented()
+        try:
+            self._restart_widened(Widening(bias_var=max(UNKNOWN_YAW_SIGMA**2 - p[HEADING_BIAS, HEADING_BIAS], 0.0)))
+            self._backend.fuse(m, self._backend.innovation(m))
+        except Exception as exc:
+            self._fail(exc)
+            return
+        self.bias_widenings.append(m.t)
+        self._heading_rejected_since = None
+
+    def _restart_widened(self, widening: Widening) -> None:
+        """A new backend at the current one's time and prediction with the covariance widened
+        (horizontal position by a 2x2 m², heading by rad² about down, the compass bias by
+        rad²), the sensor biases carried over."""
         b = self._backend
         s, p = b.prediction()
         p = 0.5 * (p + p.T)
-        p[:2, :2] += delta
-        bias, bias_sigma = b.baro_bias()
-        init = InitialState(b.t, s.copy(), p, bias, bias_sigma if math.isfinite(bias_sigma) else None)
-        self._backend = self._make_backend(init)
+        if widening.position is not None:
+            p[:2, :2] += widening.position
+        p[ATT.stop - 1, ATT.stop - 1] += widening.yaw_var  # about down
+        if widening.yaw_to is not None:
+            # The heading was wrong by far more than a linearization can turn in one step: start
+            # from the fix's, and let the velocity, integrated along the wrong heading, be unknown
+            # up to the horizontal speed (the fixes that follow pin it down again).
+            d = math.remainder(widening.yaw_to - yaw_of(s.c_nb), 2 * math.pi)
+            c, sn = math.cos(d), math.sin(d)
+            s.c_nb = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]]) @ s.c_nb
+            p[3:5, 3:5] += np.eye(2) * float(s.v[0] ** 2 + s.v[1] ** 2)
+        means, sigmas = b.sensor_biases()
+        sigmas = np.where(np.isfinite(sigmas), sigmas, [self.cfg.baro_bias_sigma_m, self.cfg.heading_bias_sigma_rad])
+        sigmas[1] = math.sqrt(sigmas[1] ** 2 + widening.bias_var)
+        self._backend = self._make_backend(InitialState(b.t, s.copy(), p, means, sigmas))
         self._backend.take_pending(b)
         self._head, self._head_version = None, -1
 

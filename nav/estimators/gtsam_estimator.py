@@ -1,11 +1,13 @@
 """The default estimator: a GTSAM factor graph with IMU preintegration.
 
-Keyframes (X pose, V velocity, B IMU bias, Z barometer bias) are linked by CombinedImuFactor
-and, for Z, a random-walk BetweenFactor (EstimatorConfig.baro_bias_*); one is inserted at
+Keyframes (X pose, V velocity, B IMU bias, Z barometer bias, H compass bias) are linked by
+CombinedImuFactor and, for Z and H, random-walk BetweenFactors (EstimatorConfig.baro_bias_*,
+heading_bias_*); one is inserted at
 the capture time of every accepted absolute fix (GPSFactor on the nav-frame position, its own
-covariance, under the robust kernel; a GpsFix adds a velocity prior) and at least every
+covariance, under the robust kernel; a GpsFix adds a velocity prior, a fix with a heading a
+yaw factor on the pose) and at least every
 `keyframe_interval_s`. Baro and heading samples are gated one by one against the IMU
-prediction and enter at the next keyframe as one altitude / one yaw factor: the
+prediction and enter at the next keyframe as one altitude / one compass factor (yaw + H): the
 information-weighted mean innovation added to the keyframe's predicted value (each sample's
 innovation is taken against the prediction at its own time, so the IMU carries it to the
 keyframe; the transport error is the prediction error over < 1 s, far below baro noise).
@@ -13,23 +15,23 @@ keyframe; the transport error is the prediction error over < 1 s, far below baro
 The solver is iSAM2 with QR factorization (gtsam 4.3's Cholesky path rejects well-posed IMU
 problems with small bias random walks; see shared/reference/packages.md), either on the whole
 graph or inside an IncrementalFixedLagSmoother (bounded cost; the default). Covariances are
-iSAM2 joint marginals of (X, V, B, Z), mapped from GTSAM's body-frame Pose3 tangent to the NED
+iSAM2 joint marginals of (X, V, B, Z, H), mapped from GTSAM's body-frame Pose3 tangent to the NED
 STATE_ORDER (`gtsam_factors.cov_to_ned`). Between keyframes the state is `pim.predict` from
 the last optimized keyframe and its covariance the keyframe marginal pushed through the
 linearized CombinedImuFactor: P_j = A_j^-1 (A_i P_i A_i' + I) A_j^-T with the factor's
-whitened Jacobians A_i (keyframe) and A_j (predicted state); the baro bias is carried along
-(`predict_augmented`) for gating baro samples, and reported by `GtsamEstimator.baro_bias`.
+whitened Jacobians A_i (keyframe) and A_j (predicted state); the sensor biases are carried
+along (`predict_augmented`) for gating baro and compass samples.
 """
 
 from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X, Z
+from gtsam.symbol_shorthand import B, H, V, X, Z
 
 from orthonav.nav.errors import EstimatorError
 from orthonav.nav.estimators.base import EstimatorConfig
@@ -44,7 +46,7 @@ from orthonav.nav.estimators.gtsam_factors import (
     robust,
 )
 from orthonav.nav.estimators.initialization import InitialState
-from orthonav.nav.estimators.measurements import BARO_BIAS, Checked, Innovation, innovation
+from orthonav.nav.estimators.measurements import BARO_BIAS, N_AUGMENTED, Checked, Innovation, innovation
 from orthonav.nav.estimators.strapdown import NominalState, yaw_of
 from orthonav.nav.validate import non_negative, positive
 
@@ -104,8 +106,8 @@ class Keyframe:
     pose: gtsam.Pose3
     vel: np.ndarray
     bias: gtsam.imuBias.ConstantBias
-    cov: np.ndarray  # joint marginal of (X, V, B, Z) in GTSAM tangent order (16x16)
-    baro_bias: float = 0.0
+    cov: np.ndarray  # joint marginal of (X, V, B, Z, H) in GTSAM tangent order (17x17)
+    sensor_biases: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (barometer m, compass rad)
     _values: gtsam.Values | None = None
 
     def prediction_values(self) -> gtsam.Values:
@@ -122,15 +124,16 @@ class Keyframe:
 
 def predict(kf: Keyframe, pim: gtsam.PreintegratedCombinedMeasurements) -> tuple[NominalState, np.ndarray]:
     """State and 15x15 NED covariance at the end of `pim`, from keyframe `kf`."""
-    s, p = predict_augmented(kf, pim, 0.0)
+    s, p = predict_augmented(kf, pim, np.zeros(2))
     return s, p[:BARO_BIAS, :BARO_BIAS]
 
 
 def predict_augmented(kf: Keyframe, pim: gtsam.PreintegratedCombinedMeasurements,
-                      baro_random_walk: float) -> tuple[NominalState, np.ndarray]:
-    """State and 16x16 NED covariance (STATE_ORDER + barometer bias) at the end of `pim`. The
-    bias is a random walk, its cross-covariance carried by the IMU factor's linear map
-    Phi = A_j^-1 A_i (the bias itself does not enter the IMU factor)."""
+                      random_walks: np.ndarray) -> tuple[NominalState, np.ndarray]:
+    """State and 17x17 NED covariance (STATE_ORDER + barometer and compass biases) at the end
+    of `pim`. The biases are random walks (`random_walks`: their densities), their
+    cross-covariance carried by the IMU factor's linear map Phi = A_j^-1 A_i (they do not
+    enter the IMU factor)."""
     n = BARO_BIAS
     if pim.deltaTij() <= 0.0:
         return nominal(kf.pose, kf.vel, kf.bias), cov_to_ned(kf.cov, kf.pose.rotation().matrix())
@@ -142,10 +145,11 @@ def predict_augmented(kf: Keyframe, pim: gtsam.PreintegratedCombinedMeasurements
     a, _ = factor.linearize(values).jacobian()
     a_i, a_j_inv = a[:, _COLS_I], np.linalg.inv(a[:, _COLS_J])
     phi = a_j_inv @ a_i
-    p_j = np.empty((n + 1, n + 1))
+    p_j = np.empty((N_AUGMENTED, N_AUGMENTED))
     p_j[:n, :n] = a_j_inv @ (a_i @ kf.cov[:n, :n] @ a_i.T + np.eye(n)) @ a_j_inv.T
-    p_j[:n, n] = p_j[n, :n] = phi @ kf.cov[:n, n]
-    p_j[n, n] = kf.cov[n, n] + baro_random_walk**2 * pim.deltaTij()
+    p_j[:n, n:] = phi @ kf.cov[:n, n:]
+    p_j[n:, :n] = p_j[:n, n:].T
+    p_j[n:, n:] = kf.cov[n:, n:] + np.diag(np.asarray(random_walks, float) ** 2 * pim.deltaTij())
     return nominal(nav.pose(), nav.velocity(), kf.bias), cov_to_ned(p_j, nav.pose().rotation().matrix())
 
 
@@ -183,6 +187,7 @@ class GtsamBackend(Backend):
         self.version = 0
         self.update_seconds: list[float] = []  # wall time of each keyframe update (benchmarks)
         self._aux: dict[str, list[tuple[float, float, float]]] = {"baro": [], "heading": []}  # (y, r, t)
+        self._walks = np.array([cfg.baro_bias_random_walk, cfg.heading_bias_random_walk])
         s = init.state
         pose = gtsam.Pose3(gtsam.Rot3(s.c_nb), s.p)
         bias = gtsam.imuBias.ConstantBias(s.ba, s.bg)
@@ -195,10 +200,10 @@ class GtsamBackend(Backend):
         values.insert(X(0), pose)
         values.insert(V(0), s.v)
         values.insert(B(0), bias)
-        baro_sigma = init.baro_sigma(cfg.baro_bias_sigma_m)
-        baro0 = np.array([float(init.baro_bias)])
-        graph.add(gtsam.PriorFactorVector(Z(0), baro0, gtsam.noiseModel.Isotropic.Sigma(1, baro_sigma)))
-        values.insert(Z(0), baro0)
+        means, sigmas = init.bias_prior(cfg)
+        for key, mean, sigma in zip((Z(0), H(0)), means, sigmas):
+            graph.add(gtsam.PriorFactorVector(key, np.array([mean]), gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))))
+            values.insert(key, np.array([mean]))
         self.t = init.t
         self._update(graph, values, 0, init.t)
         self._kf = self._read(0, init.t)
@@ -222,12 +227,15 @@ class GtsamBackend(Backend):
     def keyframes(self) -> int:
         return self._kf.index + 1
 
-    def innovation(self, m: Checked) -> Innovation:
-        s, p = predict_augmented(self._kf, self.pim, self.cfg.baro_bias_random_walk)
-        return innovation(m, s, p, self._kf.baro_bias)
+    def prediction_augmented(self) -> tuple[NominalState, np.ndarray]:
+        return predict_augmented(self._kf, self.pim, self._walks)
 
-    def baro_bias(self) -> tuple[float, float]:
-        return self._kf.baro_bias, float(np.sqrt(self._kf.cov[BARO_BIAS, BARO_BIAS]))
+    def innovation(self, m: Checked) -> Innovation:
+        s, p = self.prediction_augmented()
+        return innovation(m, s, p, (float(self._kf.sensor_biases[0]), float(self._kf.sensor_biases[1])))
+
+    def sensor_biases(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._kf.sensor_biases.copy(), np.sqrt(np.diag(self._kf.cov)[BARO_BIAS:])
 
     def take_pending(self, old: Backend) -> None:
         """Baro and heading samples gated since `old`'s last keyframe (innovations against the
@@ -248,6 +256,9 @@ class GtsamBackend(Backend):
         if m.kind == "gps":
             factors.append(gtsam.PriorFactorVector(V(k), m.z[3:], robust(gtsam.noiseModel.Gaussian.Covariance(
                 m.r[3:, 3:]), g.kernel, g.kernel_k)))
+        elif m.has_yaw:
+            noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(np.sqrt(m.r[3, 3]))), g.kernel, g.kernel_k)
+            factors.append(heading_factor(X(k), float(m.z[3]), noise))
         self._commit(factors)
 
     # -- internals
@@ -268,9 +279,10 @@ class GtsamBackend(Backend):
             values.insert(X(k), nav.pose())
             values.insert(V(k), nav.velocity())
             values.insert(B(k), kf.bias)
-            walk = gtsam.noiseModel.Isotropic.Sigma(1, self.cfg.baro_bias_random_walk * np.sqrt(self.t - kf.t))
-            graph.add(gtsam.BetweenFactorVector(Z(kf.index), Z(k), np.zeros(1), walk))
-            values.insert(Z(k), np.array([kf.baro_bias]))
+            for key, walk, mean in zip((Z, H), self._walks, kf.sensor_biases):
+                noise = gtsam.noiseModel.Isotropic.Sigma(1, float(walk * np.sqrt(self.t - kf.t)))
+                graph.add(gtsam.BetweenFactorVector(key(kf.index), key(k), np.zeros(1), noise))
+                values.insert(key(k), np.array([mean]))
             pose, vel, t_key = nav.pose(), nav.velocity(), self.t
         else:
             pose, vel, t_key = self._kf.pose, self._kf.vel, self._kf.t
@@ -301,17 +313,18 @@ class GtsamBackend(Backend):
             noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(np.sqrt(1.0 / info))), g.kernel, g.kernel_k)
             if kind == "baro":
                 lead = max(t_key - float(np.sum(ts / r) / info), 0.0)
-                target = float(-pose.translation()[2]) + float(vel[2]) * lead + self._kf.baro_bias + mean
+                target = float(-pose.translation()[2]) + float(vel[2]) * lead + self._kf.sensor_biases[0] + mean
                 graph.add(altitude_factor(X(k), V(k), Z(k), target, lead, noise))
             else:  # yaw drifts by the gyro-bias error over < 1 s: negligible against compass noise
-                graph.add(heading_factor(X(k), yaw_of(pose.rotation().matrix()) + mean, noise))
+                target = yaw_of(pose.rotation().matrix()) + self._kf.sensor_biases[1] + mean
+                graph.add(heading_factor(X(k), target, noise, bias_key=H(k)))
             samples.clear()
 
     def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int | None, t: float) -> None:
         if self._fls is not None:
             stamps = gtsam.FixedLagSmootherKeyTimestampMap()
             if k is not None:
-                for key in (X(k), V(k), B(k), Z(k)):
+                for key in (X(k), V(k), B(k), Z(k), H(k)):
                     stamps.insert((key, t))
             self._fls.update(graph, values, stamps)
             for _ in range(self.gcfg.extra_updates):
@@ -326,17 +339,17 @@ class GtsamBackend(Backend):
         pose = solver.calculateEstimatePose3(X(k))
         vel = np.asarray(solver.calculateEstimateVector(V(k)), float)
         bias = solver.calculateEstimateConstantBias(B(k))
-        baro_bias = float(np.asarray(solver.calculateEstimateVector(Z(k)), float)[0])
+        biases = np.array([float(np.asarray(solver.calculateEstimateVector(key(k)), float)[0]) for key in (Z, H)])
         isam = self._fls.getISAM2() if self._fls is not None else self._isam
-        keys = [X(k), V(k), B(k), Z(k)]
+        keys = [X(k), V(k), B(k), Z(k), H(k)]
         joint = isam.jointMarginalCovariance(keys)
-        dims = (6, 3, 6, 1)
+        dims = (6, 3, 6, 1, 1)
         offs = np.cumsum((0,) + dims)
-        cov = np.zeros((16, 16))
+        cov = np.zeros((N_AUGMENTED, N_AUGMENTED))
         for a, ka in enumerate(keys):
             for b, kb in enumerate(keys):
                 cov[offs[a]:offs[a + 1], offs[b]:offs[b + 1]] = joint.at(ka, kb)
-        return Keyframe(k, t, pose, vel, bias, 0.5 * (cov + cov.T), baro_bias=baro_bias)
+        return Keyframe(k, t, pose, vel, bias, 0.5 * (cov + cov.T), sensor_biases=biases)
 
 
 class GtsamEstimator(FusionEstimator):

@@ -99,9 +99,10 @@ def altitude_factor(key_x: int, key_v: int, key_b: int, target: float, lead_s: f
     return gtsam.CustomFactor(noise, [key_x, key_v, key_b], error)
 
 
-def heading_factor(key: int, yaw_rad: float, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
-    """Yaw of the body x-axis of pose `key`. A yaw-only residual (not a Rot3 prior with loose
-    roll/pitch, which mixes axes away from level flight)."""
+def heading_factor(key: int, yaw_rad: float, noise: gtsam.noiseModel.Base, bias_key: int | None = None) -> gtsam.CustomFactor:
+    """Yaw of the body x-axis of pose `key` (+ the compass bias at `bias_key`, a 1-vector,
+    when given: a compass reading; without: a heading free of it, the camera's). A yaw-only
+    residual (not a Rot3 prior with loose roll/pitch, which mixes axes away from level flight)."""
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         pose = values.atPose3(this.keys()[0])
@@ -110,7 +111,11 @@ def heading_factor(key: int, yaw_rad: float, noise: gtsam.noiseModel.Base) -> gt
             jac = np.zeros((1, 6))
             jac[0, 0:3] = heading_jacobian(r) @ r
             jacobians[0] = jac
+            if bias_key is not None:
+                jacobians[1] = np.ones((1, 1))
         e = yaw_of(r) - yaw_rad
+        if bias_key is not None:
+            e += float(values.atVector(this.keys()[1])[0])
         return np.array([math.remainder(e, 2.0 * math.pi)])
 
-    return gtsam.CustomFactor(noise, [key], error)
+    return gtsam.CustomFactor(noise, [key] if bias_key is None else [key, bias_key], error)

@@ -6,7 +6,7 @@ every estimator starts from, so GTSAM and the EKF begin from the same numbers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -19,18 +19,22 @@ from orthonav.nav.rotation import quat_from_euler, quat_to_dcm
 
 @dataclass
 class InitialState:
-    """Time, nominal state, 15x15 covariance (STATE_ORDER) and the barometer bias to start
-    from (its sigma None: EstimatorConfig.baro_bias_sigma_m; a restart carries both over)."""
+    """Time, nominal state, 15x15 covariance (STATE_ORDER) and the sensor biases to start from:
+    (barometer m, compass rad), their sigmas None for the configured priors
+    (EstimatorConfig.baro_bias_sigma_m, heading_bias_sigma_rad); a restart carries both over."""
 
     t: float
     state: NominalState
     cov: np.ndarray
-    baro_bias: float = 0.0
-    baro_bias_sigma_m: float | None = None
+    sensor_biases: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    sensor_bias_sigmas: np.ndarray | None = None
 
-    def baro_sigma(self, default_m: float) -> float:
-        """The barometer bias prior 1σ: the carried-over one, else `default_m`."""
-        return self.baro_bias_sigma_m if self.baro_bias_sigma_m is not None else default_m
+    def bias_prior(self, cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
+        """The (barometer, compass) bias prior: means and 1σ."""
+        sigmas = self.sensor_bias_sigmas
+        if sigmas is None:
+            sigmas = np.array([cfg.baro_bias_sigma_m, cfg.heading_bias_sigma_rad])
+        return np.asarray(self.sensor_biases, float).copy(), np.asarray(sigmas, float).copy()
 
 
 def _rz(yaw: float) -> np.ndarray:
@@ -120,8 +124,9 @@ class GpsAligner:
         first, last = self.fixes[0], self.fixes[-1]
         vel = last.z[3:]
         cov = np.zeros((15, 15))
-        if self.heading is not None:
-            yaw, yaw_sigma = float(self.heading.z[0]), float(np.sqrt(self.heading.r[0, 0]))
+        if self.heading is not None:  # the compass: its noise and its bias prior (zero mean)
+            yaw = float(self.heading.z[0])
+            yaw_sigma = float(np.hypot(np.sqrt(self.heading.r[0, 0]), self.cfg.heading_bias_sigma_rad))
         elif np.hypot(vel[0], vel[1]) >= p.min_course_speed_mps:
             yaw, yaw_sigma = float(np.arctan2(vel[1], vel[0])), p.course_yaw_sigma_rad
         else:

@@ -39,10 +39,16 @@ class Checked:
 
     kind: str
     t: float
-    z: np.ndarray  # fix/gps: position (+velocity); baro: [height]; heading: [yaw]; imu: [f, w]
+    z: np.ndarray  # fix: position (+yaw); gps: position + velocity; baro: [height]; heading: [yaw]; imu: [f, w]
     r: np.ndarray  # measurement covariance (imu: unused, shape (0, 0))
     dt: float = 0.0  # imu only
     prior_sigma: float = 0.0  # fix only: AbsoluteFix.prior_sigma_m (widen before gating; 0: no)
+    prior_yaw_sigma: float = 0.0  # fix only: AbsoluteFix.prior_yaw_sigma_rad (0: no heading widening)
+
+    @property
+    def has_yaw(self) -> bool:
+        """A fix that carries the camera's heading (z[3])."""
+        return self.kind == "fix" and self.z.shape[0] == 4
 
 
 @dataclass(frozen=True)
@@ -124,6 +130,14 @@ def _check_imu(m, t: float, cfg: EstimatorConfig) -> Checked:
     return Checked("imu", t, z, _NO_COV, dt)
 
 
+def _optional_scalar(m, name: str) -> float:
+    """A non-negative AbsoluteFix field that older objects may lack (0 when absent)."""
+    value = float(_array(m, name, ())) if hasattr(m, name) else 0.0
+    if value < 0:
+        raise Rejected(INVALID, f"{type(m).__name__}.{name}: expected >= 0, got {value}")
+    return value
+
+
 def check(m, cfg: EstimatorConfig) -> Checked:
     """Validate a measurement for fusion or raise `Rejected` with a reason code."""
     kind = kind_of(m)
@@ -134,11 +148,14 @@ def check(m, cfg: EstimatorConfig) -> Checked:
         t_arrival = _time(m, "t_arrival")
         if t_arrival < t:
             raise Rejected(INVALID, f"AbsoluteFix.t_arrival ({t_arrival}) is before its capture time t ({t})")
-        prior_sigma = float(_array(m, "prior_sigma_m", ())) if hasattr(m, "prior_sigma_m") else 0.0
-        if prior_sigma < 0:
-            raise Rejected(INVALID, f"AbsoluteFix.prior_sigma_m: expected >= 0, got {prior_sigma}")
-        return Checked(kind, t, _array(m, "position_ned", (3,)), _covariance(m, "cov_position", 3, cfg.min_fix_sigma_m),
-                       prior_sigma=prior_sigma)
+        prior_sigma, yaw_sigma, prior_yaw_sigma = (_optional_scalar(m, name) for name in
+                                                   ("prior_sigma_m", "yaw_sigma_rad", "prior_yaw_sigma_rad"))
+        z, r = _array(m, "position_ned", (3,)), _covariance(m, "cov_position", 3, cfg.min_fix_sigma_m)
+        if yaw_sigma > 0:
+            z = np.append(z, wrap_angle(float(_array(m, "yaw_rad", ()))))
+            r = np.pad(r, ((0, 1), (0, 1)))
+            r[3, 3] = yaw_sigma**2
+        return Checked(kind, t, z, r, prior_sigma=prior_sigma, prior_yaw_sigma=prior_yaw_sigma)
     if kind == "gps":
         z = np.concatenate([_array(m, "position_ned", (3,)), _array(m, "velocity_ned", (3,))])
         r = np.zeros((6, 6))
@@ -162,10 +179,11 @@ def heading_jacobian(c_nb: np.ndarray) -> np.ndarray:
     return np.array([-c_nb[0, 0] * c_nb[2, 0] / d, -c_nb[1, 0] * c_nb[2, 0] / d, 1.0])
 
 
-def predicted_value(kind: str, s: NominalState) -> np.ndarray:
-    """What the measurement of `kind` would read in state `s`."""
+def predicted_value(kind: str, s: NominalState, dim: int = 3) -> np.ndarray:
+    """What the measurement of `kind` (of `dim` values) would read in state `s`; compass
+    bias excluded (see `innovation`)."""
     if kind == "fix":
-        return s.p.copy()
+        return s.p.copy() if dim == 3 else np.append(s.p, yaw_of(s.c_nb))
     if kind == "gps":
         return np.concatenate([s.p, s.v])
     if kind == "baro":
@@ -173,31 +191,42 @@ def predicted_value(kind: str, s: NominalState) -> np.ndarray:
     return np.array([yaw_of(s.c_nb)])
 
 
-BARO_BIAS = 15  # index of the barometer bias in an augmented (16-state) covariance
+# Indices of the sensor biases in the augmented (17-state) covariance: STATE_ORDER, then the
+# barometer bias (m), then the compass bias (rad).
+BARO_BIAS = 15
+HEADING_BIAS = 16
+N_AUGMENTED = 17
 
 
-def innovation(m: Checked, s: NominalState, p: np.ndarray, baro_bias: float = 0.0) -> Innovation:
+def innovation(m: Checked, s: NominalState, p: np.ndarray, biases: tuple[float, float] = (0.0, 0.0)) -> Innovation:
     """Residual z - h(s), Jacobian H (dim x n), R, S = H P H' + R and NIS.
 
-    `p` is the 15x15 STATE_ORDER covariance, or 16x16 with the barometer bias appended
-    (`BARO_BIAS`); then a baro reads -down + `baro_bias` and H has a 1 in the bias column."""
+    `p` is the 15x15 STATE_ORDER covariance or the augmented 17x17 one; with the latter a baro
+    reads -down + the barometer bias and a compass yaw + the compass bias (`biases`), with a 1
+    in the bias column of H. A fix's heading (`Checked.has_yaw`) is the true yaw: no bias."""
     dim = m.z.shape[0]
     h = np.zeros((dim, p.shape[0]))
-    y = m.z - predicted_value(m.kind, s)
+    y = m.z - predicted_value(m.kind, s, dim)
+    augmented = p.shape[0] >= N_AUGMENTED
     if m.kind in ("fix", "gps"):
         h[0:3, POS] = np.eye(3)
         if m.kind == "gps":
             h[3:6, VEL] = np.eye(3)
     elif m.kind == "baro":
         h[0, 2] = -1.0
-        if p.shape[0] > BARO_BIAS:
+        if augmented:
             h[0, BARO_BIAS] = 1.0
-            y = y - baro_bias
+            y = y - biases[0]
     else:
+        if augmented:
+            h[0, HEADING_BIAS] = 1.0
+            y = y - biases[1]
+    if m.kind == "heading" or m.has_yaw:
+        row = dim - 1
         if abs(s.c_nb[2, 0]) > np.sin(np.radians(85.0)):
-            raise Rejected(GEOMETRY, f"HeadingSample at t={m.t}: heading is undefined at pitch beyond 85 deg")
-        h[0, ATT] = heading_jacobian(s.c_nb)
-        y = np.array([float(wrap_angle(y[0]))])
+            raise Rejected(GEOMETRY, f"{m.kind} at t={m.t}: heading is undefined at pitch beyond 85 deg")
+        h[row, ATT] = heading_jacobian(s.c_nb)
+        y[row] = float(wrap_angle(y[row]))
     s_mat = h @ p @ h.T + m.r
     nis = float(y @ np.linalg.solve(s_mat, y))
     return Innovation(m.kind, m.t, y, h, m.r, s_mat, nis)

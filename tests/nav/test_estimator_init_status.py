@@ -23,8 +23,9 @@ def test_gps_initialization_then_denial(name, heading):
     meas = gps_fixes(flight, np.arange(0.2, 30.0, 0.2), 2.0, 0.1, rng)  # GPS until t = 30 s, then denied
     if heading:
         meas += heading_samples(flight, np.arange(0.1, 60.0, 0.1), 0.05, rng)
+    # The compass stated as calibrated (bias prior 0.3 deg): its yaw is then absolute.
     cfg = EstimatorConfig(imu=noise, init=GpsInit(), max_latency_s=0.1, fix_timeout_s=10.0,
-                          max_horizontal_sigma_m=30.0)
+                          max_horizontal_sigma_m=30.0, heading_bias_sigma_rad=0.005)
     est = ESTIMATORS[name](cfg)
     r = run(est, imu, meas, flight, 100)
     assert r.status[0] == EstimatorStatus.FAILED and "not initialized" in r.estimates[0].reason
