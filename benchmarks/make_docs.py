@@ -56,6 +56,10 @@ TARGETS = {
     "closed_loop_rtf_min": 1.5,  # the whole loop with LiteSAM in it
     "flight_rmse_h_max_m": {"fixedwing_denied_10min": 2.0, "appearance_shift": 5.0},  # with LiteSAM
     "flight_converged_max_s": {"kidnapped": 60.0},  # with LiteSAM: converged_at_s of a kidnapped start
+    # with LiteSAM: (figure, limit m) of the compass-fault flights, and the compass bias error
+    # BIAS_SETTLE_S after the denial starts
+    "heading_flight_max_m": {"heading_fault": ("rmse_h_m", 3.0), "heading_disturbance": ("max_err_h_m", 5.0)},
+    "heading_bias_max_deg": 2.0,
     "matcher_ms_max": 250.0,  # litesam-opt, bf16, 384 x 384, and faster than aliked-lightglue there
     "matcher_size": 384,
     "avl_hit30_min": {"easy": 0.92, "moderate": 0.88, "hard": 0.77},  # litesam (the paper's Table 4, rounded)
@@ -398,10 +402,28 @@ def flight_label(f: Rec) -> str:
     return matcher + size + (f", effects {over['camera.effects']}" if "camera.effects" in over else "")
 
 
+def heading_target(f: Rec) -> tuple[str, bool] | None:
+    """(target text, met) of a compass-fault flight: its error figure, the run completed (no
+    off_map / lost), and for heading_fault the compass bias learnt in time."""
+    if f["scenario"] not in TARGETS["heading_flight_max_m"]:
+        return None
+    key, limit = TARGETS["heading_flight_max_m"][f["scenario"]]
+    label = "RMSE_h" if key == "rmse_h_m" else "max error"
+    ok = f.num(key) <= limit and f["status"] == "completed"
+    text = f"{label} ≤ {limit:g} m, completed"
+    if f["scenario"] == "heading_fault":
+        bias = f.sub("heading").num("bias_error_deg_after_settle", optional=True)
+        ok = ok and bias is not None and bias <= TARGETS["heading_bias_max_deg"]
+        text += f", bias ≤ {TARGETS['heading_bias_max_deg']:g}° at denial + {f.sub('heading').num('bias_settle_s'):g} s"
+    return text, ok
+
+
 def flight_target(f: Rec) -> tuple[str, bool] | None:
     """(target text, met) for the flights that have one (LiteSAM in the loop)."""
     if f.get("matcher") != "litesam":
         return None
+    if (heading := heading_target(f)) is not None:
+        return heading
     if f["scenario"] in TARGETS["flight_rmse_h_max_m"]:
         limit = TARGETS["flight_rmse_h_max_m"][f["scenario"]]
         return f"RMSE_h ≤ {limit:g} m", f.num("rmse_h_m") <= limit
@@ -455,6 +477,7 @@ def closed_loop_page(results: Results) -> str:
                      f"{f.num('realtime_factor'):.2f}×", f"{tgt[0]}: {status(tgt[1])}" if tgt else DASH, code(f.file)])
     out += table(["scenario", "fix source", "s", "RMSE_h m", "NEES", "CEP95 m", "dead reckoning RMSE_h m", "fixes",
                   "converged s", "RMSE_h after m", "final m", "× real time", "target", "file"], rows)
+    out += heading_section(c["flights"])
     out += ["## Runs", "", *rerun_note()]
     for rec in c["benches"]:
         res = rec.items("results")
@@ -470,6 +493,35 @@ def closed_loop_page(results: Results) -> str:
         if f.get("matcher") == "litesam":
             out += [f"LiteSAM weights: {weights_text(None, f.get('litesam_weights_sha256'), shipped_sha256())}.", ""]
     return "\n".join(out)
+
+
+def heading_flights(flights: list[Rec]) -> list[Rec]:
+    """The compass-fault flights, by scenario then matcher order."""
+    order = list(TARGETS["heading_flight_max_m"])
+    rank = {m: i for i, m in enumerate(MATCHER_ORDER)}
+    return sorted((f for f in flights if f["scenario"] in order),
+                  key=lambda f: (order.index(f["scenario"]), rank.get(f.get("matcher") or "", len(rank)), f.file))
+
+
+def heading_section(flights: list[Rec]) -> list[str]:
+    rows = []
+    for f in heading_flights(flights):
+        h, dr = f.sub("heading"), f.sub("dead_reckoning")
+        restarts = h.sub("restarts")
+        tgt = heading_target(f) if f.get("matcher") == "litesam" else None
+        rows.append([f["scenario"], flight_label(f), f["status"], num(f.num("rmse_h_m")), num(f.num("max_err_h_m")),
+                     num(dr.num("rmse_h_m"), 1), num(h.num("yaw_rmse_deg", optional=True)),
+                     num(h.num("yaw_nees_mean", optional=True)), num(h.num("bias_error_deg_after_settle", optional=True)),
+                     num(h.num("bias_error_deg_end", optional=True)), str(int(restarts.num("bias_widenings"))),
+                     f"{tgt[0]}: {status(tgt[1])}" if tgt else DASH, code(f.file)])
+    if not rows:
+        return []
+    return ["## Compass faults", "", "The compass is biased and the estimator is not told of it (`heading_fault`: 25°; "
+            "`heading_disturbance`: 0 → 40° for 60 s and back). Errors over the GPS-denied part; yaw: RMS heading error "
+            "and its NEES (1 dof); bias: the compass-bias state's error 60 s after the denial starts and at the end; "
+            "re-learnt: how often a compass gated out for `estimator.heading_reject_widen_s` had its bias widened.", "",
+            *table(["scenario", "fix source", "status", "RMSE_h m", "max m", "dead reckoning RMSE_h m", "yaw RMSE °",
+                    "yaw NEES", "bias at +60 s °", "bias end °", "re-learnt", "target", "file"], rows)]
 
 
 # -- matcher throughput ----------------------------------------------------------------------------
@@ -1016,6 +1068,22 @@ def headline(results: Results, link_prefix: str = "docs/benchmarks/") -> str:
         add("kidnapped start, LiteSAM: converged at", ", ".join(f"{num(fl.num('converged_at_s', optional=True), 1)} s ({flight_label(fl)})"
                                                                 for fl, _ in conv),
             ", ".join(sorted({t[0].replace("converged ", "") for _, t in conv})), status(all(t[1] for _, t in conv)), "closed_loop.md")
+    heading = heading_flights(c["flights"])
+    if heading:
+        parts = []
+        for scenario, (key, _) in TARGETS["heading_flight_max_m"].items():
+            here = [fl for fl in heading if fl["scenario"] == scenario]
+            if here:
+                label = "RMSE_h" if key == "rmse_h_m" else "max"
+                dr = here[0].sub("dead_reckoning").num(key)
+                parts.append(f"{scenario} {label}: " + ", ".join(f"{fl.get('matcher') or fl['fix_source']} {fl.num(key):.2f} m"
+                                                                + (f" (bias {fl.sub('heading').num('bias_error_deg_after_settle'):.1f}°)"
+                                                                   if scenario == "heading_fault" else "") for fl in here)
+                             + f"; dead reckoning {dr:.1f} m")
+        lite = [heading_target(fl) for fl in heading if fl.get("matcher") == "litesam"]
+        limits = "; ".join(f"{s} {'RMSE_h' if k == 'rmse_h_m' else 'max'} ≤ {v:g} m" for s, (k, v) in TARGETS["heading_flight_max_m"].items())
+        add("compass faults, LiteSAM beside the others", "; ".join(parts), f"{limits}, bias ≤ {TARGETS['heading_bias_max_deg']:g}°",
+            status(all(t[1] for t in lite)) if lite else DASH, "closed_loop.md")
     a = avl_figures(results)
     for m, (bands, ok) in sorted(a["hit"].items()):
         others = []

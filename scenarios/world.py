@@ -101,11 +101,13 @@ class World:
             position[:2] = truth.position_ned[:2] + p.horizontal_offset_m * np.array([math.cos(bearing), math.sin(bearing)])
         # attitude error: roll/pitch about the body axes, yaw about down (small angles)
         d_att = z[6:9] * att
-        if p.heading_offset_deg is not None:  # a confidently wrong heading: exactly this far off
-            d_att[2] = math.radians(p.heading_offset_deg)
-        dq = quat_from_euler(*d_att)
+        if p.heading_offset_deg is not None:
+            d_att[2] = 0.0
+        attitude = quat_multiply(truth.attitude, quat_from_euler(*d_att))
+        if p.heading_offset_deg is not None:  # a confidently wrong heading: turned about down, exactly this far
+            attitude = quat_multiply(quat_from_euler(0.0, 0.0, math.radians(p.heading_offset_deg)), attitude)
         return PriorInit(position, truth.velocity_ned + z[3:6] * p.velocity_sigma_mps,
-                         quat_multiply(truth.attitude, dq), pos_sigma, p.velocity_sigma_mps, att, t=truth.t)
+                         attitude, pos_sigma, p.velocity_sigma_mps, att, t=truth.t)
 
     def estimator(self, config: EstimatorConfig) -> Estimator:
         e = self.scenario.estimator

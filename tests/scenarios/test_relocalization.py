@@ -57,9 +57,9 @@ def _json(d: dict) -> str:
 
 
 def test_kidnapped_start_converges_and_says_when(tmp_path):
-    """The shipped kidnapped scenario, 75 s: the prior starts 400 m off (1σ 200 m), a SIFT
-    search relocalizes the first frames, and the estimate converges to fix level well within
-    the issue's 60 s target."""
+    """The shipped kidnapped scenario, 75 s: the prior starts 400 m off (1σ 200 m) with its
+    heading 120 deg off (claiming 10 deg), a SIFT search relocalizes the first frames, the
+    first fix turns the heading, and the estimate converges to fix level well within 60 s."""
     s = load_scenario("kidnapped", ["duration_s=75", "record.enabled=false"])
     r = run(s, tmp_path)
     m = compute_metrics(r)
@@ -71,6 +71,9 @@ def test_kidnapped_start_converges_and_says_when(tmp_path):
     assert m["relocalizations"] >= 1 and m["relocalization_successes"] >= 1
     first = next(f for f in r.fixes if f.outcome == "accepted")
     assert first.relocalization and first.t <= m["converged_at_s"] + 1.0
+    assert abs(np.degrees(r.heading["yaw_error"][0])) > 119.0
+    assert m["heading"]["restarts"]["heading_widenings"] == 1 and m["heading"]["yaw_max_error_deg"] > 119.0
+    assert np.degrees(np.abs(r.heading["yaw_error"][r.t > m["converged_at_s"]])).max() < 1.0
 
 
 def _error(tmp_path, *sets: str) -> str:
