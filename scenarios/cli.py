@@ -8,7 +8,7 @@ import typer
 
 from orthonav.nav.errors import OrthonavError
 from orthonav.scenarios import cli_avl, cli_logs, cli_matcher
-from orthonav.scenarios.cli_common import EXIT_ENDED_EARLY, exit_code, fail, print_summary
+from orthonav.scenarios.cli_common import EXIT_ENDED_EARLY, exit_code, fail, print_summary, terminate_as_interrupt
 
 app = typer.Typer(help="orthonav: closed-loop GPS-denied UAV navigation over real orthophotos.", no_args_is_help=True)
 
@@ -31,7 +31,8 @@ def _run_scenario(scenario, out: Path) -> dict:
             bar.update(task, completed=t, description=scenario.name)
 
         try:
-            result = run(scenario, out, progress=progress)
+            with terminate_as_interrupt():
+                result = run(scenario, out, progress=progress)
         except OrthonavError as exc:  # the scenario's components could not be built (maps, weights)
             fail(exc)
     if result.traceback:
@@ -49,8 +50,8 @@ def run(
 ) -> None:
     """Fly a scenario closed loop and write its metrics, report, plots and recordings.
 
-    Exit code 0: completed; 3: ended early (off_map, lost, solver_failed, ...), outputs
-    written; 1: unexpected error; 2: bad input."""
+    Exit code 0: completed; 3: ended early (off_map, lost, solver_failed, interrupted by
+    Ctrl-C or SIGTERM, ...), outputs written; 1: unexpected error; 2: bad input."""
     from orthonav.scenarios.loader import load_scenario
 
     try:

@@ -6,6 +6,10 @@ helpers live here, where every one of them imports them without importing scenar
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import typer
@@ -14,6 +18,25 @@ import typer
 # off_map or solver_failed (3: a result, with everything written), failed unexpectedly (1),
 # or the input was bad (2).
 EXIT_ENDED_EARLY, EXIT_ERROR, EXIT_BAD_INPUT = 3, 1, 2
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+@contextlib.contextmanager
+def terminate_as_interrupt() -> Iterator[None]:
+    """SIGTERM (`timeout`, a scheduler, `kill`) handled like Ctrl-C while the block runs: a run
+    then ends with status "interrupted" and writes everything it has, instead of dying with its
+    metrics unwritten. A no-op off the main thread (signals can only be set there)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def fail(exc: Exception) -> None:
