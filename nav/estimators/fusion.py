@@ -384,12 +384,13 @@ class FusionEstimator(Estimator):
             return
         threshold = gate_threshold(self.cfg.gate.probability, inn.dof)
         if not inn.nis <= threshold:
-            self.log.reject(m.t, m.kind, base.GATE, f"{m.kind} at t={m.t:.3f}: NIS {inn.nis:.1f} above the "
-                                                    f"{self.cfg.gate.probability} gate {threshold:.1f} (dof {inn.dof})"
-                                                    + widening.describe(m))
-            if m.kind == "heading":
-                self._heading_gated(m)
-            return
+            relearn = self._compass_relearn(m)
+            if relearn is None or not relearn.any:
+                self.log.reject(m.t, m.kind, base.GATE, f"{m.kind} at t={m.t:.3f}: NIS {inn.nis:.1f} above the "
+                                                        f"{self.cfg.gate.probability} gate {threshold:.1f} (dof {inn.dof})"
+                                                        + widening.describe(m))
+                return
+            widening = relearn
         try:
             if widening.any:
                 self._restart_widened(widening)
@@ -397,6 +398,8 @@ class FusionEstimator(Estimator):
                     self.widenings.append((m.t, m.prior_sigma))
                 if widening.yaw_var > 0:
                     self.heading_widenings.append((m.t, m.prior_yaw_sigma))
+                elif widening.bias_var > 0:
+                    self.bias_widenings.append(m.t)
                 inn = self._backend.innovation(m)
             self._backend.fuse(m, inn)
         except Exception as exc:
@@ -431,23 +434,19 @@ class FusionEstimator(Estimator):
             s[inn.dof - 1, inn.dof - 1] += yaw_var
         return dataclasses.replace(inn, s=s, nis=float(inn.y @ np.linalg.solve(s, inn.y))), widening
 
-    def _heading_gated(self, m: Checked) -> None:
-        """A compass sample failed the gate: after `heading_reject_widen_s` of nothing but
-        failures, widen the compass bias to an unknown heading (and take this sample)."""
+    def _compass_relearn(self, m: Checked) -> Widening | None:
+        """For a compass sample that failed the gate: the compass-bias widening to an unknown
+        heading once `heading_reject_widen_s` passed with nothing but failures (the sample is
+        then taken), else None (it is rejected)."""
+        if m.kind != "heading":
+            return None
         if self._heading_rejected_since is None:
             self._heading_rejected_since = m.t
         window = self.cfg.heading_reject_widen_s
         if window <= 0 or m.t - self._heading_rejected_since < window:
-            return
+            return None
         _, p = self._backend.prediction_augmented()
-        try:
-            self._restart_widened(Widening(bias_var=max(UNKNOWN_YAW_SIGMA**2 - p[HEADING_BIAS, HEADING_BIAS], 0.0)))
-            self._backend.fuse(m, self._backend.innovation(m))
-        except Exception as exc:
-            self._fail(exc)
-            return
-        self.bias_widenings.append(m.t)
-        self._heading_rejected_since = None
+        return Widening(bias_var=max(UNKNOWN_YAW_SIGMA**2 - p[HEADING_BIAS, HEADING_BIAS], 0.0))
 
     def _restart_widened(self, widening: Widening) -> None:
         """A new backend at the current one's time and prediction with the covariance widened
