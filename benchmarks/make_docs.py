@@ -1081,8 +1081,10 @@ def headline(results: Results, link_prefix: str = "docs/benchmarks/") -> str:
                                                                    if scenario == "heading_fault" else "") for fl in here)
                              + f"; dead reckoning {dr:.1f} m")
         lite = [heading_target(fl) for fl in heading if fl.get("matcher") == "litesam"]
-        limits = "; ".join(f"{s} {'RMSE_h' if k == 'rmse_h_m' else 'max'} ≤ {v:g} m" for s, (k, v) in TARGETS["heading_flight_max_m"].items())
-        add("compass faults, LiteSAM beside the others", "; ".join(parts), f"{limits}, bias ≤ {TARGETS['heading_bias_max_deg']:g}°",
+        limits = "; ".join(f"{s} {'RMSE_h' if k == 'rmse_h_m' else 'max'} ≤ {v:g} m"
+                           + (f", bias ≤ {TARGETS['heading_bias_max_deg']:g}°" if s == "heading_fault" else "")
+                           for s, (k, v) in TARGETS["heading_flight_max_m"].items())
+        add("compass faults, LiteSAM beside the others", "; ".join(parts), limits,
             status(all(t[1] for t in lite)) if lite else DASH, "closed_loop.md")
     a = avl_figures(results)
     for m, (bands, ok) in sorted(a["hit"].items()):
