@@ -50,8 +50,9 @@ def run(
 ) -> None:
     """Fly a scenario closed loop and write its metrics, report, plots and recordings.
 
-    Exit code 0: completed; 3: ended early (off_map, lost, solver_failed, interrupted by
-    Ctrl-C or SIGTERM, ...), outputs written; 1: unexpected error; 2: bad input."""
+    Exit code 0: completed; 3: ended early (off_map, lost, solver_failed, ...), outputs
+    written; 130 / 143: interrupted by Ctrl-C / SIGTERM, outputs written; 1: unexpected error;
+    2: bad input."""
     from orthonav.scenarios.loader import load_scenario
 
     try:

@@ -16,12 +16,14 @@ import typer
 
 # Exit codes of `run` and `demo`: the run finished (0), ended early with a status such as
 # off_map or solver_failed (3: a result, with everything written), failed unexpectedly (1),
-# or the input was bad (2).
+# or the input was bad (2); interrupted by Ctrl-C or SIGTERM: the shell's 130 / 143 (everything
+# flown so far written, as for an early end).
 EXIT_ENDED_EARLY, EXIT_ERROR, EXIT_BAD_INPUT = 3, 1, 2
+EXIT_SIGINT, EXIT_SIGTERM = 130, 143
 
 
 def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
+    raise KeyboardInterrupt("SIGTERM")
 
 
 @contextlib.contextmanager
@@ -68,7 +70,10 @@ def print_summary(m: dict, out: Path) -> None:
 
 def exit_code(metrics: dict) -> int:
     """The exit code of a run from its metrics: 0 completed, EXIT_ERROR for an unexpected
-    error, EXIT_ENDED_EARLY for any other status (off_map, lost, solver_failed, ...)."""
+    error, EXIT_SIGINT / EXIT_SIGTERM when interrupted, EXIT_ENDED_EARLY for any other status
+    (off_map, lost, solver_failed, ...)."""
     if metrics["status"] == "completed":
         return 0
+    if metrics["status"] == "interrupted":
+        return EXIT_SIGTERM if "SIGTERM" in metrics["reason"] else EXIT_SIGINT
     return EXIT_ERROR if metrics["status"] == "error" else EXIT_ENDED_EARLY

@@ -288,8 +288,9 @@ class _Loop:
             status, reason = stop.status, stop.reason
         except (SimError, MapError) as exc:
             status, reason = "sim_error", f"{type(exc).__name__}: {exc}"
-        except KeyboardInterrupt:  # Ctrl-C, or SIGTERM under cli_common.terminate_as_interrupt
-            status, reason = "interrupted", f"interrupted at t={self.sim.t:.1f} s (Ctrl-C or SIGTERM)"
+        except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM under cli_common.terminate_as_interrupt
+            by = "SIGTERM" if str(exc) == "SIGTERM" else "Ctrl-C"
+            status, reason = "interrupted", f"interrupted by {by} at t={self.sim.t:.1f} s"
         except Exception as exc:
             status, reason, trace = "error", f"{type(exc).__name__}: {exc}", traceback.format_exc(limit=8)
         finally:

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from orthonav.logs.reader import read_flight
-from orthonav.scenarios.cli_common import EXIT_ENDED_EARLY
+from orthonav.scenarios.cli_common import EXIT_SIGTERM
 from orthonav.scenarios.loader import load_scenario
 from orthonav.scenarios.runner import run
 
@@ -26,7 +26,7 @@ def test_sigterm_ends_the_run_with_everything_written(tmp_path):
         time.sleep(0.5)
     proc.send_signal(signal.SIGTERM)
     text = proc.communicate(timeout=120)[0].decode()
-    assert proc.returncode == EXIT_ENDED_EARLY, text
+    assert proc.returncode == EXIT_SIGTERM, text
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "interrupted" and "SIGTERM" in m["reason"] and 0 < m["duration_s"] < 600
     flight = read_flight(out / "flight.mcap")
@@ -41,4 +41,5 @@ def test_ctrl_c_in_the_loop_is_a_result(tmp_path):
             raise KeyboardInterrupt
 
     r = run(s, Path(tmp_path), progress=progress)
-    assert r.status == "interrupted" and 5.0 <= r.t_end < 7.0 and len(r.t) > 0
+    assert r.status == "interrupted" and r.reason.startswith("interrupted by Ctrl-C at t=")
+    assert 5.0 <= r.t_end < 7.0 and len(r.t) > 0
