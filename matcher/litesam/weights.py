@@ -99,6 +99,10 @@ def _check_fit(path: Path, expected: dict[str, torch.Tensor], got: dict[str, tor
             raise WeightsError(f"{path}: missing tensor {name!r} (expected shape {tuple(ref.shape)}) in the {state} weights")
         if tuple(got[name].shape) != tuple(ref.shape):
             raise WeightsError(f"{path}: tensor {name!r} has shape {tuple(got[name].shape)}, expected {tuple(ref.shape)}")
+        if got[name].is_floating_point() and not bool(torch.isfinite(got[name]).all()):
+            bad = int((~torch.isfinite(got[name])).sum())
+            raise WeightsError(f"{path}: tensor {name!r} holds {bad} non-finite values (NaN or inf): a diverged or "
+                               "corrupt training run; these weights would fly with every frame unmatched")
     extra = sorted(set(got) - set(expected))
     if extra:
         raise WeightsError(f"{path}: unexpected tensor {extra[0]!r} (shape {tuple(got[extra[0]].shape)}) "

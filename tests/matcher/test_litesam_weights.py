@@ -72,6 +72,19 @@ def test_wrong_shape_names_the_tensor(tmp_path):
         build_litesam(path)
 
 
+def test_non_finite_weights_are_refused(tmp_path):
+    """Weights of a diverged run (NaN) loaded and flew with every frame unmatched: refused, named."""
+    path = save_weights(build_litesam("random"), tmp_path / "w.safetensors")
+    tensors = load_file(str(path))
+    with open(path, "rb") as f:
+        n = int.from_bytes(f.read(8), "little")
+        meta = json.loads(f.read(n))["__metadata__"]
+    tensors["fpn.lat4.weight"][0, :3] = float("nan")
+    save_file(tensors, str(path), metadata=meta)
+    with pytest.raises(WeightsError, match=r"w\.safetensors: tensor 'fpn\.lat4\.weight' holds 3 non-finite values"):
+        build_litesam(path)
+
+
 def test_not_safetensors_or_foreign_file(tmp_path):
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"not a weights file at all")
