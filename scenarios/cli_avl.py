@@ -12,7 +12,7 @@ from pathlib import Path
 import typer
 
 from orthonav.nav.errors import OrthonavError
-from orthonav.scenarios.cli_common import fail
+from orthonav.scenarios.cli_common import exit_if_unavailable, fail
 
 
 def avl_bench(
@@ -71,6 +71,7 @@ def avl_bench(
         typer.echo(f"wrote {json_path}" + (f" and {plot_path}" if plot_path else ""), err=True)
     elif plot_path is not None:
         typer.echo(f"wrote {plot_path}", err=True)
+    exit_if_unavailable(report["rows"], "avl-bench")
 
 
 def machine(threads: int | None) -> dict:

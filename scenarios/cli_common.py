@@ -48,6 +48,16 @@ def fail(exc: Exception) -> None:
     raise typer.Exit(code=EXIT_BAD_INPUT)
 
 
+def exit_if_unavailable(rows: list[dict], what: str) -> None:
+    """After a benchmark over several matchers has written what it measured: exit with
+    EXIT_BAD_INPUT naming every requested matcher that could not be loaded (rows with an
+    "error"), so that a missing or bad weights file is not a silent success."""
+    bad = sorted({f"{r['matcher']} ({r['error']})" for r in rows if "error" in r})
+    if bad:
+        typer.secho(f"error: {what}: matcher(s) could not be loaded: {'; '.join(bad)}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(code=EXIT_BAD_INPUT)
+
+
 def print_summary(m: dict, out: Path) -> None:
     """The headline figures of a run's metrics and where its report is (`run`, `demo` and
     `replay` print the same lines)."""

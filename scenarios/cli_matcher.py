@@ -13,7 +13,7 @@ from pathlib import Path
 import typer
 
 from orthonav.nav.errors import OrthonavError
-from orthonav.scenarios.cli_common import fail
+from orthonav.scenarios.cli_common import exit_if_unavailable, fail
 
 
 def train_matcher(
@@ -115,6 +115,7 @@ def eval_matcher(
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(result, indent=2, default=str) + "\n")
         typer.echo(f"wrote {json_path}", err=True)
+    exit_if_unavailable(result["localizer"] + [r for rows in result["sets"].values() for r in rows], "eval-matcher")
 
 
 def _machine(threads: int | None) -> dict:

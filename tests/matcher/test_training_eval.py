@@ -100,6 +100,11 @@ def test_cli_eval_and_train(tmp_path):
     assert res.exit_code == 0, res.output
     data = json.loads(out.read_text())
     assert [x["matcher"] for x in data["sets"]["heldout"]] == ["sift", "orb"] and "cpu" in data["machine"]
+    missing = runner.invoke(_app(), ["eval-matcher", "--json", str(tmp_path / "partial.json"), "--matchers", "orb,litesam",
+                                     "--pairs", "1", "--size", "128", "--localizer-frames", "0", "--no-crossdate",
+                                     "--weights", str(tmp_path / "none.safetensors")])
+    assert missing.exit_code == 2 and "litesam" in missing.output and "none.safetensors" in missing.output, missing.output
+    assert [x["matcher"] for x in json.loads((tmp_path / "partial.json").read_text())["sets"]["heldout"]] == ["orb", "litesam"]
     res = runner.invoke(_app(), ["train-matcher", "--config", "tiny_test", "--out", str(tmp_path / "ck"), "--max-steps", "1"])
     assert res.exit_code == 0, res.output
     assert (tmp_path / "ck" / "last.pt").is_file() and "stopped (max_steps) at step 1" in res.output

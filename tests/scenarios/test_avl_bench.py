@@ -133,6 +133,13 @@ def test_cli_avl_bench(tmp_path):
     assert reloc["resolve_candidates"] == 1 and reloc["retry_frame_px"] is None
     bad = CliRunner().invoke(app, ["avl-bench", "--map", "vienna", "--bands", "extreme", "--no-progress"])
     assert bad.exit_code == 2 and "avl.bands" in bad.output
+    # A requested matcher that cannot load: the others are measured and written, then exit 2 naming it.
+    partial = tmp_path / "partial.json"
+    missing = CliRunner().invoke(app, [*args[:4], "orb,litesam", *args[5:9], "--json", str(partial), *args[11:],
+                                       "--litesam-weights", str(tmp_path / "none.safetensors")])
+    assert missing.exit_code == 2, missing.output
+    assert "litesam" in missing.output and "none.safetensors" in missing.output
+    assert {r["matcher"] for r in json.loads(partial.read_text())["rows"]} == {"orb", "litesam"}
 
 
 def test_bad_settings_name_the_field(vienna):
