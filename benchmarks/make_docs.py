@@ -399,7 +399,9 @@ def flight_label(f: Rec) -> str:
     over = _set_overrides(f["command"])
     matcher = f.get("matcher") or f["fix_source"]
     size = f" {over['matcher.input_size']} px" if "matcher.input_size" in over else ""
-    return matcher + size + (f", effects {over['camera.effects']}" if "camera.effects" in over else "")
+    rot = f", {over['matcher.localizer.rotation_hypotheses']} rotation hypotheses" if "matcher.localizer.rotation_hypotheses" in over else ""
+    ended = f", {f['status']} at {f.num('duration_s'):.0f} s" if f["status"] != "completed" else ""
+    return matcher + size + rot + (f", effects {over['camera.effects']}" if "camera.effects" in over else "") + ended
 
 
 def heading_target(f: Rec) -> tuple[str, bool] | None:
