@@ -69,7 +69,7 @@ class EkfBackend(Backend):
         return self.s.copy(), self.kf.P.copy()
 
     def innovation(self, m: Checked) -> Innovation:
-        return innovation(m, self.s, self.kf.P, (float(self.b[0]), float(self.b[1])))
+        return innovation(m, self.s, self.kf.P, self.b)
 
     def sensor_biases(self) -> tuple[np.ndarray, np.ndarray]:
         return self.b.copy(), np.sqrt(np.diag(self.kf.P)[_BIASES])

@@ -232,7 +232,7 @@ class GtsamBackend(Backend):
 
     def innovation(self, m: Checked) -> Innovation:
         s, p = self.prediction_augmented()
-        return innovation(m, s, p, (float(self._kf.sensor_biases[0]), float(self._kf.sensor_biases[1])))
+        return innovation(m, s, p, self._kf.sensor_biases)
 
     def sensor_biases(self) -> tuple[np.ndarray, np.ndarray]:
         return self._kf.sensor_biases.copy(), np.sqrt(np.diag(self._kf.cov)[BARO_BIAS:])

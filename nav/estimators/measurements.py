@@ -9,6 +9,7 @@ residual, Jacobian (in `STATE_ORDER`), noise and NIS that gating and fusion use.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -198,7 +199,7 @@ HEADING_BIAS = 16
 N_AUGMENTED = 17
 
 
-def innovation(m: Checked, s: NominalState, p: np.ndarray, biases: tuple[float, float] = (0.0, 0.0)) -> Innovation:
+def innovation(m: Checked, s: NominalState, p: np.ndarray, biases: Sequence[float] = (0.0, 0.0)) -> Innovation:
     """Residual z - h(s), Jacobian H (dim x n), R, S = H P H' + R and NIS.
 
     `p` is the 15x15 STATE_ORDER covariance or the augmented 17x17 one; with the latter a baro
@@ -216,11 +217,11 @@ def innovation(m: Checked, s: NominalState, p: np.ndarray, biases: tuple[float, 
         h[0, 2] = -1.0
         if augmented:
             h[0, BARO_BIAS] = 1.0
-            y = y - biases[0]
+            y = y - float(biases[0])
     else:
         if augmented:
             h[0, HEADING_BIAS] = 1.0
-            y = y - biases[1]
+            y = y - float(biases[1])
     if m.kind == "heading" or m.has_yaw:
         row = dim - 1
         if abs(s.c_nb[2, 0]) > np.sin(np.radians(85.0)):
