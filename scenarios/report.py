@@ -29,6 +29,7 @@ import numpy as np
 
 from orthonav.nav.errors import MetricsError
 from orthonav.nav.metrics import chi2_band, denial_growth, error_stats, hit_rate, nees, reconvergence_time
+from orthonav.nav.rotation import wrap_angle
 from orthonav.scenarios.runner import STAGES, RunResult
 
 HIT_RADIUS_M = 30.0
@@ -100,7 +101,7 @@ def heading_figures(r: RunResult, mask: np.ndarray) -> dict:
     if m.any():
         out.update(yaw_rmse_deg=deg(float(np.sqrt(np.mean(err[m] ** 2)))), yaw_max_error_deg=deg(float(np.abs(err[m]).max())),
                    yaw_nees_mean=float(np.mean((err[m] / sig[m]) ** 2)))
-    bias_err = np.abs(np.remainder(h["bias"] - h["bias_true"] + math.pi, 2 * math.pi) - math.pi)
+    bias_err = np.abs(wrap_angle(h["bias"] - h["bias_true"]))
     ok = np.isfinite(bias_err)
     out["bias_true_deg_end"] = deg(float(h["bias_true"][-1])) if len(bias_err) else None
     out["bias_error_deg_end"] = deg(float(bias_err[ok][-1])) if ok.any() else None
