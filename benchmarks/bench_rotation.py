@@ -5,7 +5,8 @@ height or focal-length error), nothing else changed.
 A real flight brings a heading 20-40 deg wrong (a disturbed magnetometer, a long outage, an
 unknown start); SIFT is rotation-invariant by construction, LiteSAM's coarse matching is not.
 The NAME+rotN rows run the matcher through `matcher.rotation_search` (N turns of image 0 scored
-by the search pass, the best matched in full), as the localizer does with rotation_hypotheses.
+by the search pass, the best matched in full), as the localizer does with rotation_hypotheses;
+the NAME+zoomK rows likewise with K zooms (scale_hypotheses, scale_step) and no turns.
 
     python -m benchmarks.bench_rotation --json runs/bench/bench_rotation.json [--pairs 24] [--matchers litesam,sift]
 """
@@ -20,7 +21,7 @@ from pathlib import Path
 from benchmarks.machine import machine_info, write_json
 from benchmarks.options import add_matcher_options, matcher_names
 from orthonav import matcher
-from orthonav.matcher.rotation_search import RotationSearch
+from orthonav.matcher.rotation_search import DEFAULT_ZOOM_STEP, RotationSearch
 from orthonav.matcher.training.config import DataConfig
 from orthonav.matcher.training.data import load_maps
 from orthonav.matcher.training.evaluate import AUC_THRESHOLDS, heldout_pairs, score_matcher, turned_pair
@@ -41,38 +42,42 @@ def sweep_points(rotations, scales) -> list[tuple[float, float]]:
     return [(r, 1.0) for r in rotations] + [(0.0, s) for s in scales if s != 1.0]
 
 
-def variants(matchers, hypotheses: int, wrapped: tuple[str, ...]) -> list[tuple[str, str, int]]:
-    """(label, matcher name, rotation hypotheses) of every row group: each matcher as it is,
-    and those in `wrapped` also through matcher.rotation_search (label NAME+rotN)."""
-    out = [(name, name, 1) for name in matchers]
+def variants(matchers, hypotheses: int, wrapped: tuple[str, ...], zooms: int = 1) -> list[tuple[str, str, int, int]]:
+    """(label, matcher name, rotation hypotheses, zooms) of every row group: each matcher as it
+    is, and those in `wrapped` also through matcher.rotation_search (labels NAME+rotN, NAME+zoomK)."""
+    out = [(name, name, 1, 1) for name in matchers]
     if hypotheses > 1:
-        out += [(f"{name}+rot{hypotheses}", name, hypotheses) for name in matchers if name in wrapped]
+        out += [(f"{name}+rot{hypotheses}", name, hypotheses, 1) for name in matchers if name in wrapped]
+    if zooms > 1:
+        out += [(f"{name}+zoom{zooms}", name, 1, zooms) for name in matchers if name in wrapped]
     return out
 
 
 def run(matchers, *, pairs: int, size: int, seed: int, threads: int | None, weights: str | None, hypotheses: int = 8,
-        wrapped: tuple[str, ...] = ("litesam", "litesam-opt"), rotations=ROTATIONS_DEG, scales=SCALES, log=print) -> dict:
+        wrapped: tuple[str, ...] = ("litesam", "litesam-opt"), rotations=ROTATIONS_DEG, scales=SCALES, zooms: int = 1,
+        zoom_step: float = DEFAULT_ZOOM_STEP, log=print) -> dict:
     base = base_pairs(pairs, size, seed)
     points = sweep_points(rotations, scales)
     rows: list[dict] = []
-    for label, name, n in variants(matchers, hypotheses, wrapped):
+    for label, name, n, k in variants(matchers, hypotheses, wrapped, zooms):
         try:
             m = matcher.load_for_benchmark(name, weights, threads)
         except OrthonavError as exc:
             log(f"{label}: unavailable ({exc})")
             rows.append({"matcher": label, "error": str(exc)})
             continue
-        if n > 1:
-            m = RotationSearch(m, n)
+        if n > 1 or k > 1:
+            m = RotationSearch(m, n, zooms=k, zoom_step=zoom_step)
         for rot, scale in points:
             t0 = time.perf_counter()
             summary = score_matcher(m, [turned_pair(p, rot, scale) for p in base], label).summary()
-            rows.append({**summary, "rotation_deg": rot, "scale": scale, "rotation_hypotheses": n})
+            rows.append({**summary, "rotation_deg": rot, "scale": scale, "rotation_hypotheses": n, "scale_hypotheses": k})
             log(f"{label:>17} rot {rot:5.0f} scale {scale:4.2f}: AUC@5 {100 * summary['auc@5']:5.1f} "
                 f"AUC@10 {100 * summary['auc@10']:5.1f} ({time.perf_counter() - t0:.0f} s)")
     return {"benchmark": "rotation", "rows": rows,
             "settings": {"pairs": pairs, "size": size, "seed": seed, "threads": threads, "weights": weights,
-                         "rotation_hypotheses": hypotheses, "wrapped": list(wrapped), "rotations_deg": list(rotations),
+                         "rotation_hypotheses": hypotheses, "scale_hypotheses": zooms, "scale_step": zoom_step,
+                         "wrapped": list(wrapped), "rotations_deg": list(rotations),
                          "scales": list(scales), "auc_thresholds_px": list(AUC_THRESHOLDS)}}
 
 
@@ -111,16 +116,28 @@ def plot(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _floats(text: str, flag: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise SystemExit(f"{flag}: expected comma-separated numbers, got {text!r}") from None
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, help="write results here (and the plot beside it, .png)")
     add_matcher_options(ap, pairs=24)
     ap.add_argument("--hypotheses", type=int, default=8, help="rotation hypotheses of the NAME+rotN rows (1: none)")
+    ap.add_argument("--zooms", type=int, default=3, help="zoom hypotheses of the NAME+zoomK rows (1: none)")
+    ap.add_argument("--zoom-step", type=float, default=DEFAULT_ZOOM_STEP, help="ratio between zoom hypotheses")
+    ap.add_argument("--rotations", default=",".join(f"{r:g}" for r in ROTATIONS_DEG), help="rotations swept (deg)")
+    ap.add_argument("--scales", default=",".join(f"{x:g}" for x in SCALES), help="scales swept (1 is always in)")
     ap.add_argument("--wrapped", default="litesam,litesam-opt", help="matchers also run through the rotation search")
     a = ap.parse_args(argv)
     names = matcher_names(a)
     result = run(names, pairs=a.pairs, size=a.size, seed=a.seed, threads=a.threads, weights=a.weights,
-                 hypotheses=a.hypotheses, wrapped=tuple(n for n in a.wrapped.split(",") if n),
+                 hypotheses=a.hypotheses, wrapped=tuple(n for n in a.wrapped.split(",") if n), zooms=a.zooms,
+                 zoom_step=a.zoom_step, rotations=_floats(a.rotations, "--rotations"), scales=_floats(a.scales, "--scales"),
                  log=lambda m: print(m, file=sys.stderr))
     result["machine"] = machine_info()
     print(table(result))

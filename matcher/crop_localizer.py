@@ -17,7 +17,9 @@ navigation prior (the estimator's belief, never the truth) and the georeferenced
    when the crop would be finer than the map or larger than `max_crop_px`).
 2. The matcher registers frame and crop; matches on invalid (off-map) pixels are dropped. With
    `rotation_hypotheses` > 1 the matcher is `matcher.rotation_search.RotationSearch` around it
-   (the frame tried at n turns) and the crop of step 1 covers the footprint at every turn.
+   (the frame tried at n turns) and the crop of step 1 covers the footprint at every turn; with
+   `scale_hypotheses` > 1 likewise at zooms (a height error), the crop grown to the largest
+   zoom out.
 3. A MAGSAC homography frame -> crop rejects outliers (the ground is nearly planar at this
    scale); inlier crop points become ground points (north, east, map down).
 4. PnP (SQPnP, then Levenberg-Marquardt) with the frame intrinsics gives the camera centre in
@@ -58,7 +60,12 @@ import cv2
 import numpy as np
 
 from orthonav.matcher.base import resample
-from orthonav.matcher.rotation_search import MAX_ROTATION_HYPOTHESES, RotationSearch
+from orthonav.matcher.rotation_search import (
+    DEFAULT_ZOOM_STEP,
+    MAX_ROTATION_HYPOTHESES,
+    RotationSearch,
+    check_scale_hypotheses,
+)
 from orthonav.nav.camera import PinholeCamera, camera_pose, image_to_ground
 from orthonav.nav.errors import ConfigError, MatcherError
 from orthonav.nav.messages import UNKNOWN_YAW_SIGMA, AbsoluteFix, CameraFrame, NavEstimate
@@ -226,6 +233,10 @@ class LocalizerConfig:
     # footprint at any heading, the relocalizer accepts any window rotation, and
     # max_attitude_error_deg gates the tilt only.
     rotation_hypotheses: int = 1  # turns of the frame tried against the crop, 360/n apart (1 = off)
+    # For a height that cannot be trusted (baro error, terrain above the map's): the crop then
+    # covers the footprint at the largest zoom out.
+    scale_hypotheses: int = 1  # zooms of the frame tried against the crop, scale_step^k about 1 (odd; 1 = off)
+    scale_step: float = DEFAULT_ZOOM_STEP  # ratio between zoom hypotheses
 
     def __post_init__(self) -> None:
         for name in ("latency_s", "crop_margin_m"):
@@ -257,6 +268,14 @@ class LocalizerConfig:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not (n == 1 or 2 <= n <= MAX_ROTATION_HYPOTHESES):
             raise ConfigError(f"localizer.rotation_hypotheses: expected 1 (off) or an integer in [2, {MAX_ROTATION_HYPOTHESES}], got {n!r}")
         object.__setattr__(self, "rotation_hypotheses", int(n))
+        zooms, step = check_scale_hypotheses(self.scale_hypotheses, self.scale_step)
+        object.__setattr__(self, "scale_hypotheses", zooms)
+        object.__setattr__(self, "scale_step", step)
+
+    @property
+    def searches(self) -> bool:
+        """Whether the matcher runs through matcher.rotation_search (turns or zooms tried)."""
+        return self.rotation_hypotheses > 1 or self.scale_hypotheses > 1
 
     def fix_cov_terms(self, matcher_name: str) -> tuple[float, float]:
         """(cov_inflation, sigma_floor_m) for `matcher_name`: the configured values, else the
@@ -369,13 +388,15 @@ class CropLocalizer:
             raise ConfigError(f"localizer.gate_prior: expected a bool, got {gate_prior!r}")
         self.gate_prior = gate_prior
         self.config = config or LocalizerConfig()
-        n = self.config.rotation_hypotheses
-        if n > 1 and not isinstance(matcher, RotationSearch):  # the relocalizer hands on a wrapped one
-            matcher = RotationSearch(matcher, n)
+        cfg = self.config
+        if cfg.searches and not isinstance(matcher, RotationSearch):  # the relocalizer hands on a wrapped one
+            matcher = RotationSearch(matcher, cfg.rotation_hypotheses, zooms=cfg.scale_hypotheses, zoom_step=cfg.scale_step)
         self.matcher = matcher
         # The prior's heading is not trusted when the frame is searched over turns: the crop, the
         # attitude gate and the relocalizer's window rotations then allow any heading.
-        self.heading_searched = isinstance(matcher, RotationSearch)
+        self.heading_searched = isinstance(matcher, RotationSearch) and matcher.turns
+        # A frame zoomed out against the prior's height shows more ground than its footprint.
+        self.footprint_growth = matcher.largest_zoom_out() if isinstance(matcher, RotationSearch) else 1.0
         # The fix's heading owes nothing to the prior's (searched, or the matcher is invariant):
         # no heading gate here, and the fix says so (AbsoluteFix.prior_yaw_sigma_rad).
         self.heading_free = self.heading_searched or bool(getattr(matcher, "rotation_invariant", False))
@@ -505,6 +526,7 @@ class CropLocalizer:
         if self.heading_searched:  # any heading: the disc the corners sweep about the nadir
             r = float(np.linalg.norm(ground[:4] - nadir, axis=1).max())
             lo, hi = np.minimum(lo, -r), np.maximum(hi, r)
+        lo, hi = lo * self.footprint_growth, hi * self.footprint_growth
         return Footprint(heading, nadir.copy(), lo, hi, camera.gsd_at(agl), agl)
 
     def homography_inliers(self, pts_small: np.ndarray, pts_crop: np.ndarray, trace: Trace,

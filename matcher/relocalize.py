@@ -30,7 +30,8 @@ coarse that the frame no longer matches it, so the region is searched instead:
    the score (inlier count) and the candidate position (where the frame centre lands): a
    MAGSAC homography for exact points, a 4-DOF similarity (RANSAC, threshold widened by the
    matcher's `search_point_error_px`) for quantized ones, which cannot resolve perspective.
-   Fits that mirror, rescale beyond `max_scale_ratio` or rotate beyond ±nσ heading +
+   Fits that mirror, rescale beyond `max_scale_ratio` (times the largest zoom of scale
+   hypotheses) or rotate beyond ±nσ heading +
    `rotation_margin_deg` are dropped.
 3. Candidates. Scores are sorted; a candidate within `ambiguity_distance_m` of a better one is
    the same place seen from an overlapping window and is merged into it. No candidate with
@@ -419,6 +420,7 @@ class Relocalizer:
         max_rot = math.degrees(loc.config.search_sigma * prior.heading_sigma_rad) + cfg.rotation_margin_deg
         if loc.heading_free:  # the matcher does not rely on the prior heading: any window rotation is plausible
             max_rot = 180.0
+        max_scale = cfg.max_scale_ratio * loc.footprint_growth  # zoom hypotheses widen the scales a fit may have
         search, coarse = _search_pass(self.matcher)
         threshold = loc.config.homography_threshold_px + coarse
         out, errors = [], []
@@ -444,7 +446,7 @@ class Relocalizer:
             a = hom[:2, :2] / hom[2, 2]
             rot = math.degrees(math.atan2(a[1, 0] - a[0, 1], a[0, 0] + a[1, 1]))
             s = math.sqrt(abs(np.linalg.det(a)))
-            if abs(rot) > max_rot or not 1.0 / cfg.max_scale_ratio <= s <= cfg.max_scale_ratio:
+            if abs(rot) > max_rot or not 1.0 / max_scale <= s <= max_scale:
                 continue
             p = hom @ np.r_[centre_small, 1.0]
             centre_ne = crop.pixel_to_ne[:2, :2] @ (p[:2] / p[2]) + crop.pixel_to_ne[:2, 2]
