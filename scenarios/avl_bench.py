@@ -57,7 +57,7 @@ from orthonav.nav.rng import rng_for
 from orthonav.nav.rotation import quat_from_euler, quat_multiply
 from orthonav.nav.validate import non_negative, positive
 from orthonav.sim.camera import CameraConfig, CameraRenderer
-from orthonav.sim.effects import EFFECT_PRESETS, EffectsConfig, effects_preset, random_effects
+from orthonav.sim.effects import EffectsConfig, effects_preset, is_preset, preset_names, random_effects
 
 MATCHERS = ("litesam", "litesam-opt", "aliked-lightglue", "sift", "orb")
 # name -> prior offset band (m). "near" is not in the paper: it times the one-crop path (radius 50 m).
@@ -98,8 +98,8 @@ class AvlConfig:
         if self.max_tilt_deg >= 45.0:
             raise ConfigError(f"avl.max_tilt_deg: expected a near-nadir tilt below 45 deg, got {self.max_tilt_deg}")
         if not isinstance(self.effects, EffectsConfig) and (
-                not isinstance(self.effects, str) or (self.effects != "random" and self.effects not in EFFECT_PRESETS)):
-            raise ConfigError(f"avl.effects: expected 'random', a preset from {sorted(EFFECT_PRESETS)} or an EffectsConfig, "
+                not isinstance(self.effects, str) or (self.effects != "random" and not is_preset(self.effects))):
+            raise ConfigError(f"avl.effects: expected 'random', a preset from {preset_names()} or an EffectsConfig, "
                               f"got {self.effects!r}")
         if not 0.0 < self.holdout_fraction <= 1.0:
             raise ConfigError(f"avl.holdout_fraction: expected a fraction in (0, 1], got {self.holdout_fraction}")

@@ -24,7 +24,7 @@ def avl_bench(
     bands: str = typer.Option("near,easy,moderate,hard", "--bands", help="prior offset bands: near (0-50 m), easy (0-150), "
                               "moderate (150-300), hard (300-600)"),
     agl: float = typer.Option(75.0, "--agl", help="frame height above the terrain, m (the footprint must fit the held-out strip)"),
-    effects: str = typer.Option("random", "--effects", help="camera effects: 'random' (per frame) or a preset (off, mild, harsh)"),
+    effects: str = typer.Option("random", "--effects", help="camera effects: 'random' (per frame) or a preset (off, mild, harsh, epoch, epoch:S)"),
     frames_dir: Path | None = typer.Option(None, "--frames-dir", help="real frames: folder with camera.toml and frames.csv"),
     heading_sigma: float = typer.Option(5.0, "--heading-sigma-deg", help="prior heading error σ (drawn and claimed)"),
     altitude_sigma: float = typer.Option(5.0, "--altitude-sigma-m", help="prior altitude error σ (drawn and claimed)"),

@@ -32,7 +32,25 @@ from orthonav.nav.estimators.gtsam_estimator import GtsamConfig
 from orthonav.nav.imu_model import IMU_PRESETS, ImuNoise
 from orthonav.sim.aircraft import VEHICLES
 from orthonav.sim.camera import CameraConfig
-from orthonav.sim.effects import EFFECT_PRESETS, Clouds, ColorShift, EffectsConfig, Haze, Jpeg, MotionBlur, Photometric, SensorNoise
+from orthonav.sim.effects import (
+    Clouds,
+    ColorShift,
+    EffectsConfig,
+    Haze,
+    Jpeg,
+    MotionBlur,
+    Optics,
+    Phenology,
+    Photometric,
+    Radiometry,
+    Relief,
+    SensorNoise,
+    SunShadows,
+    Transients,
+    effects_preset,
+    is_preset,
+    preset_names,
+)
 from orthonav.sim.sensors import BaroConfig, GpsConfig, HeadingConfig
 from orthonav.sim.wind import Wind
 
@@ -136,7 +154,8 @@ def component_section(name: str, *parts: tuple[type, tuple[str, ...]], doc: str,
 
 # -- effects --------------------------------------------------------------------------------------
 _EFFECT_STAGES = {"color": ColorShift, "photometric": Photometric, "clouds": Clouds, "haze": Haze,
-                  "blur": MotionBlur, "noise": SensorNoise, "jpeg": Jpeg}
+                  "blur": MotionBlur, "noise": SensorNoise, "jpeg": Jpeg, "relief": Relief, "transients": Transients,
+                  "phenology": Phenology, "shadows": SunShadows, "radiometry": Radiometry, "optics": Optics}
 _STAGE_SECTIONS = {k: component_section(f"{cls.__name__}Section", (cls, ()), doc=f"sim.effects.{cls.__name__}.")
                    for k, cls in _EFFECT_STAGES.items()}
 
@@ -144,13 +163,16 @@ _STAGE_SECTIONS = {k: component_section(f"{cls.__name__}Section", (cls, ()), doc
 # Each stage's section under a name of its own, for the annotations of Effects (a string key
 # such as _STAGE_SECTIONS["clouds"] in an annotation reads as a quoted type to ruff's UP037,
 # whose fix unquotes it into a name).
-_ColorStage, _PhotometricStage, _CloudsStage, _HazeStage, _BlurStage, _NoiseStage, _JpegStage = (
-    _STAGE_SECTIONS[k] for k in ("color", "photometric", "clouds", "haze", "blur", "noise", "jpeg"))
+(_ColorStage, _PhotometricStage, _CloudsStage, _HazeStage, _BlurStage, _NoiseStage, _JpegStage, _ReliefStage,
+ _TransientsStage, _PhenologyStage, _ShadowsStage, _RadiometryStage, _OpticsStage) = (
+    _STAGE_SECTIONS[k] for k in ("color", "photometric", "clouds", "haze", "blur", "noise", "jpeg", "relief", "transients",
+                                 "phenology", "shadows", "radiometry", "optics"))
 
 
 class Effects(Section):
-    """Appearance effects (sim.effects): start from `preset` (default "off") and replace the
-    stages given as tables, e.g. `effects = {preset = "mild", clouds = {coverage = 0.3}}`."""
+    """Appearance effects (sim.effects): start from `preset` (default "off"; "epoch" or
+    "epoch:S" is the calibrated cross-epoch change at strength S) and replace the stages given
+    as tables, e.g. `effects = {preset = "mild", clouds = {coverage = 0.3}}`."""
 
     preset: str = "off"
     color: _ColorStage | None = None  # type: ignore[valid-type]
@@ -160,29 +182,35 @@ class Effects(Section):
     blur: _BlurStage | None = None  # type: ignore[valid-type]
     noise: _NoiseStage | None = None  # type: ignore[valid-type]
     jpeg: _JpegStage | None = None  # type: ignore[valid-type]
+    relief: _ReliefStage | None = None  # type: ignore[valid-type]
+    transients: _TransientsStage | None = None  # type: ignore[valid-type]
+    phenology: _PhenologyStage | None = None  # type: ignore[valid-type]
+    shadows: _ShadowsStage | None = None  # type: ignore[valid-type]
+    radiometry: _RadiometryStage | None = None  # type: ignore[valid-type]
+    optics: _OpticsStage | None = None  # type: ignore[valid-type]
 
     @model_validator(mode="after")
     def _known_preset(self):
-        if self.preset not in EFFECT_PRESETS:
-            raise ValueError(f"preset: unknown effects preset {self.preset!r}; expected one of {sorted(EFFECT_PRESETS)}")
+        if not is_preset(self.preset):
+            raise ValueError(f"preset: unknown effects preset {self.preset!r}; expected one of {preset_names()}")
         return self
 
     def config(self) -> EffectsConfig:
         """The sim.effects.EffectsConfig: the preset with the given stages replaced."""
         stages = {k: getattr(self, k).build(cls) for k, cls in _EFFECT_STAGES.items() if getattr(self, k) is not None}
-        return dataclasses.replace(EFFECT_PRESETS[self.preset], **stages)
+        return dataclasses.replace(effects_preset(self.preset), **stages)
 
 
 def effects_config(value: str | Effects | None) -> EffectsConfig:
     """A preset name, an Effects table or None (off) as an EffectsConfig."""
     if value is None:
-        return EFFECT_PRESETS["off"]
-    return EFFECT_PRESETS[value] if isinstance(value, str) else value.config()
+        return effects_preset("off")
+    return effects_preset(value) if isinstance(value, str) else value.config()
 
 
 def _effects_preset(name: str) -> str:
-    if name not in EFFECT_PRESETS:
-        raise ValueError(f"unknown effects preset {name!r}; expected one of {sorted(EFFECT_PRESETS)} or an effects table")
+    if not is_preset(name):
+        raise ValueError(f"unknown effects preset {name!r}; expected one of {preset_names()} or an effects table")
     return name
 
 

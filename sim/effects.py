@@ -5,8 +5,17 @@ This module imports nothing else from `sim` (only numpy, OpenCV and `nav`), beca
 matcher's training code reuses it for augmentation. Every effect is a frozen dataclass whose
 defaults mean "off"; `EffectsConfig` composes them in a fixed, physically ordered pipeline:
 
-    season/colour -> brightness/contrast/gamma -> cloud shadows + clouds -> haze
-    -> motion blur -> sensor noise -> JPEG re-compression
+    the ground changed (relief lean -> transient content -> vegetation phenology
+    -> another sun's shadows)
+    -> season/colour -> brightness/contrast/gamma -> another sensor's radiometry
+    -> cloud shadows + clouds -> haze -> resolution and optics -> motion blur
+    -> sensor noise -> JPEG re-compression
+
+The first three and radiometry/optics are the cross-epoch model (what changes between a map
+and a flight over the same ground months or years later); `epoch_effects(strength)` builds
+them from the calibrated `EPOCH_MODEL` (benchmarks/calibrate_appearance.py fits it to real
+two-date imagery), and the preset names "epoch" and "epoch:S" (strength S) select it.
+Sizes are in pixels of the image the effect is applied to.
 
 `EffectsConfig().apply(image, rng)` is the identity. Images are uint8 RGB (HxWx3) or gray
 (HxW); colour effects leave gray images alone. Randomness comes only from the Generator
@@ -309,10 +318,308 @@ class Jpeg:
         return cv2.cvtColor(out, cv2.COLOR_BGR2RGB) if color else out
 
 
+# -- the ground between two epochs ---------------------------------------------------------
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _luma_f32(img: np.ndarray) -> np.ndarray:
+    return img if img.ndim == 2 else cv2.transform(img, _LUMA.reshape(1, 3))
+
+
+def _blur(x: np.ndarray, sigma: float) -> np.ndarray:
+    return cv2.GaussianBlur(x, (0, 0), max(float(sigma), 0.3), borderType=cv2.BORDER_REFLECT)
+
+
+@dataclass(frozen=True)
+class Relief:
+    """Relief displacement: two standard (not true) orthophotos lean roofs and crowns
+    differently, so content moves a few pixels locally between the dates while the ground
+    stays put on average. A smooth displacement field, zero-mean, about `lean_px` in size
+    (rms per axis), varying over `scale_px`. The one cross-epoch effect that moves content:
+    global geometry (the mean shift) is kept."""
+
+    lean_px: float = 0.0
+    scale_px: float = 48.0
+
+    def __post_init__(self) -> None:
+        _check(self, "effects.relief", {"lean_px": (0.0, 100.0), "scale_px": (4.0, 1e5)})
+
+    @property
+    def active(self) -> bool:
+        return self.lean_px > 0
+
+    def field(self, shape: tuple[int, int], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """(dx, dy) HxW float32, each zero-mean with rms `lean_px`."""
+        out = []
+        for _ in range(2):
+            f = fractal_noise(shape, self.scale_px, rng, octaves=2)
+            f = f - f.mean()
+            out.append((f * (self.lean_px / max(float(f.std()), 1e-6))).astype(np.float32))
+        return out[0], out[1]
+
+    def __call__(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        h, w = img.shape[:2]
+        dx, dy = self.field((h, w), rng)
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        return cv2.remap(img, xx + dx, yy + dy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+@dataclass(frozen=True)
+class Transients:
+    """Content that came or went: vehicles and small objects (`vehicles_per_mpx` boxes about
+    `vehicle_px` long, 2.3:1, each of a random tone), and patches of change covering about
+    `change_fraction` of the image (each about `patch_px` across, its content replaced by
+    another part of the same image turned by a quarter turn, feathered at the edges), as
+    construction, demolition and re-marked car parks give."""
+
+    vehicles_per_mpx: float = 0.0
+    vehicle_px: float = 22.0
+    change_fraction: float = 0.0
+    patch_px: float = 96.0
+
+    def __post_init__(self) -> None:
+        _check(self, "effects.transients", {"vehicles_per_mpx": (0.0, 1e5), "vehicle_px": (2.0, 1e4),
+                                            "change_fraction": (0.0, 1.0), "patch_px": (4.0, 1e5)})
+
+    @property
+    def active(self) -> bool:
+        return self.vehicles_per_mpx > 0 or self.change_fraction > 0
+
+    def __call__(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        h, w = img.shape[:2]
+        out = img.copy()
+        n_patch = int(math.ceil(self.change_fraction * h * w / self.patch_px**2)) if self.change_fraction > 0 else 0
+        for _ in range(n_patch):
+            ph, pw = (int(np.clip(self.patch_px * f, 4, min(h, w))) for f in rng.uniform(0.6, 1.4, 2))
+            y0, x0 = int(rng.integers(0, h - ph + 1)), int(rng.integers(0, w - pw + 1))
+            k = int(rng.integers(1, 4))
+            sh, sw = (pw, ph) if k % 2 else (ph, pw)  # the source, before its quarter turn
+            if sh > h or sw > w:
+                k, sh, sw = 2, ph, pw
+            sy, sx = int(rng.integers(0, h - sh + 1)), int(rng.integers(0, w - sw + 1))
+            src = np.rot90(img[sy:sy + sh, sx:sx + sw], k)
+            feather = max(1.0, 0.08 * min(ph, pw))
+            ry = _smoothstep(np.minimum(np.arange(ph) + 0.5, ph - np.arange(ph) - 0.5) / feather)
+            rx = _smoothstep(np.minimum(np.arange(pw) + 0.5, pw - np.arange(pw) - 0.5) / feather)
+            a = (ry[:, None] * rx[None, :]).astype(np.float32)
+            a = a[..., None] if img.ndim == 3 else a
+            out[y0:y0 + ph, x0:x0 + pw] = out[y0:y0 + ph, x0:x0 + pw] * (1 - a) + src * a
+        n_veh = int(rng.poisson(self.vehicles_per_mpx * h * w / 1e6)) if self.vehicles_per_mpx > 0 else 0
+        if n_veh:
+            mask = np.zeros((h, w), np.float32)
+            tone = np.zeros(img.shape, np.float32)
+            for _ in range(n_veh):
+                length = self.vehicle_px * float(rng.uniform(0.8, 1.25))
+                box = cv2.boxPoints(((float(rng.uniform(0, w)), float(rng.uniform(0, h))), (length, length / 2.3),
+                                     float(rng.uniform(0, 180))))
+                one = np.zeros((h, w), np.uint8)
+                cv2.fillConvexPoly(one, np.round(box * 16).astype(np.int32), 1, lineType=cv2.LINE_AA, shift=4)
+                where = one > 0
+                mask[where] = 1.0
+                value = rng.uniform(15.0, 240.0, 3 if img.ndim == 3 else 1).astype(np.float32)
+                tone[where] = value if img.ndim == 3 else value[0]
+            a = _blur(mask, 0.6)
+            a = a[..., None] if img.ndim == 3 else a
+            out = out * (1 - a) + tone * a
+        return out
+
+
+@dataclass(frozen=True)
+class Phenology:
+    """Vegetation in another season or year: where the image looks like vegetation (fine,
+    dense texture at a mid-dark tone; in colour also green-dominant), crowns and lawns are
+    shifted in tone by `tone` (fraction of full scale: + is leaf-off or dry grass, brighter)
+    and lose `smooth` of their fine texture (bare crowns), by `strength`, patchily (not every
+    tree changes alike). `texture_px`: the scale of foliage texture."""
+
+    strength: float = 0.0
+    tone: float = 0.1
+    smooth: float = 0.5
+    texture_px: float = 3.0
+
+    def __post_init__(self) -> None:
+        _check(self, "effects.phenology", {"strength": (0.0, 1.0), "tone": (-1.0, 1.0), "smooth": (0.0, 1.0),
+                                           "texture_px": (0.5, 100.0)})
+
+    @property
+    def active(self) -> bool:
+        return self.strength > 0 and (self.tone != 0 or self.smooth > 0)
+
+    def mask(self, img: np.ndarray) -> np.ndarray:
+        """Soft vegetation mask HxW in [0, 1]."""
+        y = _luma_f32(img)
+        detail = np.abs(y - _blur(y, self.texture_px))
+        energy = _blur(detail, 3.0 * self.texture_px)  # dense texture, not lone edges
+        e_lo, e_hi = np.quantile(energy, [0.5, 0.9])
+        m = _smoothstep((energy - e_lo) / max(e_hi - e_lo, 1e-3))
+        t_mid = float(np.quantile(y, 0.6))
+        m = m * _smoothstep((t_mid - _blur(y, 2.0 * self.texture_px)) / 40.0 + 0.5)  # not bright roofs or roads
+        if img.ndim == 3:
+            g = img[..., 1] - np.maximum(img[..., 0], img[..., 2])
+            m = np.maximum(m, np.clip(g / 24.0, 0.0, 1.0))
+        return m.astype(np.float32)
+
+    def __call__(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        m = self.mask(img) * self.strength
+        m = m * (0.35 + 0.65 * fractal_noise(img.shape[:2], 40.0 * self.texture_px, rng, octaves=2))
+        m = m[..., None] if img.ndim == 3 else m
+        target = img + self.smooth * (_blur(img, 1.5 * self.texture_px) - img) + 255.0 * self.tone
+        return img + m * (target - img)
+
+
+@dataclass(frozen=True)
+class SunShadows:
+    """Another sun (season, hour): shadows found in the image (regions darker than
+    `threshold` x their surroundings) are relit by `relight` (0..1), and shadows are cast by
+    `cast` (0..1) where the same objects' shadows fall under the other sun: the shadow mask
+    shifted by `offset_px` (dx, dy: longer or turned shadows)."""
+
+    relight: float = 0.0
+    cast: float = 0.0
+    offset_px: tuple[float, float] = (0.0, 0.0)
+    threshold: float = 0.7
+    context_px: float = 24.0
+
+    def __post_init__(self) -> None:
+        _check(self, "effects.shadows", {"relight": (0.0, 1.0), "cast": (0.0, 1.0), "threshold": (0.05, 1.0),
+                                         "context_px": (2.0, 1e4)})
+        off = tuple(self.offset_px)
+        if len(off) != 2:
+            raise ConfigError(f"effects.shadows.offset_px: expected (dx, dy), got {self.offset_px!r}")
+        object.__setattr__(self, "offset_px", tuple(finite(v, "effects.shadows.offset_px", ConfigError) for v in off))
+
+    @property
+    def active(self) -> bool:
+        return self.relight > 0 or self.cast > 0
+
+    def mask(self, img: np.ndarray) -> tuple[np.ndarray, float]:
+        """(soft shadow mask HxW in [0, 1], the lit/shadow tone ratio measured under it)."""
+        y = _luma_f32(img)
+        surround = _blur(y, self.context_px)
+        ratio = y / np.maximum(surround, 1.0)
+        m = _smoothstep((self.threshold - ratio) / 0.15 + 0.5) * _smoothstep((float(np.quantile(y, 0.5)) - y) / 30.0 + 0.5)
+        m = _blur(m.astype(np.float32), 1.0)
+        w = float(m.sum())
+        if w < 1.0:
+            return m, 1.0
+        dark = float((y * m).sum() / w)
+        lit = float((y * (1 - m)).sum() / max(float((1 - m).sum()), 1.0))
+        return m, float(np.clip(lit / max(dark, 1.0), 1.0, 4.0))
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        m, k = self.mask(img)
+        gain = 1.0 + self.relight * m * (k - 1.0)
+        if self.cast > 0:
+            dx, dy = self.offset_px
+            h, w = m.shape
+            moved = cv2.warpAffine(m, np.float32([[1, 0, dx], [0, 1, dy]]), (w, h), borderMode=cv2.BORDER_REFLECT)
+            gain = gain * (1.0 - self.cast * moved * (1.0 - 1.0 / k))
+        return img * (gain[..., None] if img.ndim == 3 else gain)
+
+
+# -- another sensor ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Radiometry:
+    """Another sensor's radiometry: the response curve (`gamma`, an S-curve `s_curve` in
+    [-1, 1]: + more mid-tone contrast, - flatter), the dynamic range (full scale mapped to
+    [`black`, `white`]), white balance (`white_balance`: R, G, B gains; gray images ignore it)
+    and vignetting (`vignetting`: fraction of brightness lost at the corners)."""
+
+    gamma: float = 1.0
+    s_curve: float = 0.0
+    black: float = 0.0
+    white: float = 255.0
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    vignetting: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check(self, "effects.radiometry", {"gamma": (0.1, 10.0), "s_curve": (-1.0, 1.0), "black": (0.0, 254.0),
+                                            "white": (1.0, 255.0), "vignetting": (0.0, 1.0)})
+        if self.white <= self.black:
+            raise ConfigError(f"effects.radiometry.white: expected more than black ({self.black}), got {self.white}")
+        wb = tuple(self.white_balance)
+        if len(wb) != 3:
+            raise ConfigError(f"effects.radiometry.white_balance: expected (R, G, B) gains, got {self.white_balance!r}")
+        gains = tuple(finite(v, "effects.radiometry.white_balance", ConfigError) for v in wb)
+        if not all(0.2 <= g <= 5.0 for g in gains):
+            raise ConfigError(f"effects.radiometry.white_balance: expected gains in [0.2, 5], got {gains}")
+        object.__setattr__(self, "white_balance", gains)
+
+    @property
+    def active(self) -> bool:
+        return (self.gamma != 1 or self.s_curve != 0 or self.black != 0 or self.white != 255
+                or self.white_balance != (1.0, 1.0, 1.0) or self.vignetting > 0)
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        x = img * (1.0 / 255.0)
+        if img.ndim == 3 and self.white_balance != (1.0, 1.0, 1.0):
+            x = x * np.array(self.white_balance, np.float32)
+        np.clip(x, 0.0, 1.0, out=x)
+        if self.gamma != 1:
+            cv2.pow(x, self.gamma, x)
+        if self.s_curve != 0:  # blend toward smoothstep (+) or its inverse (-)
+            curve = x * x * (3.0 - 2.0 * x) if self.s_curve > 0 else 0.5 - np.sin(np.arcsin(np.clip(1.0 - 2.0 * x, -1, 1)) / 3.0)
+            x = x + abs(self.s_curve) * (curve - x)
+        out = self.black + (self.white - self.black) * x
+        if self.vignetting > 0:
+            h, w = img.shape[:2]
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+            r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+            v = 1.0 - self.vignetting * r2
+            out = out * (v[..., None] if img.ndim == 3 else v)
+        return out
+
+
+@dataclass(frozen=True)
+class Optics:
+    """Resolution and optics: the image sampled at `resolution` of its pixels (< 1: a coarser
+    GSD, shown at the frame's size again), a Gaussian blur of `blur_sigma_px`, and sharpening
+    (an unsharp mask of `sharpen` at `sharpen_radius_px`: the halos of processed imagery)."""
+
+    resolution: float = 1.0
+    blur_sigma_px: float = 0.0
+    sharpen: float = 0.0
+    sharpen_radius_px: float = 1.5
+
+    def __post_init__(self) -> None:
+        _check(self, "effects.optics", {"resolution": (0.05, 1.0), "blur_sigma_px": (0.0, 50.0), "sharpen": (0.0, 5.0),
+                                        "sharpen_radius_px": (0.3, 20.0)})
+
+    @property
+    def active(self) -> bool:
+        return self.resolution < 1 or self.blur_sigma_px > 0 or self.sharpen > 0
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        h, w = img.shape[:2]
+        x = img
+        if self.resolution < 1:
+            small = cv2.resize(x, (max(2, round(w * self.resolution)), max(2, round(h * self.resolution))),
+                               interpolation=cv2.INTER_AREA)
+            x = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+        if self.blur_sigma_px > 0:
+            x = _blur(x, self.blur_sigma_px)
+        if self.sharpen > 0:
+            x = x + self.sharpen * (x - _blur(x, self.sharpen_radius_px))
+        return x
+
+
 # -- pipeline ------------------------------------------------------------------------------
 
-# Child seeds drawn per apply(), one per stochastic effect, in this fixed order.
+# Child seeds drawn per apply(), one per stochastic effect, in this fixed order. The
+# cross-epoch stages' seeds are spawned from the first one instead of drawn (`_spawned`), so
+# that adding them left every earlier configuration's random stream as it was.
 _STOCHASTIC = ("clouds", "noise")
+_SPAWNED = ("transients", "phenology", "relief")
+
+
+def _spawned(seed: int, name: str) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), 1 + _SPAWNED.index(name)]))
 
 
 def _to_u8(x: np.ndarray) -> np.ndarray:
@@ -330,6 +637,12 @@ class EffectsConfig:
     blur: MotionBlur = field(default_factory=MotionBlur)
     noise: SensorNoise = field(default_factory=SensorNoise)
     jpeg: Jpeg = field(default_factory=Jpeg)
+    relief: Relief = field(default_factory=Relief)
+    transients: Transients = field(default_factory=Transients)
+    phenology: Phenology = field(default_factory=Phenology)
+    shadows: SunShadows = field(default_factory=SunShadows)
+    radiometry: Radiometry = field(default_factory=Radiometry)
+    optics: Optics = field(default_factory=Optics)
 
     def __post_init__(self) -> None:
         for name, kind in _TYPES.items():
@@ -348,15 +661,18 @@ class EffectsConfig:
         if not isinstance(rng, np.random.Generator):
             raise ConfigError(f"effects.apply: expected a numpy Generator, got {type(rng).__name__}")
         seeds = dict(zip(_STOCHASTIC, rng.integers(0, 2**63, size=len(_STOCHASTIC))))
+        rngs = {key: (lambda k=key: np.random.default_rng(int(seeds[k]))) for key in _STOCHASTIC}
+        rngs.update({key: (lambda k=key: _spawned(seeds[_STOCHASTIC[0]], k)) for key in _SPAWNED})
         float_stages = [
-            (self.color, None), (self.photometric, None), (self.clouds, "clouds"),
-            (self.haze, None), (self.blur, None), (self.noise, "noise"),
+            (self.relief, "relief"), (self.transients, "transients"), (self.phenology, "phenology"), (self.shadows, None),
+            (self.color, None), (self.photometric, None), (self.radiometry, None), (self.clouds, "clouds"),
+            (self.haze, None), (self.optics, None), (self.blur, None), (self.noise, "noise"),
         ]  # fmt: skip
         if any(stage.active for stage, _ in float_stages):
             x = img.astype(np.float32)
             for stage, key in float_stages:
                 if stage.active:
-                    x = stage(x, np.random.default_rng(int(seeds[key]))) if key else stage(x)
+                    x = stage(x, rngs[key]()) if key else stage(x)
             img = _to_u8(x)
         if self.jpeg.active:
             img = self.jpeg(img)
@@ -364,7 +680,71 @@ class EffectsConfig:
 
 
 _TYPES = {"color": ColorShift, "photometric": Photometric, "clouds": Clouds, "haze": Haze,
-          "blur": MotionBlur, "noise": SensorNoise, "jpeg": Jpeg}  # fmt: skip
+          "blur": MotionBlur, "noise": SensorNoise, "jpeg": Jpeg, "relief": Relief, "transients": Transients,
+          "phenology": Phenology, "shadows": SunShadows, "radiometry": Radiometry, "optics": Optics}  # fmt: skip
+
+
+# -- the cross-epoch model -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpochModel:
+    """The cross-epoch change at strength 1: each field is one effect parameter's value there
+    (strength 0 is no change; a strength scales every departure from "no change" alike, and
+    above 1 extrapolates). The calibrated values live in `EPOCH_MODEL`."""
+
+    relief_px: float = 0.0
+    vehicles_per_mpx: float = 0.0
+    change_fraction: float = 0.0
+    patch_px: float = 96.0
+    phenology: float = 0.0
+    phenology_tone: float = 0.0
+    phenology_smooth: float = 0.0
+    shadow_relight: float = 0.0
+    shadow_cast: float = 0.0
+    shadow_offset_px: tuple[float, float] = (0.0, 0.0)
+    gamma: float = 1.0
+    s_curve: float = 0.0
+    black: float = 0.0
+    white: float = 255.0
+    vignetting: float = 0.0
+    resolution: float = 1.0
+    blur_sigma_px: float = 0.0
+    sharpen: float = 0.0
+    noise_sigma: float = 0.0
+    jpeg_quality: int = 0
+
+    def config(self, strength: float = 1.0) -> EffectsConfig:
+        """The EffectsConfig of this change at `strength` (0..2)."""
+        s = finite(strength, "effects.epoch strength", ConfigError)
+        if not 0.0 <= s <= 2.0:
+            raise ConfigError(f"effects.epoch strength: expected a value in [0, 2], got {s}")
+
+        def lerp(none: float, full: float, lo: float | None = None, hi: float | None = None) -> float:
+            v = none + s * (full - none)
+            return float(min(max(v, lo if lo is not None else v), hi if hi is not None else v))
+
+        jpeg = 0 if self.jpeg_quality <= 0 or s == 0 else int(round(min(max(100 - s * (100 - self.jpeg_quality), 1), 100)))
+        return EffectsConfig(
+            relief=Relief(lerp(0, self.relief_px, 0, 100)),
+            transients=Transients(lerp(0, self.vehicles_per_mpx), change_fraction=lerp(0, self.change_fraction, 0, 1),
+                                  patch_px=self.patch_px),
+            phenology=Phenology(lerp(0, self.phenology, 0, 1), tone=self.phenology_tone, smooth=self.phenology_smooth),
+            shadows=SunShadows(lerp(0, self.shadow_relight, 0, 1), lerp(0, self.shadow_cast, 0, 1),
+                               (s * self.shadow_offset_px[0], s * self.shadow_offset_px[1])),
+            radiometry=Radiometry(lerp(1, self.gamma, 0.1, 10), lerp(0, self.s_curve, -1, 1), lerp(0, self.black, 0, 200),
+                                  lerp(255, self.white, 60, 255), vignetting=lerp(0, self.vignetting, 0, 1)),
+            optics=Optics(lerp(1, self.resolution, 0.05, 1), lerp(0, self.blur_sigma_px, 0, 50), lerp(0, self.sharpen, 0, 5)),
+            noise=SensorNoise(lerp(0, self.noise_sigma, 0, 128)),
+            jpeg=Jpeg(jpeg),
+        )
+
+
+# The calibrated cross-epoch change (fitted by benchmarks/calibrate_appearance.py on real
+# two-date aerial pairs to what the baseline matchers score across the dates; the fit's
+# parameters and table are in benchmarks/results/calibrate_appearance.json).
+EPOCH_MODEL = EpochModel()
+EPOCH_PRESET = "epoch"
 
 
 # Named configurations (scenarios refer to them by name; `harsh` is what the render benchmark
@@ -384,11 +764,39 @@ EFFECT_PRESETS: dict[str, EffectsConfig] = {
 }
 
 
+def epoch_effects(strength: float = 1.0, model: EpochModel | None = None) -> EffectsConfig:
+    """The cross-epoch change at `strength` (0 = the map's own day, 1 = the calibrated gap)."""
+    return (model or EPOCH_MODEL).config(strength)
+
+
+def preset_names() -> list[str]:
+    """What a preset may be called: the named presets, and "epoch" or "epoch:S" (S in [0, 2])."""
+    return sorted(EFFECT_PRESETS) + [EPOCH_PRESET, f"{EPOCH_PRESET}:S"]
+
+
 def effects_preset(name: str) -> EffectsConfig:
+    """A preset by name: one of EFFECT_PRESETS, or "epoch" / "epoch:S" (the cross-epoch change
+    at strength S). Raises ConfigError naming the choices."""
+    if isinstance(name, str) and (name == EPOCH_PRESET or name.startswith(EPOCH_PRESET + ":")):
+        text = name[len(EPOCH_PRESET) + 1:] if ":" in name else "1"
+        try:
+            strength = float(text)
+        except ValueError:
+            raise ConfigError(f"effects.preset: {name!r}: expected {EPOCH_PRESET}:S with a strength S in [0, 2]") from None
+        return epoch_effects(strength)
     try:
         return EFFECT_PRESETS[name]
-    except KeyError:
-        raise ConfigError(f"effects.preset: unknown preset {name!r}; expected one of {sorted(EFFECT_PRESETS)}") from None
+    except (KeyError, TypeError):
+        raise ConfigError(f"effects.preset: unknown preset {name!r}; expected one of {preset_names()}") from None
+
+
+def is_preset(name: object) -> bool:
+    """Whether `name` names a preset `effects_preset` accepts."""
+    try:
+        effects_preset(name)  # type: ignore[arg-type]
+    except ConfigError:
+        return False
+    return True
 
 
 # -- random configs for training -----------------------------------------------------------
@@ -477,6 +885,8 @@ def random_effects(rng: np.random.Generator, ranges: EffectRanges = EffectRanges
 
 __all__ = [
     "ColorShift", "Photometric", "Clouds", "Haze", "MotionBlur", "SensorNoise", "Jpeg",
+    "Relief", "Transients", "Phenology", "SunShadows", "Radiometry", "Optics", "EpochModel", "EPOCH_MODEL",
+    "epoch_effects", "preset_names", "is_preset",
     "EffectsConfig", "EffectRanges", "random_effects", "fractal_noise", "motion_blur_kernel",
     "EFFECT_PRESETS", "effects_preset",
 ]  # fmt: skip

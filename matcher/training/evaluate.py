@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -175,10 +176,13 @@ def turned_pair(pair: EvalPair, rotation_deg: float, scale: float = 1.0) -> Eval
     return EvalPair(name, pair.image0, image1, turn @ pair.H, pair.source)
 
 
-def crossdate_pairs(folder: Path | str, cfg: DataConfig | None = None, seed: int = 0) -> list[EvalPair]:
+def crossdate_pairs(folder: Path | str, cfg: DataConfig | None = None, seed: int = 0,
+                    second: Callable[[np.ndarray, np.ndarray, str], np.ndarray] | None = None) -> list[EvalPair]:
     """Real two-date pairs NNN_a.png / NNN_b.png (co-registered): image 0 = a, image 1 = b
     warped by a flight homography drawn from `cfg` (no synthetic effects: the dates differ).
-    Read at run time only; empty when the folder is absent."""
+    `second(a, b, stem)`, when given, makes the image warped in b's place (the appearance
+    calibration warps a synthetic second date of a through the same homography). Read at run
+    time only; empty when the folder is absent."""
     folder = Path(folder)
     if not folder.is_dir():
         return []
@@ -199,6 +203,8 @@ def crossdate_pairs(folder: Path | str, cfg: DataConfig | None = None, seed: int
                               math.exp(math.log(cfg.scale_range[0]) + u[1] * math.log(cfg.scale_range[1] / cfg.scale_range[0])),
                               math.radians(cfg.tilt_deg) * (2 * u[2] - 1), math.radians(cfg.tilt_deg) * (2 * u[3] - 1),
                               (shift_px * (2 * u[4] - 1), shift_px * (2 * u[5] - 1)), cfg.hfov_deg)
+        if second is not None:
+            b = second(a, b, a_path.stem[:-2])
         b1 = cv2.warpPerspective(b, to_cv_index(h), (size, size), flags=cv2.INTER_LINEAR, borderValue=0)
         out.append(EvalPair(f"crossdate/{a_path.stem[:-2]}", a, b1, h, "crossdate"))
     return out

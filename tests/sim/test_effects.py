@@ -1,5 +1,6 @@
 """Appearance effects: each moves the image the way it should, off is identity, seeded."""
 
+import dataclasses
 from dataclasses import fields
 
 import cv2
@@ -16,14 +17,24 @@ from orthonav.sim.effects import (
     Haze,
     Jpeg,
     MotionBlur,
+    Optics,
+    Phenology,
     Photometric,
+    Radiometry,
+    Relief,
     SensorNoise,
+    SunShadows,
+    Transients,
     effects_preset,
     motion_blur_kernel,
     random_effects,
 )
 
 FULL = effects_preset("harsh")
+# Every stage on: harsh plus the cross-epoch stages.
+EVERY = dataclasses.replace(
+    FULL, relief=Relief(1.0), transients=Transients(50.0, change_fraction=0.1), phenology=Phenology(0.5),
+    shadows=SunShadows(0.5, 0.5, (5.0, -5.0)), radiometry=Radiometry(s_curve=0.3, vignetting=0.1), optics=Optics(0.7))
 
 
 @pytest.fixture(scope="module")
@@ -53,12 +64,12 @@ def test_off_is_identity(photo):
 
 
 def test_deterministic_per_seed_and_shape_preserved(photo):
-    assert all(FULL.__dict__[f.name].active for f in fields(EffectsConfig))  # every effect is exercised
-    a, b, c = FULL.apply(photo, rng(1)), FULL.apply(photo, rng(1)), FULL.apply(photo, rng(2))
+    assert all(EVERY.__dict__[f.name].active for f in fields(EffectsConfig))  # every effect is exercised
+    a, b, c = EVERY.apply(photo, rng(1)), EVERY.apply(photo, rng(1)), EVERY.apply(photo, rng(2))
     assert a.shape == photo.shape and a.dtype == np.uint8
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     gray = cv2.cvtColor(photo, cv2.COLOR_RGB2GRAY)
-    assert FULL.apply(gray, rng(1)).shape == gray.shape
+    assert EVERY.apply(gray, rng(1)).shape == gray.shape
 
 
 def test_turning_an_effect_on_does_not_change_another_ones_randomness(photo):

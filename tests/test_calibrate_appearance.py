@@ -1,0 +1,54 @@
+"""benchmarks.calibrate_appearance on a tiny set: two pairs cut from a shipped map whose
+"second date" is a known change, the fit run over two knobs with SIFT and ORB."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from benchmarks import calibrate_appearance as cal
+from orthonav.nav.errors import ConfigError
+from orthonav.nav.maps import load_map
+from orthonav.sim.effects import EffectsConfig, Optics, Relief
+
+
+@pytest.fixture(scope="module")
+def pairs_dir(tmp_path_factory):
+    """Two 256 px pairs: b is a with a 2 px relief lean and 0.6 resolution."""
+    folder = tmp_path_factory.mktemp("pairs")
+    rgb = load_map("autzen").rgb
+    change = EffectsConfig(relief=Relief(2.0), optics=Optics(0.6))
+    for k, (r, c) in enumerate(((1400, 800), (1700, 1100))):
+        a = cv2.cvtColor(np.ascontiguousarray(rgb[r:r + 256, c:c + 256]), cv2.COLOR_RGB2GRAY)
+        cv2.imwrite(str(folder / f"{k:03d}_a.png"), a)
+        cv2.imwrite(str(folder / f"{k:03d}_b.png"), change.apply(a, np.random.default_rng(k)))
+    return folder
+
+
+def test_the_fit_lowers_the_misfit_and_reports_every_set(pairs_dir):
+    knobs = {k: cal.KNOBS[k] for k in ("relief_px", "resolution")}
+    start = dataclasses.replace(cal.START, relief_px=0.0, resolution=1.0)
+    result = cal.run(pairs_dir, warps=2, seed=0, rounds=1, fit_matchers=("sift", "orb"), report=(), map_pairs_n=2,
+                     knobs=knobs, start=start, log=lambda m: None)
+    assert result["loss"]["after"] <= result["loss"]["before"]
+    assert result["fitted"]["relief_px"] in knobs["relief_px"][0] and result["fitted"]["relief_px"] > 0
+    assert set(result["rows"]) == {"real", "before", "after", "maps"}
+    for rows in result["rows"].values():
+        assert set(rows) == {"sift", "orb"} and all(0 <= r["auc@5"] <= 1 and r["pairs"] > 0 for r in rows.values())
+    assert result["rows"]["real"]["sift"]["pairs"] == 4  # 2 pairs x 2 warps
+    assert all(isinstance(v, bool) for m in result["within"]["after"].values() for v in m.values())
+    # the identity "second date" scores far above the real change; the fit comes closer
+    real, before, after = (result["rows"][s]["sift"]["auc@10"] for s in ("real", "before", "after"))
+    assert abs(after - real) <= abs(before - real)
+    assert "sift" in cal.table(result)
+
+
+def test_missing_pairs_and_missing_folder_are_named(tmp_path, monkeypatch):
+    with pytest.raises(ConfigError, match=f"no NNN_a.png / NNN_b.png pairs in {tmp_path}"):
+        cal.run(tmp_path, warps=1, seed=0, rounds=1, fit_matchers=("sift",), report=(), map_pairs_n=0)
+    monkeypatch.delenv(cal.CROSSDATE_ENV, raising=False)
+    with pytest.raises(SystemExit, match=cal.CROSSDATE_ENV):
+        cal.main([])
