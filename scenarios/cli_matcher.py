@@ -98,6 +98,8 @@ def eval_matcher(
     localizer_frames: int = typer.Option(20, "--localizer-frames", min=0, help="rendered frames for the localizer column"),
     threads: int | None = typer.Option(None, "--threads", min=1),
     weights: str | None = typer.Option(None, "--weights", help="LiteSAM weights (default: the shipped file)"),
+    effects: str = typer.Option("random", "--effects",
+                                help="'random' (sim's random effects) or a preset on image 1 and the frames (e.g. epoch:0.5)"),
 ) -> None:
     """Score matchers on the same held-out pairs: homography AUC, precision, matches, localizer success."""
     from orthonav.scenarios.matcher_eval import run_eval
@@ -105,8 +107,8 @@ def eval_matcher(
     names = [n.strip() for n in matchers.split(",") if n.strip()]
     try:
         result = run_eval(names, pairs=pairs, size=size, seed=seed, crossdate=crossdate, crossdate_dir=crossdate_dir,
-                          localizer_frames=localizer_frames,
-                          threads=threads, weights=weights, log=lambda m: typer.echo(m, err=True))
+                          localizer_frames=localizer_frames, threads=threads, weights=weights, effects=effects,
+                          log=lambda m: typer.echo(m, err=True))
     except OrthonavError as exc:
         fail(exc)
     result["machine"] = _machine(threads)

@@ -38,7 +38,7 @@ from orthonav.nav.orthomap import OrthoMap
 from orthonav.nav.rng import rng_for
 from orthonav.nav.rotation import quat_from_euler
 from orthonav.sim.camera import CameraConfig, CameraRenderer
-from orthonav.sim.effects import random_effects
+from orthonav.sim.effects import effects_preset, random_effects
 
 DEFAULT_MATCHERS = ("litesam", "litesam-opt", "aliked-lightglue", "sift", "orb")
 LOCALIZER_CAMERA = PinholeCamera(320, 240, 60.0)
@@ -138,7 +138,8 @@ def _prior(tr: LocalizerTrial, cov: np.ndarray) -> NavPrior:
     return NavPrior(tr.position_ned + tr.prior_offset, quat_from_euler(r, p, y + tr.heading_error), cov, PRIOR_COV_SIGMA[2])
 
 
-def score_localizer(m, trials: list[LocalizerTrial], maps: dict[str, OrthoMap], name: str) -> LocalizerScore:
+def score_localizer(m, trials: list[LocalizerTrial], maps: dict[str, OrthoMap], name: str,
+                    effects: str = "random") -> LocalizerScore:
     cam = LOCALIZER_CAMERA
     loc = Localizer(m)
     score = LocalizerScore(name)
@@ -146,7 +147,8 @@ def score_localizer(m, trials: list[LocalizerTrial], maps: dict[str, OrthoMap], 
     for tr in trials:
         ortho = maps[tr.map_name]
         rng = np.random.default_rng(tr.seed)
-        renderer = CameraRenderer(ortho, cam, CameraConfig(terrain="flat", effects=random_effects(rng)), seed=tr.seed)
+        fx = random_effects(rng) if effects == "random" else effects_preset(effects)
+        renderer = CameraRenderer(ortho, cam, CameraConfig(terrain="flat", effects=fx), seed=tr.seed)
         rendered = renderer.render(tr.position_ned, quat_from_euler(*tr.rpy), 1.0)
         prior = _prior(tr, cov)
         t0 = time.perf_counter()
@@ -165,13 +167,17 @@ def score_localizer(m, trials: list[LocalizerTrial], maps: dict[str, OrthoMap], 
 
 def run_eval(matchers=DEFAULT_MATCHERS, *, pairs: int = 100, size: int = 256, seed: int = 0, crossdate: bool = True,
              crossdate_dir: str | Path | None = None, localizer_frames: int = 20, threads: int | None = None,
-             weights: str | None = None, maps: list[str] | None = None, log=print) -> dict:
+             weights: str | None = None, maps: list[str] | None = None, effects: str = "random", log=print) -> dict:
     """Evaluate every matcher on the same pairs and frames; returns a JSON-ready dict with the
-    tables (a matcher that cannot be built is listed with its error, not dropped)."""
+    tables (a matcher that cannot be built is listed with its error, not dropped). `effects`:
+    "random" (sim's random effects on the held-out pairs and the localizer frames) or a preset
+    (e.g. "epoch:0.5") on top of them for the pairs' image 1, alone on the frames."""
     for n in matchers:
         if n not in matcher.available():
             raise ConfigError(f"eval-matcher: unknown matcher {n!r}; expected names from {matcher.available()}")
-    cfg = DataConfig(size=size, maps=list(maps or []))
+    if effects != "random":
+        effects_preset(effects)  # a bad name is an error now, not after the first matcher
+    cfg = DataConfig(size=size, maps=list(maps or []), effects1_preset=None if effects == "random" else effects)
     ortho = load_maps(cfg.maps)
     t0 = time.perf_counter()
     sets = {"heldout": heldout_pairs(ortho, cfg, pairs, seed)}
@@ -187,7 +193,7 @@ def run_eval(matchers=DEFAULT_MATCHERS, *, pairs: int = 100, size: int = 256, se
         f"(prepared in {time.perf_counter() - t0:.1f} s)")
     by_name = {m.name: m for m in ortho}
     result: dict = {"sets": {k: [] for k in sets}, "localizer": [], "localizer_rejected_draws": skipped,
-                    "settings": {"pairs": pairs, "size": size, "seed": seed, "localizer_frames": len(trials),
+                    "settings": {"pairs": pairs, "size": size, "seed": seed, "localizer_frames": len(trials), "effects": effects,
                                  "success_m": SUCCESS_M, "maps": [m.name for m in ortho]}}
     for name in matchers:
         try:
@@ -202,7 +208,7 @@ def run_eval(matchers=DEFAULT_MATCHERS, *, pairs: int = 100, size: int = 256, se
             if ps:
                 result["sets"][k].append(score_matcher(m, ps, name).summary())
         if trials:
-            result["localizer"].append(score_localizer(m, trials, by_name, name).summary())
+            result["localizer"].append(score_localizer(m, trials, by_name, name, effects).summary())
         log(f"{name}: done")
     result["table"] = render_tables(result)
     return result

@@ -774,15 +774,26 @@ def preset_names() -> list[str]:
     return sorted(EFFECT_PRESETS) + [EPOCH_PRESET, f"{EPOCH_PRESET}:S"]
 
 
+def epoch_strength(name: object) -> float | None:
+    """The strength an "epoch" / "epoch:S" preset name asks for (None for any other name);
+    raises ConfigError for an epoch name whose strength is not a number in [0, 2]."""
+    if not isinstance(name, str) or not (name == EPOCH_PRESET or name.startswith(EPOCH_PRESET + ":")):
+        return None
+    text = name[len(EPOCH_PRESET) + 1:] if ":" in name else "1"
+    try:
+        strength = float(text)
+    except ValueError:
+        raise ConfigError(f"effects.preset: {name!r}: expected {EPOCH_PRESET}:S with a strength S in [0, 2]") from None
+    if not 0.0 <= strength <= 2.0:
+        raise ConfigError(f"effects.preset: {name!r}: expected a value in [0, 2] for the strength, got {strength}")
+    return strength
+
+
 def effects_preset(name: str) -> EffectsConfig:
     """A preset by name: one of EFFECT_PRESETS, or "epoch" / "epoch:S" (the cross-epoch change
     at strength S). Raises ConfigError naming the choices."""
-    if isinstance(name, str) and (name == EPOCH_PRESET or name.startswith(EPOCH_PRESET + ":")):
-        text = name[len(EPOCH_PRESET) + 1:] if ":" in name else "1"
-        try:
-            strength = float(text)
-        except ValueError:
-            raise ConfigError(f"effects.preset: {name!r}: expected {EPOCH_PRESET}:S with a strength S in [0, 2]") from None
+    strength = epoch_strength(name)
+    if strength is not None:
         return epoch_effects(strength)
     try:
         return EFFECT_PRESETS[name]
@@ -886,7 +897,7 @@ def random_effects(rng: np.random.Generator, ranges: EffectRanges = EffectRanges
 __all__ = [
     "ColorShift", "Photometric", "Clouds", "Haze", "MotionBlur", "SensorNoise", "Jpeg",
     "Relief", "Transients", "Phenology", "SunShadows", "Radiometry", "Optics", "EpochModel", "EPOCH_MODEL",
-    "epoch_effects", "preset_names", "is_preset",
+    "epoch_effects", "epoch_strength", "preset_names", "is_preset",
     "EffectsConfig", "EffectRanges", "random_effects", "fractal_noise", "motion_blur_kernel",
     "EFFECT_PRESETS", "effects_preset",
 ]  # fmt: skip

@@ -68,6 +68,9 @@ class DataConfig(_Strict):
     max_tries: int = Field(20, ge=1, le=1000)  # draws per pair before giving up on a location
     effects0: EffectRangesModel = Field(default_factory=EffectRangesModel)  # map crop appearance
     effects1: EffectRangesModel = Field(default_factory=EffectRangesModel)  # UAV frame appearance
+    # A named sim.effects preset on the UAV frame before its random effects (None: none); an
+    # "epoch:S" preset is drawn per pair at a strength uniform in [0, S] (times the curriculum).
+    effects1_preset: str | None = None
     # Curriculum (see matcher.training.data.difficulty): heading error, tilt, the log of the
     # scale range and every effect probability ramp linearly from curriculum_start x their
     # configured value at step 0 to the full value at curriculum_steps (0 = full from the
@@ -80,6 +83,18 @@ class DataConfig(_Strict):
     def _mult32(cls, v: int) -> int:
         if v % 32:
             raise ValueError(f"expected a multiple of 32 (LiteSAM's input), got {v}")
+        return v
+
+    @field_validator("effects1_preset")
+    @classmethod
+    def _preset(cls, v: str | None) -> str | None:
+        from orthonav.sim.effects import effects_preset
+
+        if v is not None:
+            try:
+                effects_preset(v)
+            except ConfigError as exc:
+                raise ValueError(str(exc)) from None
         return v
 
     @field_validator("gsd_range", "scale_range")

@@ -27,7 +27,7 @@ from orthonav.matcher.training.config import DataConfig
 from orthonav.nav.camera import to_cv_index
 from orthonav.nav.errors import ConfigError, MapError
 from orthonav.nav.orthomap import OrthoMap
-from orthonav.sim.effects import EffectRanges, random_effects
+from orthonav.sim.effects import EffectRanges, EffectsConfig, effects_preset, epoch_effects, epoch_strength, random_effects
 
 SPLITS = ("train", "holdout")
 SUPPORT_PX = 4.0  # resampling support of a pyramid level, in its pixels (pyrDown 5-tap + bilinear)
@@ -151,8 +151,21 @@ def eased_effects(ranges: EffectRanges, d: float) -> EffectRanges:
     return replace(ranges, **{f.name: getattr(ranges, f.name) * d for f in fields(ranges) if f.name.startswith("p_")})
 
 
-def _appearance(rgb: np.ndarray, valid: np.ndarray, ranges: EffectRanges, rng: np.random.Generator) -> np.ndarray:
-    """Random sim effects on an RGB image, then gray (what the matcher sees); invalid pixels stay 0."""
+def preset_draw(name: str, rng: np.random.Generator, difficulty: float = 1.0) -> EffectsConfig:
+    """`data.effects1_preset` for one pair: an "epoch:S" preset at a strength uniform in
+    [0, S x difficulty] (every gap up to S is seen), any other preset as it is."""
+    strength = epoch_strength(name)
+    if strength is None:
+        return effects_preset(name)
+    return epoch_effects(float(rng.uniform(0.0, strength * difficulty)))
+
+
+def _appearance(rgb: np.ndarray, valid: np.ndarray, ranges: EffectRanges, rng: np.random.Generator,
+                preset: EffectsConfig | None = None) -> np.ndarray:
+    """`preset`, then random sim effects on an RGB image, then gray (what the matcher sees);
+    invalid pixels stay 0."""
+    if preset is not None and preset.active:
+        rgb = preset.apply(rgb, rng)
     fx = random_effects(rng, ranges)
     out = fx.apply(rgb, rng) if fx.active else rgb
     gray = cv2.cvtColor(out, cv2.COLOR_RGB2GRAY)
@@ -263,7 +276,8 @@ class PairSampler:
         if _overlap(h01, valid0, valid1, size) < cfg.min_overlap:
             return "too little overlap"
         img0 = _appearance(crop.image, valid0, ranges0, fx0)
-        img1 = _appearance(rgb1, valid1, ranges1, fx1)
+        preset = preset_draw(cfg.effects1_preset, fx1, d) if cfg.effects1_preset else None
+        img1 = _appearance(rgb1, valid1, ranges1, fx1, preset)
         swapped = bool(geo.random() < cfg.swap_prob)
         foot = np.vstack([foot0, foot1])
         if swapped:

@@ -195,3 +195,26 @@ def test_bad_stage_values_name_the_field():
                         (lambda: EpochModel().config(-0.1), "effects.epoch strength")):
         with pytest.raises(ConfigError, match=field):
             make()
+
+
+def test_training_and_eval_matcher_take_a_preset():
+    from orthonav.matcher.training.config import DataConfig
+    from orthonav.matcher.training.data import PairSampler, load_maps, preset_draw
+    from orthonav.scenarios.matcher_eval import run_eval
+
+    assert DataConfig(effects1_preset="epoch:0.5").effects1_preset == "epoch:0.5"
+    with pytest.raises(ValueError, match="unknown preset 'bogus'"):
+        DataConfig(effects1_preset="bogus")
+    strengths = [preset_draw("epoch:0.8", rng(k)) for k in range(20)]
+    assert all(s == epoch_effects(float(rng(k).uniform(0.0, 0.8))) for k, s in enumerate(strengths))
+    assert preset_draw("harsh", rng()) == effects_preset("harsh")
+    maps = load_maps([])
+    plain = PairSampler(maps, DataConfig(size=128), "holdout").sample(rng(3))
+    harsh = PairSampler(maps, DataConfig(size=128, effects1_preset="harsh"), "holdout")
+    a, b = harsh.sample(rng(3)), harsh.sample(rng(3))
+    assert np.array_equal(a.image1, b.image1) and np.array_equal(a.H, plain.H)
+    assert not np.array_equal(a.image1 if not a.swapped else a.image0, plain.image1 if not plain.swapped else plain.image0)
+    result = run_eval(["sift"], pairs=2, size=128, crossdate=False, localizer_frames=1, effects="epoch:0.5", log=lambda m: None)
+    assert result["settings"]["effects"] == "epoch:0.5" and result["sets"]["heldout"][0]["pairs"] == 2
+    with pytest.raises(ConfigError, match="unknown preset 'nope'"):
+        run_eval(["sift"], pairs=1, size=128, crossdate=False, localizer_frames=0, effects="nope", log=lambda m: None)
