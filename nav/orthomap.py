@@ -146,6 +146,14 @@ class OrthoMap:
         other._gray = {}
         return other
 
+    def on_terrain_of(self, other: OrthoMap) -> OrthoMap:
+        """This raster on `other`'s terrain (its DEM, or its flat height): a second raster of
+        the same area (another epoch or sensor) rendered with the ground the navigation map
+        has, so only the pixels differ. Open it in `other`'s frame (origin=other.frame)."""
+        out = copy.copy(self)
+        out._dem, out.terrain_height_m = other._dem, other.terrain_height_m
+        return out
+
     # -- queries ---------------------------------------------------------------------------
     @property
     def rgb(self) -> np.ndarray:

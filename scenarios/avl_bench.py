@@ -166,8 +166,12 @@ def frame_effects(effects: str | EffectsConfig, rng: np.random.Generator) -> Eff
     return random_effects(rng) if effects == "random" else effects_preset(effects)
 
 
-def render_frames(ortho: OrthoMap, cfg: AvlConfig, max_draws_per_frame: int = 200) -> list[AvlFrame]:
-    """`cfg.frames` frames whose footprint lies in the held-out strip (see the module docstring)."""
+def render_frames(ortho: OrthoMap, cfg: AvlConfig, max_draws_per_frame: int = 200,
+                  source: OrthoMap | None = None) -> list[AvlFrame]:
+    """`cfg.frames` frames whose footprint lies in the held-out strip (see the module docstring),
+    rendered from `source` (another raster of the same area: a second epoch or sensor, in
+    `ortho`'s frame) when given, else from `ortho` itself; the footprint must lie on both."""
+    src = source if source is not None else ortho
     cam = cfg.camera
     n_lo, split = heldout_north(ortho, cfg.holdout_fraction)
     _, _, e0, e1 = ortho.bounds_ne
@@ -177,7 +181,7 @@ def render_frames(ortho: OrthoMap, cfg: AvlConfig, max_draws_per_frame: int = 20
     margin = SUPPORT_PX * ortho.level_gsd(ortho.level_for_gsd(max(cam.gsd_at(cfg.agl_m), ortho.gsd)))
     # One renderer without effects (its DEM set-up costs a second); each frame's effects are
     # applied after, with the frame's own seeded stream, before off-map pixels are blanked.
-    renderer = CameraRenderer(ortho, cam, CameraConfig())
+    renderer = CameraRenderer(src, cam, CameraConfig())
     frames: list[AvlFrame] = []
     k = 0
     while len(frames) < cfg.frames:
@@ -197,7 +201,8 @@ def render_frames(ortho: OrthoMap, cfg: AvlConfig, max_draws_per_frame: int = 20
         pose = camera_pose(cam, vehicle, att)
         corners = image_to_ground(cam, pose, box, ground)
         if not (np.all(np.isfinite(corners)) and np.all(corners[:, 0] < split - margin)
-                and np.all(ortho.contains(corners[:, 0], corners[:, 1]))):
+                and np.all(ortho.contains(corners[:, 0], corners[:, 1]))
+                and (source is None or np.all(source.contains(corners[:, 0], corners[:, 1])))):
             continue
         fx_rng = np.random.default_rng(fx_seed)
         fx = frame_effects(cfg.effects, fx_rng)
@@ -330,11 +335,14 @@ def summarize(results: list[FrameResult], band: str) -> dict:
 
 
 def run_avl_bench(map_name: str | Path, matchers=MATCHERS, cfg: AvlConfig | None = None, *, frames_dir: str | Path | None = None,
-                  litesam_weights: str | None = None, threads: int | None = None, json_path: str | Path | None = None,
-                  plot_path: str | Path | None = None, progress: bool = False, log=print) -> dict:
+                  render: str | Path | None = None, litesam_weights: str | None = None, threads: int | None = None,
+                  json_path: str | Path | None = None, plot_path: str | Path | None = None, progress: bool = False,
+                  log=print) -> dict:
     """Run the benchmark; returns a JSON-ready dict (settings, rows, per-frame results, table)
     and writes it to `json_path` and the plot to `plot_path` when given. A matcher that cannot
-    be built (e.g. LiteSAM without trained weights) is a row with its error."""
+    be built (e.g. LiteSAM without trained weights) is a row with its error. `render`: a second
+    raster of the same area the frames are rendered from (the map stays `map_name`), so a
+    user with two epochs of their own area scores the real gap."""
     from orthonav.nav.maps import load_map
 
     cfg = cfg or AvlConfig()
@@ -345,16 +353,20 @@ def run_avl_bench(map_name: str | Path, matchers=MATCHERS, cfg: AvlConfig | None
     if not names:
         raise ConfigError("avl.matchers: expected at least one matcher name")
     ortho = load_map(map_name)
+    if render is not None and frames_dir is not None:
+        raise ConfigError("avl.render: frames come either from --frames-dir or are rendered (--render), not both")
+    source = load_map(render, origin=ortho.frame).on_terrain_of(ortho) if render is not None else None
     t0 = time.perf_counter()
     if frames_dir is not None:
         camera, frames = load_frame_folder(frames_dir, ortho)
         frames = frames[: cfg.frames]
     else:
-        camera, frames = cfg.camera, render_frames(ortho, cfg)
+        camera, frames = cfg.camera, render_frames(ortho, cfg, source=source)
     priors = draw_priors(frames, cfg)
     fx_label = cfg.effects if isinstance(cfg.effects, str) else "custom"
     log(f"avl-bench: {len(frames)} frames x {len(cfg.bands)} bands over {ortho.name!r} "
-        f"({'frames from ' + str(frames_dir) if frames_dir else f'held-out strip, {cfg.agl_m:g} m AGL, effects {fx_label}'}), "
+        f"({'frames from ' + str(frames_dir) if frames_dir else f'held-out strip, {cfg.agl_m:g} m AGL, effects {fx_label}'}"
+        f"{', rendered from ' + str(render) if render is not None else ''}), "
         f"prepared in {time.perf_counter() - t0:.1f} s")
     results: list[FrameResult] = []
     rows: list[dict] = []
@@ -372,6 +384,7 @@ def run_avl_bench(map_name: str | Path, matchers=MATCHERS, cfg: AvlConfig | None
             frame_px = search_frame_px(cfg.relocalizer, m)
             rows += [{"matcher": name, "search_frame_px": frame_px, **summarize(res, b)} for b in cfg.bands]
     settings = {"map": ortho.name, "map_path": str(ortho.path), "frames": len(frames), "frames_dir": str(frames_dir) if frames_dir else None,
+                "render": str(source.path) if source is not None else None,
                 "camera": {"width": camera.width, "height": camera.height, "hfov_deg": camera.hfov_deg},
                 "bands": {b: list(BANDS[b]) for b in cfg.bands}, "holdout_north_m": list(heldout_north(ortho, cfg.holdout_fraction)),
                 **{k: v for k, v in asdict(cfg).items() if k not in ("camera", "bands", "localizer", "relocalizer")},

@@ -3,6 +3,7 @@ benchmark (scenarios.avl_bench) over a shipped map or any georeferenced orthopho
 
     orthonav avl-bench --map autzen --matchers sift,orb --frames 50 --json runs/avl/autzen.json
     orthonav avl-bench --map my_area.tif --frames-dir my_flight/ --matchers sift
+    orthonav avl-bench --map summer.tif --render autumn.tif --matchers sift,litesam
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ def avl_bench(
     agl: float = typer.Option(75.0, "--agl", help="frame height above the terrain, m (the footprint must fit the held-out strip)"),
     effects: str = typer.Option("random", "--effects", help="camera effects: 'random' (per frame) or a preset (off, mild, harsh, epoch, epoch:S)"),
     frames_dir: Path | None = typer.Option(None, "--frames-dir", help="real frames: folder with camera.toml and frames.csv"),
+    render: Path | None = typer.Option(None, "--render", help="render the frames from this raster of the same area "
+                                                               "(a second epoch or sensor); the map stays --map"),
     heading_sigma: float = typer.Option(5.0, "--heading-sigma-deg", help="prior heading error σ (drawn and claimed)"),
     altitude_sigma: float = typer.Option(5.0, "--altitude-sigma-m", help="prior altitude error σ (drawn and claimed)"),
     max_tilt: float = typer.Option(3.0, "--max-tilt-deg", help="frame roll/pitch drawn uniform in ±this"),
@@ -57,7 +60,7 @@ def avl_bench(
                                                       resolve_candidates=resolve_candidates))
         if plot_path is None and json_path is not None:
             plot_path = json_path.with_suffix(".png")
-        report = run_avl_bench(map_name, names, cfg, frames_dir=frames_dir, litesam_weights=litesam_weights,
+        report = run_avl_bench(map_name, names, cfg, frames_dir=frames_dir, render=render, litesam_weights=litesam_weights,
                                threads=threads, json_path=None, plot_path=plot_path, progress=progress,
                                log=lambda m: typer.echo(m, err=True))
     except OrthonavError as exc:

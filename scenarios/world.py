@@ -158,7 +158,7 @@ def _render_map(scenario: Scenario, nav_map: OrthoMap) -> OrthoMap:
     m = scenario.map
     base = nav_map
     if m.render is not None:
-        base = load_map(m.render, origin=nav_map.frame, terrain_height_m=nav_map.terrain_height_m)
+        base = load_map(m.render, origin=nav_map.frame).on_terrain_of(nav_map)
     shift = effects_config(scenario.faults.appearance_shift)
     if shift.active:
         base = base.with_image(shift.apply(base.rgb, rng_for(scenario.seed, "map.appearance")))

@@ -187,3 +187,48 @@ def test_effects_ablation_variants_take_out_one_effect_at_a_time():
         others = [m for m in names if m != n]
         assert all(getattr(v[f"harsh - {n}"], m) == getattr(harsh, m) for m in others)
         assert all(getattr(v[f"{n} only"], m) == getattr(off, m) for m in others)
+
+
+@pytest.fixture(scope="module")
+def vienna_half_inverted(tmp_path_factory, vienna):
+    """vienna's own GeoTIFF with its eastern half inverted (255 - value): a second raster of the
+    same area differing in a known way."""
+    import rasterio
+
+    path = tmp_path_factory.mktemp("render") / "vienna_half_inverted.tif"
+    with rasterio.open(vienna.path) as src:
+        data, profile = src.read(), src.profile
+    half = data.shape[2] // 2
+    data[:, :, half:] = 255 - data[:, :, half:]
+    profile.update(compress="deflate", photometric="rgb")  # lossless: the west half keeps its pixels exactly
+    with rasterio.open(path, "w", **profile) as dst:
+        dst.write(data)
+    return path
+
+
+def test_render_draws_the_frames_from_the_second_raster(vienna, vienna_half_inverted):
+    path = vienna_half_inverted
+    second = load_map(path, origin=vienna.frame).on_terrain_of(vienna)
+    cfg = AvlConfig(frames=6, bands=("near",), seed=5, effects="off")
+    own, other = render_frames(vienna, cfg), render_frames(vienna, cfg, source=second)
+    half_px = vienna.rgb.shape[1] // 2
+    pix_to_ne = np.linalg.inv(vienna.ne_to_pixel)
+    boundary_e = float((pix_to_ne @ [half_px, 0.0, 1.0])[1])
+    ys, xs = np.mgrid[8:480:16, 8:640:16]
+    px = np.c_[xs.ravel(), ys.ravel()].astype(float) + 0.5
+    n_east = n_west = 0
+    for a, b in zip(own, other):
+        assert np.allclose(a.vehicle_ned, b.vehicle_ned)  # the same poses, another raster
+        ground = float(vienna.ground_down(*a.vehicle_ned[:2]))
+        g = image_to_ground(cfg.camera, camera_pose(cfg.camera, a.vehicle_ned, a.attitude), px, ground)
+        va = a.frame.image[ys.ravel(), xs.ravel()].astype(int)
+        vb = b.frame.image[ys.ravel(), xs.ravel()].astype(int)
+        east, west = g[:, 1] > boundary_e + 2.0, g[:, 1] < boundary_e - 2.0
+        assert np.all(np.abs(vb[west] - va[west]) <= 1)
+        assert np.all(np.abs(vb[east] - (255 - va[east])) <= 2)
+        n_east, n_west = n_east + east.sum(), n_west + west.sum()
+    assert n_east > 100 and n_west > 100  # both halves were seen
+    report = run_avl_bench("vienna", ["orb"], AvlConfig(frames=1, bands=("near",), effects="off"), render=path, log=lambda m: None)
+    assert report["settings"]["render"] == str(path)
+    with pytest.raises(ConfigError, match="avl.render"):
+        run_avl_bench("vienna", ["orb"], AvlConfig(frames=1), render=path, frames_dir=path.parent, log=lambda m: None)
