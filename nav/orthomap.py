@@ -56,6 +56,8 @@ def _affine_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, float]:
 def _read_raster(path: Path, what: str, crs: str | None = None):
     if not path.exists():
         raise MapError(f"{what} file not found: {path}")
+    if path.is_dir():
+        raise MapError(f"{path}: is a folder; expected the {what} as a file (a GeoTIFF, or an image with a world file)")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", NotGeoreferencedWarning)
@@ -78,7 +80,10 @@ def _read_raster(path: Path, what: str, crs: str | None = None):
             raise MapError(f"{path}: {what} CRS {the_crs} is geographic; orthonav needs a projected CRS in metres (reproject with gdalwarp)")
         if abs(ds.transform.b) > 1e-9 or abs(ds.transform.d) > 1e-9:
             raise MapError(f"{path}: rotated geotransforms are not supported (transform={tuple(ds.transform)[:6]})")
-        data = ds.read()
+        try:
+            data = ds.read()
+        except rasterio.errors.RasterioError as exc:  # the header opened, the pixels did not: truncated or corrupt
+            raise MapError(f"{path}: cannot read the {what}'s pixels (truncated or corrupt file?): {exc}") from None
         return data, the_crs.to_wkt(), ds.transform, ds.nodata
 
 

@@ -8,6 +8,7 @@ import pytest
 from orthonav.nav.camera import PinholeCamera, camera_pose, ground_to_image, image_to_ground, project
 from orthonav.nav.errors import ConfigError, MapError
 from orthonav.nav.maps import load_map, shipped_maps
+from orthonav.nav.orthomap import OrthoMap
 from orthonav.nav.rotation import quat_from_euler
 
 
@@ -140,3 +141,15 @@ def test_camera_rejects_bad_config():
         PinholeCamera(width=0)
     with pytest.raises(ConfigError, match="camera.hfov_deg"):
         PinholeCamera(hfov_deg=180.0)
+
+
+def test_a_truncated_raster_or_a_folder_is_a_map_error_naming_the_path(tmp_path):
+    from orthonav.nav.maps import MAPS_DIR
+
+    whole = (MAPS_DIR / "vienna" / "ortho.tif").read_bytes()
+    cut = tmp_path / "cut.tif"
+    cut.write_bytes(whole[: len(whole) // 2])  # the header and half the tiles: opens, then fails to read
+    with pytest.raises(MapError, match=r"cut\.tif: cannot read the orthophoto's pixels \(truncated or corrupt"):
+        OrthoMap(cut)
+    with pytest.raises(MapError, match="is a folder; expected the orthophoto as a file"):
+        OrthoMap(tmp_path)
