@@ -98,7 +98,7 @@ def parse_url(url: str, allow_remote: bool = False) -> MavlinkUrl:
         raise ConfigError(f"mavlink url {url!r}: missing host")
     if not allow_remote and not _is_loopback(host):
         raise ConfigError(f"mavlink url {url!r}: {host} is not a loopback address; streaming navigation data "
-                          "off this machine needs allow_remote=True")
+                          "off this machine needs --allow-remote (allow_remote=True from Python)")
     return MavlinkUrl(scheme, host, port)
 
 

@@ -181,7 +181,7 @@ def test_tcp_peer(frame):
     ("udpout:127.0.0.1", "SCHEME:HOST:PORT"),
     ("udpout:127.0.0.1:99999", "1..65535"),
     ("udpout:127.0.0.1:abc", "1..65535"),
-    ("udpout:192.168.1.10:14550", "allow_remote=True"),
+    ("udpout:192.168.1.10:14550", "needs --allow-remote"),
     ("udpin:0.0.0.0:14550", "not a loopback"),
     ("tcp:gcs.example.org:5760", "not a loopback"),
     (14550, "expected a string"),
