@@ -13,8 +13,10 @@ from orthonav.scenarios.cli_common import EXIT_ENDED_EARLY, exit_code, fail, pri
 app = typer.Typer(help="orthonav: closed-loop GPS-denied UAV navigation over real orthophotos.", no_args_is_help=True)
 
 
-def _run_scenario(scenario, out: Path) -> dict:
-    """Run with a rich progress bar, write every output, print the headline figures."""
+def _run_scenario(scenario, out: Path, source: str | None = None) -> dict:
+    """Run with a rich progress bar, write every output, print the headline figures. A
+    scenario whose components cannot be built (`source`: its file, named in the error) leaves
+    no output folder behind that the run created."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -22,6 +24,7 @@ def _run_scenario(scenario, out: Path) -> dict:
     from orthonav.scenarios.runner import run
 
     console = Console(stderr=True)
+    existed = out.exists()
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} s"),
                TimeElapsedColumn(), TimeRemainingColumn())
     with Progress(*columns, console=console, transient=False) as bar:
@@ -33,8 +36,11 @@ def _run_scenario(scenario, out: Path) -> dict:
         try:
             with terminate_as_interrupt():
                 result = run(scenario, out, progress=progress)
-        except OrthonavError as exc:  # the scenario's components could not be built (maps, weights)
-            fail(exc)
+        except OrthonavError as exc:  # the scenario's components could not be built (maps, weights, route)
+            if not existed and out.is_dir() and not any(out.iterdir()):
+                out.rmdir()
+            text = str(exc)
+            fail(OrthonavError(f"{source}: {text}") if source and not text.startswith(source) else exc)
     if result.traceback:
         typer.secho(result.traceback, fg=typer.colors.RED, err=True)
     metrics = write_outputs(result, out)
@@ -53,13 +59,13 @@ def run(
     Exit code 0: completed; 3: ended early (off_map, lost, solver_failed, ...), outputs
     written; 130 / 143: interrupted by Ctrl-C / SIGTERM, outputs written; 1: unexpected error;
     2: bad input."""
-    from orthonav.scenarios.loader import load_scenario
+    from orthonav.scenarios.loader import load_scenario, scenario_path
 
     try:
         sc = load_scenario(scenario, set_)
     except OrthonavError as exc:
         fail(exc)
-    raise typer.Exit(code=exit_code(_run_scenario(sc, out)))
+    raise typer.Exit(code=exit_code(_run_scenario(sc, out, str(scenario_path(scenario)))))
 
 
 @app.command()

@@ -28,3 +28,16 @@ def test_demo_cli_bad_input(tmp_path):
     result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path), "--duration", "-5"])
     assert result.exit_code == 2
     assert "duration_s" in result.output
+
+
+def test_a_route_off_the_map_names_the_scenario_file_and_leaves_no_folder(tmp_path):
+    out = tmp_path / "off"
+    result = CliRunner().invoke(app, ["run", "demo", "--out", str(out), "--set", "route.center_ne=[5000.0, 0.0]"])
+    assert result.exit_code == 2, result.output
+    assert "scenarios/demo.toml: route 'demo': waypoint 0" in result.output and "outside map 'autzen'" in result.output
+    assert not out.exists()
+    kept = tmp_path / "mine"
+    kept.mkdir()
+    (kept / "notes.txt").write_text("mine")
+    again = CliRunner().invoke(app, ["run", "demo", "--out", str(kept), "--set", "route.center_ne=[5000.0, 0.0]"])
+    assert again.exit_code == 2 and (kept / "notes.txt").read_text() == "mine"  # a folder it did not make is left alone
