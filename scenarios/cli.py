@@ -13,18 +13,23 @@ from orthonav.scenarios.cli_common import EXIT_ENDED_EARLY, exit_code, fail, pri
 app = typer.Typer(help="orthonav: closed-loop GPS-denied UAV navigation over real orthophotos.", no_args_is_help=True)
 
 
-def _run_scenario(scenario, out: Path, source: str | None = None) -> dict:
-    """Run with a rich progress bar, write every output, print the headline figures. A
-    scenario whose components cannot be built (`source`: its file, named in the error) leaves
-    no output folder behind that the run created."""
+def _run_scenario(scenario, out: Path, source: str | None = None, overwrite: bool = False) -> dict:
+    """Check the output folder, run with a rich progress bar, write every output, print the
+    headline figures. A scenario whose components cannot be built (`source`: its file, named
+    in the error) leaves no output folder behind that the run created."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+    from orthonav.scenarios.outputs import prepare_output_folder
     from orthonav.scenarios.report import write_outputs
     from orthonav.scenarios.runner import run
 
     console = Console(stderr=True)
     existed = out.exists()
+    try:
+        prepare_output_folder(out, overwrite)
+    except OrthonavError as exc:
+        fail(exc)
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} s"),
                TimeElapsedColumn(), TimeRemainingColumn())
     with Progress(*columns, console=console, transient=False) as bar:
@@ -53,6 +58,7 @@ def run(
     scenario: str = typer.Argument(..., help="scenario TOML file, or the name of a shipped one (e.g. demo)"),
     out: Path = typer.Option(..., "--out", help="output folder (metrics.json, report.md, plots, flight.mcap, flight.rrd)"),
     set_: list[str] = typer.Option([], "--set", help="override a scenario value: key.path=value (repeatable)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace another run's outputs in --out"),
 ) -> None:
     """Fly a scenario closed loop and write its metrics, report, plots and recordings.
 
@@ -65,7 +71,7 @@ def run(
         sc = load_scenario(scenario, set_)
     except OrthonavError as exc:
         fail(exc)
-    raise typer.Exit(code=exit_code(_run_scenario(sc, out, str(scenario_path(scenario)))))
+    raise typer.Exit(code=exit_code(_run_scenario(sc, out, str(scenario_path(scenario)), overwrite)))
 
 
 @app.command()
@@ -73,6 +79,7 @@ def demo(
     out: Path = typer.Option(Path("runs/demo"), help="output folder"),
     duration: float = typer.Option(None, help="simulated seconds (default: the scenario's)"),
     seed: int = typer.Option(None, help="scenario seed (default: the scenario's)"),
+    overwrite: bool = typer.Option(True, "--overwrite/--no-overwrite", help="replace an earlier demo's outputs in --out"),
 ) -> None:
     """Run the shipped demo scenario (scenarios/demo.toml) and say where the report is."""
     from orthonav.scenarios.loader import load_scenario
@@ -82,7 +89,7 @@ def demo(
         sc = load_scenario("demo", overrides)
     except OrthonavError as exc:
         fail(exc)
-    raise typer.Exit(code=exit_code(_run_scenario(sc, out)))
+    raise typer.Exit(code=exit_code(_run_scenario(sc, out, overwrite=overwrite)))
 
 
 @app.command()

@@ -58,14 +58,20 @@ def replay(
     rematch: bool = typer.Option(False, "--rematch", help="re-run the fix source on the recorded camera frames"),
     sweep: list[str] = typer.Option([], "--sweep", help="replay once per value: key=v1,v2,... (repeatable: a grid); "
                                                         "writes results.csv/parquet and summary.md"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace another run's outputs in --out"),
 ) -> None:
     """Re-run the estimator on a recorded flight; same metrics.json/report as a live run.
 
     With unchanged code and settings the metrics repeat the recorded run's exactly."""
+    from orthonav.scenarios.outputs import prepare_output_folder
     from orthonav.scenarios.replay import replay as run_replay
     from orthonav.scenarios.report import write_outputs
 
     f = _load(flight)
+    try:
+        prepare_output_folder(out, overwrite)  # before the work: a bad --out is not found at the end
+    except OrthonavError as exc:
+        fail(exc)
     overrides = [*(["estimator.name=" + estimator] if estimator else []), *set_]
     try:
         configs = parse_sweep(sweep) if sweep else [("", ())]

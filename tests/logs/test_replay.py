@@ -204,3 +204,13 @@ def test_fix_truth_between_samples_is_interpolated(tmp_path):
     for key in ("rmse_h_m", "nees_pos_mean", "fixes_accepted", "nis_fix_mean", "frames"):
         assert again[key] == live[key], key
     assert again["rmse_at_30m"] == pytest.approx(live["rmse_at_30m"], abs=0.05)
+
+
+def test_replay_checks_its_output_folder_before_the_work(recorded, tmp_path):
+    mcap, _ = recorded
+    r = CliRunner().invoke(app, ["replay", str(mcap), "--out", str(mcap.parent)])  # the live run's own folder
+    assert r.exit_code == 2 and "holds another run's outputs" in r.output and "--overwrite" in r.output
+    a_file = tmp_path / "f"
+    a_file.write_text("x")
+    r = CliRunner().invoke(app, ["replay", str(mcap), "--out", str(a_file)])
+    assert r.exit_code == 2 and "is a file, not a folder" in r.output and "Traceback" not in r.output
