@@ -64,6 +64,7 @@ def replay(
 
     With unchanged code and settings the metrics repeat the recorded run's exactly."""
     from orthonav.scenarios.outputs import prepare_output_folder
+    from orthonav.scenarios.replay import RecordingWarning
     from orthonav.scenarios.replay import replay as run_replay
     from orthonav.scenarios.report import write_outputs
 
@@ -84,7 +85,11 @@ def replay(
         results = []
         for label, extra in configs:
             target = out / "runs" / slug(label) if sweep else out
-            result = run_replay(f, [*overrides, *extra], rematch=rematch)
+            with warnings.catch_warnings():  # said once below, as a line of its own
+                warnings.simplefilter("ignore", RecordingWarning)
+                result = run_replay(f, [*overrides, *extra], rematch=rematch)
+            for line in result.warnings:
+                typer.secho(f"warning: {line}", fg=typer.colors.YELLOW, err=True)
             results.append((label, write_outputs(result, target)))
     except OrthonavError as exc:
         fail(exc)

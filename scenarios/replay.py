@@ -38,6 +38,7 @@ import heapq
 import itertools
 import math
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -85,6 +86,31 @@ def load_recording(path: str | Path) -> Flight:
     return flight
 
 
+class RecordingWarning(UserWarning):
+    """A recording lacks a channel its scenario had: the replay runs without it."""
+
+
+def check_channels(flight: Flight, scenario: Scenario, rematch: bool = False) -> list[str]:
+    """What the replay will lack: raises LogError without IMU samples (nothing to propagate),
+    returns a line per optional channel the recorded scenario had and the recording does not
+    (GPS, baro, heading, the fixes: the replay then runs without them, so its figures are not
+    the recorded run's)."""
+    if not flight.imu:
+        raise LogError(f"{flight.path}: the recording holds no IMU samples (/nav/imu): nothing to replay the estimator on")
+    missing = []
+    sensors = scenario.sensors
+    for name, topic, present, expected in (
+            ("GPS", "/nav/gps", flight.gps, True),
+            ("baro", "/nav/baro", flight.baro, sensors.baro.enabled),
+            ("heading", "/nav/heading", flight.heading, sensors.heading.enabled),
+            ("absolute fixes", "/nav/absolute_fix",
+             flight.fixes or [r for r in flight.rejections if r.reason.startswith("fix:")], not rematch)):
+        if expected and not present:
+            missing.append(f"{flight.path}: no {name} ({topic}) though the recorded scenario had them: "
+                           "the replay runs without")
+    return missing
+
+
 def replay_scenario(flight: Flight, overrides: Sequence[str] = (), *, rematch: bool = False) -> Scenario:
     """The scenario as recorded with `overrides` (estimator keys; matcher/fix keys with
     rematch) applied; other keys raise ConfigError."""
@@ -105,9 +131,14 @@ def replay(path: str | Path | Flight, overrides: Sequence[str] = (), *, rematch:
     called at every truth sample (the MAVLink streamer uses it)."""
     flight = path if isinstance(path, Flight) else load_recording(path)
     scenario = replay_scenario(flight, overrides, rematch=rematch)
+    missing = check_channels(flight, scenario, rematch)
+    for line in missing:
+        warnings.warn(line, RecordingWarning, stacklevel=2)
     t0 = time.perf_counter()
     world = build_world(scenario)
-    return _Replay(flight, world, rematch, progress, sample_hook).execute(time.perf_counter() - t0)
+    result = _Replay(flight, world, rematch, progress, sample_hook).execute(time.perf_counter() - t0)
+    result.warnings = missing
+    return result
 
 
 class _Replay:

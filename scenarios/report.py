@@ -145,6 +145,7 @@ def compute_metrics(r: RunResult) -> dict:
     loop = max(r.wall_s, 1e-12)
     out = {
         "scenario": s.name, "seed": s.seed, "status": r.status, "reason": r.reason,
+        **({"warnings": list(r.warnings)} if r.warnings else {}),
         "duration_s": r.t_end, "scenario_duration_s": s.duration_s, "scored_over": scored,
         "n_epochs": int(mask.sum()), "fix_source": s.fix_source.kind,
         "matcher": s.matcher.registry_name if s.fix_source.kind == "matcher" else None,
@@ -328,6 +329,7 @@ def report_markdown(r: RunResult, metrics: dict, plots: dict[str, str]) -> str:
         f"# {s.name}: {metrics['status']}", "",
         *([s.description, ""] if s.description else []),
         f"- status: **{metrics['status']}**" + (f" — {metrics['reason']}" if metrics["reason"] else ""),
+        *(f"- warning: {w}" for w in metrics.get("warnings", [])),
         f"- flown {metrics['duration_s']:.1f} s of {s.duration_s:.0f} s; seed {s.seed}; map {s.map.name}; "
         f"{s.vehicle.aircraft}; fix source {metrics['fix_source']}"
         + (f" ({metrics['matcher']})" if metrics["matcher"] else "") + f"; estimator {s.estimator.name}",

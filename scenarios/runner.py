@@ -178,6 +178,7 @@ class RunResult:
     thumbnails: list[tuple[float, np.ndarray]] = field(default_factory=list)
     heading: dict[str, np.ndarray] = field(default_factory=dict)  # HeadingTrack.arrays() at the times `t`
     heading_widenings: dict[str, int] = field(default_factory=dict)  # the estimator's restarts by kind
+    warnings: list[str] = field(default_factory=list)  # what the run lacked (a replay's missing channels)
 
     @property
     def realtime_factor(self) -> float:

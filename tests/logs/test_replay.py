@@ -214,3 +214,41 @@ def test_replay_checks_its_output_folder_before_the_work(recorded, tmp_path):
     a_file.write_text("x")
     r = CliRunner().invoke(app, ["replay", str(mcap), "--out", str(a_file)])
     assert r.exit_code == 2 and "is a file, not a folder" in r.output and "Traceback" not in r.output
+
+
+def _without(mcap: Path, out: Path, topics: set[str]) -> Path:
+    """A copy of the recording with every message on `topics` left out (the channels stay declared)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(mcap, "rb") as f_in, open(out, "wb") as f_out:
+        reader, writer = make_reader(f_in), Writer(f_out)
+        writer.start()
+        summary = reader.get_summary()
+        ids = {}
+        for sid, sch in summary.schemas.items():
+            ids[sid] = writer.register_schema(sch.name, sch.encoding, sch.data)
+        chans = {cid: writer.register_channel(ch.topic, ch.message_encoding, ids.get(ch.schema_id, 0), ch.metadata)
+                 for cid, ch in summary.channels.items()}
+        for md in reader.iter_metadata():
+            writer.add_metadata(md.name, md.metadata)
+        for _, channel, msg in reader.iter_messages(log_time_order=False):
+            if channel.topic not in topics:
+                writer.add_message(chans[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        writer.finish()
+    return out
+
+
+def test_missing_channels_imu_is_an_error_fixes_and_baro_are_warnings(recorded, tmp_path):
+    mcap, _ = recorded
+    no_imu = _without(mcap, tmp_path / "no_imu.mcap", {"/nav/imu"})
+    r = CliRunner().invoke(app, ["replay", str(no_imu), "--out", str(tmp_path / "a")])
+    assert r.exit_code == 2 and "no_imu.mcap" in r.output and "no IMU samples (/nav/imu)" in r.output
+    no_fix = _without(mcap, tmp_path / "no_fix.mcap", {"/nav/absolute_fix", "/fix/rejections", "/nav/baro"})
+    out = tmp_path / "b"
+    r = CliRunner().invoke(app, ["replay", str(no_fix), "--out", str(out)])
+    assert r.exit_code == 0, r.output  # it ran, and says what it lacked
+    assert "warning:" in r.output and "no absolute fixes (/nav/absolute_fix)" in r.output and "no baro (/nav/baro)" in r.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert len(m["warnings"]) == 2 and m["fixes_accepted"] == 0  # (a fix still pending at the end is in run_end)
+    assert "warning: " in (out / "report.md").read_text()
