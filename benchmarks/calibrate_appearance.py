@@ -195,6 +195,17 @@ def run(folder: Path, *, warps: int, seed: int, rounds: int, fit_matchers=BASELI
     }
 
 
+def start_from(path: Path) -> EpochModel:
+    """The fitted model of an earlier calibration result (to search on from it)."""
+    import json
+
+    try:
+        fitted = json.loads(Path(path).read_text())["fitted"]
+        return EpochModel(**{k: tuple(v) if isinstance(v, list) else v for k, v in fitted.items()})
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"--start {path}: not a calibration result with 'fitted' parameters ({exc})") from None
+
+
 def table(result: dict) -> str:
     lines = [f"{'matcher':<18}{'set':<8}{'AUC@3':>8}{'AUC@5':>8}{'AUC@10':>8}{'median matches':>16}"]
     names = list(result["rows"]["real"])
@@ -218,6 +229,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--map-pairs", type=int, default=16, help="shipped-map pairs for the check (0: none)")
     ap.add_argument("--matchers", default=",".join(BASELINES), help="matchers the model is fitted to")
     ap.add_argument("--report", default="litesam", help="matchers scored beside, left out of the fit")
+    ap.add_argument("--start", type=Path, default=None,
+                    help="start the search from the fitted parameters of an earlier result JSON (default: START)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None, help="torch threads")
     a = ap.parse_args(argv)
@@ -229,7 +242,8 @@ def main(argv: list[str] | None = None) -> dict:
 
         torch.set_num_threads(a.threads)
     try:
-        result = run(folder, warps=a.warps, seed=a.seed, rounds=a.rounds,
+        start = start_from(a.start) if a.start else START
+        result = run(folder, warps=a.warps, seed=a.seed, rounds=a.rounds, start=start,
                      fit_matchers=tuple(n for n in a.matchers.split(",") if n),
                      report=tuple(n for n in a.report.split(",") if n), map_pairs_n=a.map_pairs, threads=a.threads,
                      log=lambda m: print(m, file=sys.stderr))

@@ -52,3 +52,14 @@ def test_missing_pairs_and_missing_folder_are_named(tmp_path, monkeypatch):
     monkeypatch.delenv(cal.CROSSDATE_ENV, raising=False)
     with pytest.raises(SystemExit, match=cal.CROSSDATE_ENV):
         cal.main([])
+
+
+def test_a_search_starts_from_an_earlier_fit(tmp_path):
+    import json
+
+    path = tmp_path / "fit.json"
+    path.write_text(json.dumps({"fitted": dataclasses.asdict(dataclasses.replace(cal.START, relief_px=3.0))}))
+    assert cal.start_from(path) == dataclasses.replace(cal.START, relief_px=3.0)
+    path.write_text("{}")
+    with pytest.raises(ConfigError, match="not a calibration result"):
+        cal.start_from(path)
