@@ -166,7 +166,7 @@ def compute_metrics(r: RunResult) -> dict:
         **relocalization_figures(r),
         "heading": heading_figures(r, mask),
         "estimator_log": r.estimator_log,
-        "counts": r.counts,
+        "counts": dict(sorted(r.counts.items())),  # a fixed order: a replay writes the same bytes
         "realtime_factor": r.realtime_factor, "wall_s": r.wall_s, "setup_s": r.setup_s,
         "matcher_ms_median": float(np.median(matcher_s) * 1e3) if matcher_s else None,
         "stage_seconds": r.stage_seconds,

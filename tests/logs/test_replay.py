@@ -40,8 +40,9 @@ def test_replay_reproduces_the_live_metrics_bit_for_bit(recorded, tmp_path):
     result = CliRunner().invoke(app, ["replay", str(mcap), "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output
     replayed = json.loads((tmp_path / "metrics.json").read_text())
-    # The JSON text of every figure, wall-clock ones aside: identical floats, not close ones.
-    assert json.dumps(deterministic(replayed), sort_keys=True) == json.dumps(deterministic(live), sort_keys=True)
+    # The JSON text of every figure, wall-clock ones aside: identical floats, not close ones,
+    # in the same key order (the file's bytes repeat, not only its values).
+    assert json.dumps(deterministic(replayed)) == json.dumps(deterministic(live))
     assert live["fixes_accepted"] > 5 and live["rmse_h_m"] is not None
     assert (tmp_path / "report.md").is_file() and (tmp_path / "error.png").is_file()
 
