@@ -87,6 +87,9 @@ def _read_raster(path: Path, what: str, crs: str | None = None):
         return data, the_crs.to_wkt(), ds.transform, ds.nodata
 
 
+MIN_MAP_PX = 64  # the smallest side a map may have (LiteSAM's smallest input)
+
+
 class OrthoMap:
     """An orthophoto in a local NED frame, with optional DEM and an image pyramid."""
 
@@ -102,10 +105,13 @@ class OrthoMap:
         crs: str | None = None,
     ) -> None:
         self.path = Path(path)
-        self.name = name or self.path.parent.name
+        self.name = name or self.path.stem
         data, self.crs_wkt, self.transform, _ = _read_raster(self.path, "orthophoto", crs)
         if data.dtype != np.uint8 or data.shape[0] not in (1, 3, 4):
             raise MapError(f"{self.path}: expected an 8-bit RGB or grayscale orthophoto, got {data.shape[0]} bands of {data.dtype}")
+        if min(data.shape[1:]) < MIN_MAP_PX:
+            raise MapError(f"{self.path}: a {data.shape[2]} x {data.shape[1]} px raster is too small to be a map "
+                           f"(at least {MIN_MAP_PX} px a side: the matchers' smallest input)")
         rgb = np.ascontiguousarray(np.moveaxis(data[:3], 0, -1)) if data.shape[0] >= 3 else np.repeat(data[0][..., None], 3, axis=2)
         self.height_px, self.width_px = rgb.shape[:2]
         self.terrain_height_m = float(terrain_height_m)

@@ -153,3 +153,19 @@ def test_a_truncated_raster_or_a_folder_is_a_map_error_naming_the_path(tmp_path)
         OrthoMap(cut)
     with pytest.raises(MapError, match="is a folder; expected the orthophoto as a file"):
         OrthoMap(tmp_path)
+
+
+def test_a_raster_too_small_to_be_a_map_says_so_and_a_path_is_named_by_its_file(tmp_path):
+    import rasterio
+    from rasterio.transform import from_origin
+
+    def write(path, side):
+        with rasterio.open(path, "w", driver="GTiff", height=side, width=side, count=3, dtype="uint8", crs="EPSG:32610",
+                           transform=from_origin(500000, 4800000, 0.3, 0.3)) as d:
+            d.write(np.full((3, side, side), 120, np.uint8))
+
+    write(tmp_path / "one.tif", 1)
+    with pytest.raises(MapError, match=r"one\.tif: a 1 x 1 px raster is too small to be a map"):
+        OrthoMap(tmp_path / "one.tif")
+    write(tmp_path / "field.tif", 64)
+    assert OrthoMap(tmp_path / "field.tif").name == "field" and load_map(tmp_path / "field.tif").name == "field"
