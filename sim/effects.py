@@ -416,12 +416,17 @@ class Transients:
                 length = self.vehicle_px * float(rng.uniform(0.8, 1.25))
                 box = cv2.boxPoints(((float(rng.uniform(0, w)), float(rng.uniform(0, h))), (length, length / 2.3),
                                      float(rng.uniform(0, 180))))
-                one = np.zeros((h, w), np.uint8)
-                cv2.fillConvexPoly(one, np.round(box * 16).astype(np.int32), 1, lineType=cv2.LINE_AA, shift=4)
-                where = one > 0
-                mask[where] = 1.0
                 value = rng.uniform(15.0, 240.0, 3 if img.ndim == 3 else 1).astype(np.float32)
-                tone[where] = value if img.ndim == 3 else value[0]
+                # Drawn in its own bounding box (a whole-image mask per vehicle costs a map's pixels each).
+                x0, y0 = max(int(np.floor(box[:, 0].min())) - 1, 0), max(int(np.floor(box[:, 1].min())) - 1, 0)
+                x1, y1 = min(int(np.ceil(box[:, 0].max())) + 2, w), min(int(np.ceil(box[:, 1].max())) + 2, h)
+                if x1 <= x0 or y1 <= y0:
+                    continue
+                one = np.zeros((y1 - y0, x1 - x0), np.uint8)
+                cv2.fillConvexPoly(one, np.round((box - [x0, y0]) * 16).astype(np.int32), 1, lineType=cv2.LINE_AA, shift=4)
+                where = one > 0
+                mask[y0:y1, x0:x1][where] = 1.0
+                tone[y0:y1, x0:x1][where] = value if img.ndim == 3 else value[0]
             a = _blur(mask, 0.6)
             a = a[..., None] if img.ndim == 3 else a
             out = out * (1 - a) + tone * a
