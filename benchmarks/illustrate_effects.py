@@ -19,7 +19,7 @@ from orthonav.sim.effects import EffectsConfig, epoch_effects
 # The cross-epoch stages, in pipeline order, with their captions.
 STAGES = (("relief", "relief lean"), ("transients", "vehicles, change"), ("phenology", "vegetation"),
           ("shadows", "another sun"), ("radiometry", "another sensor"), ("optics", "resolution, optics"))
-CROP = ("autzen", 1400, 800, 320)  # map, row, column, side (px): houses, trees, roads
+CROP = ("vienna", 800, 1280, 320)  # map, row, column, side (px): trees, lawns, paths, buildings with shadows
 
 
 def panels(image: np.ndarray, strength: float = 1.0, seed: int = 0) -> list[tuple[str, np.ndarray]]:

@@ -949,6 +949,9 @@ def rotation_page(results: Results) -> str:
     rec, at = f["rec"], f["at"]
     st = rec.sub("settings")
     n_hyp = int(st.num("rotation_hypotheses"))
+    n_zoom = int(st.num("scale_hypotheses")) if "scale_hypotheses" in st else 1
+    zoom_text = (f"; `NAME+zoomK` rows likewise with K = {n_zoom} zooms of the pair, {st.num('scale_step'):g}^k apart "
+                 "(`localizer.scale_hypotheses`), and no turns") if n_zoom > 1 else ""
     rot_points = [(r, 1.0) for r in f["rotations"]]
     scale_points = [(0.0, s) for s in f["scales"]]
     out = header("Rotation and scale benchmark", f"{RESULTS}/rotation.json")
@@ -957,41 +960,53 @@ def rotation_page(results: Results) -> str:
             f"else changed ({int(st.num('pairs'))} pairs of {int(st.num('size'))} px, sim's random effects, seed "
             f"{int(st.num('seed'))}). `NAME+rotN` rows run the matcher through `matcher.rotation_search` "
             f"(N = {n_hyp} turns of image 0, 360/N apart, each scored by the matcher's search pass, the best matched in full: "
-            "what `localizer.rotation_hypotheses` does in the loop).", "",
+            "what `localizer.rotation_hypotheses` does in the loop)" + zoom_text + ".", "",
             f"Target: LiteSAM's AUC@5 at least SIFT's at every rotation to 180° and every scale in "
             f"{TARGETS['rotation_scale_range'][0]:g}–{TARGETS['rotation_scale_range'][1]:g}×.", ""]
-    best = {}
-    for n in f["names"]:
-        if n.split("+")[0] == "litesam":
-            best[n] = [p for p in rot_points + scale_points
-                       if (n, *p) in at and ("sift", *p) in at and p[1] >= TARGETS["rotation_scale_range"][0] - 1e-9
-                       and p[1] <= TARGETS["rotation_scale_range"][1] + 1e-9 and at[n, *p].num("auc@5") < at["sift", *p].num("auc@5")]
-    for n, behind in best.items():
-        where = ", ".join(f"{p[0]:g}°" if p[1] == 1.0 else f"{p[1]:g}×" for p in behind)
-        if "sift" not in f["names"]:
-            out.append(f"- {n}: no SIFT rows in this run to compare with.")
-        else:
-            out.append(f"- {n}: " + ("at or above SIFT everywhere — met." if not behind else f"behind SIFT at {where} — missed."))
+    lo, hi = TARGETS["rotation_scale_range"]
+    target_points = [p for p in rot_points + scale_points if lo - 1e-9 <= p[1] <= hi + 1e-9]
+    litesam_rows = [n for n in f["names"] if n.split("+")[0] == "litesam"]
+    if "sift" not in f["names"]:
+        out.append("- no SIFT rows in this run to compare with.")
+    else:
+        def behind(names: list[str]) -> list[tuple[float, float]]:
+            return [p for p in target_points if ("sift", *p) in at
+                    and max((at[n, *p].num("auc@5") for n in names if (n, *p) in at), default=-1.0) < at["sift", *p].num("auc@5")]
+
+        def where(points: list[tuple[float, float]]) -> str:
+            return ", ".join(f"{p[0]:g}°" if p[1] == 1.0 else f"{p[1]:g}×" for p in points)
+
+        for n in litesam_rows:
+            miss = behind([n])
+            out.append(f"- {n}: " + ("at or above SIFT everywhere — met." if not miss else f"behind SIFT at {where(miss)} — missed."))
+        if len(litesam_rows) > 1:
+            miss = behind(litesam_rows)
+            out.append("- LiteSAM with the hypotheses each error calls for (turns for a heading error, zooms for a scale "
+                       "error: the best LiteSAM row at each point): "
+                       + ("at or above SIFT everywhere — met." if not miss else f"behind SIFT at {where(miss)} — missed."))
     out.append("")
     out += ["## AUC@5 against rotation (%)", ""] + _auc_grid(f, "auc@5", rot_points, lambda p: f"{p[0]:g}°")
     out += ["## AUC@10 against rotation (%)", ""] + _auc_grid(f, "auc@10", rot_points, lambda p: f"{p[0]:g}°")
     out += ["## AUC@5 against scale (%)", "", "Rotation 0°; scale 1 is the first column of the rotation tables.", ""]
     out += _auc_grid(f, "auc@5", scale_points, lambda p: f"{p[1]:g}×")
-    out += ["## Cost", "", "Seconds per pair at rotation 0°, scale 1 (mean over the pairs); for a `+rotN` row the extra cost "
-            "per turn tried is its time less the plain matcher's, over N.", ""]
+    out += ["## Cost", "", "Seconds per pair at rotation 0°, scale 1 (mean over the pairs); for a `+rotN` or `+zoomK` row the "
+            "extra cost per hypothesis tried is its time less the plain matcher's, over N or K.", ""]
     cost = []
     for n in f["names"]:
         r = at.get((n, 0.0, 1.0))
         if r is None:
             continue
         base, _, hyp = n.partition("+rot")
+        if not hyp:
+            base, _, hyp = n.partition("+zoom")
         extra = DASH
         if hyp and (base, 0.0, 1.0) in at:
             extra = num((r.num("s_per_pair") - at[base, 0.0, 1.0].num("s_per_pair")) / int(hyp), 3)
         cost.append([n, num(r.num("s_per_pair"), 3), extra])
-    out += table(["matcher", "s per pair", "s per extra turn"], cost)
+    out += table(["matcher", "s per pair", "s per extra hypothesis"], cost)
     args = [*opt("--matchers", [n for n in f["names"] if "+" not in n]), *opt("--pairs", int(st.num("pairs"))), *opt("--size", int(st.num("size"))),
             *opt("--seed", int(st.num("seed"))), *opt("--threads", st.get("threads")), *opt("--hypotheses", n_hyp),
+            *(opt("--zooms", n_zoom) + opt("--zoom-step", st.num("scale_step")) if "scale_hypotheses" in st else []),
             *opt("--wrapped", st.get("wrapped")), *opt("--weights", st.get("weights"))]
     out += run_section(results, rec, command("bench_rotation", args, rec.file))
     return "\n".join(out)
@@ -1009,6 +1024,76 @@ def rotation_headline(f: dict) -> tuple[str, str, str, str] | None:
     return ("AUC@5 at " + " / ".join(f"{r:g}" for r in pts) + "° rotation",
             "; ".join(f"{n} " + " / ".join(pct(a) for a in auc[n]) for n in shown), "litesam ≥ sift at every rotation",
             status(bool(ahead)))
+
+
+# -- appearance calibration ------------------------------------------------------------------------
+APPEARANCE_SETS = (("real", "real second date"), ("before", "no change (a, a)"), ("after", "fitted epoch(a)"),
+                   ("maps", "shipped maps through the fit"))
+
+
+def appearance_figures(results: Results) -> dict:
+    rec = results.load("calibrate_appearance.json")
+    rows = rec.sub("rows")
+    st = rec.sub("settings")
+    fitted = [n for n in st["fit_matchers"]]
+    names = fitted + [n for n in st["report_matchers"] if n not in fitted]
+    within = rec.sub("within")
+    ok = {s: all(all(bool(v) for v in within.sub(s).sub(n).data.values()) for n in fitted) for s in ("after", "maps") if s in within}
+    return {"rec": rec, "rows": rows, "st": st, "fitted": fitted, "names": names, "within": within, "ok": ok}
+
+
+def appearance_page(results: Results) -> str:
+    f = appearance_figures(results)
+    rec, rows, st = f["rec"], f["rows"], f["st"]
+    tol_auc, tol_m = 100 * st.num("tolerance_auc"), 100 * st.num("tolerance_matches")
+    out = header("Cross-epoch appearance calibration", f"{RESULTS}/calibrate_appearance.json")
+    out += ["What changes between a map and a flight over the same ground years later, as a seeded effect model "
+            "(`sim.effects`: relief lean, transient content and patches of change, vegetation, another sun's shadows, "
+            "another sensor's radiometry, resolution and optics) fitted to real two-date aerial pairs. For each real pair "
+            "(a, b) the baseline matchers score (a, b) and (a, epoch(a)) through the same flight homographies "
+            f"({int(st.num('pairs'))} pairs × {int(st.num('warps'))} homographies), so the content cancels and only the "
+            "change is fitted. The fit (coordinate descent over a grid per knob) minimises the baselines' misfit in AUC@5, "
+            f"AUC@10 (tolerance ±{tol_auc:g} points) and median match count (±{tol_m:g} %); "
+            + ", ".join(st["report_matchers"]) + " is scored beside them and left out of the fit. Then held-out pairs "
+            f"from the shipped maps ({int(st.num('map_pairs'))} pairs) are put through the fitted model: content other than "
+            "the real pairs'.", "", "![The cross-epoch effects on a crop of a shipped map](../images/epoch_effects.png)", "",
+            "Use it as `camera.effects = \"epoch\"` (or `\"epoch:0.5\"`: strength 0 is the map's own day, 1 the "
+            "calibrated gap), `faults.appearance_shift`, `avl-bench --effects epoch`, `eval-matcher --effects epoch` and "
+            "`data.effects1_preset` in training.", ""]
+    for s, label in (("after", "fitted model on the real pairs' ground"), ("maps", "shipped maps through the fitted model")):
+        if s in f["ok"]:
+            misses = [f"{n} {k}" for n in f["fitted"] for k, v in f["within"].sub(s).sub(n).data.items() if not v]
+            out.append(f"- {label}: " + ("every baseline within tolerance — met." if f["ok"][s]
+                                         else f"outside tolerance: {', '.join(misses)} — missed."))
+    out += [f"- misfit (sum of squares in tolerance units): {rec.sub('loss').num('before'):.1f} with no change, "
+            f"{rec.sub('loss').num('after'):.1f} fitted.", "", "## Calibration table", ""]
+    body = []
+    for n in f["names"]:
+        for s, label in APPEARANCE_SETS:
+            if s in rows and n in rows.sub(s):
+                r = rows.sub(s).sub(n)
+                body.append([n + ("" if n in f["fitted"] else " (not fitted)"), label,
+                             *(f"{100 * r.num(k):.1f}" for k in ("auc@3", "auc@5", "auc@10")), f"{r.num('median_matches'):.0f}"])
+    out += table(["matcher", "pairs", "AUC@3", "AUC@5", "AUC@10", "median matches"], body)
+    out += ["", "## Fitted parameters", "", "`sim.effects.EPOCH_MODEL` (strength 1); the knobs searched and their grids "
+            "are in the results file.", ""]
+    out += table(["parameter", "value"], [[code(k), str(v)] for k, v in rec.sub("fitted").data.items()])
+    args = [*opt("--warps", int(st.num("warps"))), *opt("--rounds", int(st.num("rounds"))), *opt("--map-pairs", int(st.num("map_pairs"))),
+            *opt("--matchers", st["fit_matchers"]), *opt("--report", st["report_matchers"]), *opt("--seed", int(st.num("seed"))),
+            *opt("--threads", st.get("threads"))]
+    out += run_section(results, rec, "ORTHONAV_CROSSDATE_DIR=PATH " + command("calibrate_appearance", args, rec.file))
+    return "\n".join(out)
+
+
+def appearance_headline(f: dict) -> tuple[str, str, str, str]:
+    """(figure, value, target, status) of the calibration: the baselines' AUC@5 real vs fitted."""
+    rows = f["rows"]
+    value = "; ".join(f"{n} {100 * rows.sub('real').sub(n).num('auc@5'):.0f} / {100 * rows.sub('after').sub(n).num('auc@5'):.0f}"
+                      + (f" / {100 * rows.sub('maps').sub(n).num('auc@5'):.0f}" if "maps" in rows and n in rows.sub("maps") else "")
+                      for n in f["names"])
+    ok = all(f["ok"].values()) if f["ok"] else False
+    return ("cross-epoch model: AUC@5 real / fitted / shipped maps", value,
+            f"baselines within ±{100 * f['st'].num('tolerance_auc'):g} points", status(ok))
 
 
 # -- index and headline ----------------------------------------------------------------------------
@@ -1120,6 +1205,8 @@ def headline(results: Results, link_prefix: str = "docs/benchmarks/") -> str:
         row = rotation_headline(rotation_figures(results))
         if row is not None:
             add(*row, "rotation.md")
+    if "calibrate_appearance.json" in results.names:
+        add(*appearance_headline(appearance_figures(results)), "appearance.md")
     mf = matcher_figures(results)
     add(f"litesam-opt latency at {TARGETS['matcher_size']}²", f"{mf['opt_ms']:.0f} ms {mf['opt_precision']} "
         f"(aliked-lightglue {mf['aliked_ms']:.0f} ms)", f"≤ {TARGETS['matcher_ms_max']:g} ms bf16, faster than aliked-lightglue",
@@ -1162,6 +1249,7 @@ PAGES = (
          avl_page),
     Page("effects_ablation.md", "AVL effects ablation", "which appearance effect breaks the search", ablation_page),
     Page("rotation.md", "Rotation and scale", "AUC against heading error (0-180 deg) and scale error, every matcher", rotation_page),
+    Page("appearance.md", "Cross-epoch appearance", "the epoch effect model fitted to real two-date pairs", appearance_page),
 )
 
 

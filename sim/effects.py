@@ -417,6 +417,9 @@ class Transients:
                 box = cv2.boxPoints(((float(rng.uniform(0, w)), float(rng.uniform(0, h))), (length, length / 2.3),
                                      float(rng.uniform(0, 180))))
                 value = rng.uniform(15.0, 240.0, 3 if img.ndim == 3 else 1).astype(np.float32)
+                if img.ndim == 3:  # a grey of value[0] with a faint tint: cars are mostly white, grey, black
+                    tint = (value[1:] - 127.5) * (30.0 / 112.5)
+                    value = np.clip(value[0] + np.array([tint[0], tint[1], -0.5 * (tint[0] + tint[1])]), 0, 255).astype(np.float32)
                 # Drawn in its own bounding box (a whole-image mask per vehicle costs a map's pixels each).
                 x0, y0 = max(int(np.floor(box[:, 0].min())) - 1, 0), max(int(np.floor(box[:, 1].min())) - 1, 0)
                 x1, y1 = min(int(np.ceil(box[:, 0].max())) + 2, w), min(int(np.ceil(box[:, 1].max())) + 2, h)
@@ -748,7 +751,11 @@ class EpochModel:
 # The calibrated cross-epoch change (fitted by benchmarks/calibrate_appearance.py on real
 # two-date aerial pairs to what the baseline matchers score across the dates; the fit's
 # parameters and table are in benchmarks/results/calibrate_appearance.json).
-EPOCH_MODEL = EpochModel()
+EPOCH_MODEL = EpochModel(
+    relief_px=3.0, vehicles_per_mpx=60.0, change_fraction=0.5, patch_px=96.0, phenology=1.0, phenology_tone=0.06,
+    phenology_smooth=0.5, shadow_relight=1.0, shadow_cast=1.0, shadow_offset_px=(6.0, -8.0), s_curve=-0.4,
+    resolution=0.7,
+)
 EPOCH_PRESET = "epoch"
 
 

@@ -218,3 +218,16 @@ def test_training_and_eval_matcher_take_a_preset():
     assert result["settings"]["effects"] == "epoch:0.5" and result["sets"]["heldout"][0]["pairs"] == 2
     with pytest.raises(ConfigError, match="unknown preset 'nope'"):
         run_eval(["sift"], pairs=1, size=128, crossdate=False, localizer_frames=0, effects="nope", log=lambda m: None)
+
+
+def test_the_shipped_epoch_model_is_the_calibration_result():
+    """EPOCH_MODEL holds the fitted parameters of benchmarks/results/calibrate_appearance.json
+    (a refit updates both; a hand edit of either fails here)."""
+    import json
+    from pathlib import Path
+
+    from orthonav.sim.effects import EPOCH_MODEL
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "calibrate_appearance.json"
+    fitted = json.loads(path.read_text())["fitted"]
+    assert dataclasses.asdict(EPOCH_MODEL) == {k: tuple(v) if isinstance(v, list) else v for k, v in fitted.items()}
