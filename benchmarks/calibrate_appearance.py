@@ -56,15 +56,15 @@ def _set(*names: str) -> Callable[[EpochModel, float], EpochModel]:
 
 # knob -> (grid, how it sets the model)
 KNOBS: dict[str, tuple[tuple[float, ...], Callable[[EpochModel, float], EpochModel]]] = {
-    "relief_px": ((0.0, 1.0, 2.0, 3.0, 4.0), _set("relief_px")),
-    "change_fraction": ((0.0, 0.1, 0.2, 0.35, 0.5), _set("change_fraction")),
+    "relief_px": ((0.0, 1.5, 3.0, 4.5, 6.0, 8.0), _set("relief_px")),
+    "change_fraction": ((0.0, 0.2, 0.35, 0.5, 0.7), _set("change_fraction")),
     "vehicles_per_mpx": ((0.0, 60.0, 150.0), _set("vehicles_per_mpx")),
     "phenology": ((0.0, 0.5, 1.0), _set("phenology")),
     "shadows": ((0.0, 0.5, 1.0), _set("shadow_relight", "shadow_cast")),
-    "s_curve": ((-0.4, 0.0, 0.4), _set("s_curve")),
-    "resolution": ((1.0, 0.7, 0.5, 0.35), _set("resolution")),
+    "s_curve": ((-0.6, -0.4, -0.2, 0.0, 0.2), _set("s_curve")),
+    "resolution": ((1.0, 0.85, 0.7, 0.5), _set("resolution")),
     "sharpen": ((0.0, 0.7, 1.5), _set("sharpen")),
-    "noise_sigma": ((0.0, 3.0, 6.0), _set("noise_sigma")),
+    "noise_sigma": ((0.0, 2.0, 4.0), _set("noise_sigma")),
 }
 
 

@@ -337,10 +337,11 @@ def _blur(x: np.ndarray, sigma: float) -> np.ndarray:
 @dataclass(frozen=True)
 class Relief:
     """Relief displacement: two standard (not true) orthophotos lean roofs and crowns
-    differently, so content moves a few pixels locally between the dates while the ground
-    stays put on average. A smooth displacement field, zero-mean, about `lean_px` in size
-    (rms per axis), varying over `scale_px`. The one cross-epoch effect that moves content:
-    global geometry (the mean shift) is kept."""
+    differently, so what stands up moves a few pixels between the dates while the ground stays
+    put. A smooth displacement field, zero-mean, about `lean_px` in size (rms per axis), varying
+    over `scale_px`, applied where the image stands up (`mask`: dense edges and texture, as
+    roofs and crowns give; smooth ground stays). The one cross-epoch effect that moves
+    content: the ground's geometry is kept."""
 
     lean_px: float = 0.0
     scale_px: float = 48.0
@@ -361,11 +362,22 @@ class Relief:
             out.append((f * (self.lean_px / max(float(f.std()), 1e-6))).astype(np.float32))
         return out[0], out[1]
 
+    @staticmethod
+    def mask(img: np.ndarray) -> np.ndarray:
+        """Soft mask HxW in [0, 1] of what stands up: dense edges (roofs, crowns), not the
+        smooth ground (roads, lawns, fields) nor a lone edge."""
+        y = _luma_f32(img)
+        edges = np.abs(cv2.Laplacian(_blur(y, 1.0), cv2.CV_32F))
+        energy = _blur(edges, 6.0)
+        lo, hi = np.quantile(energy, [0.4, 0.8])
+        return _smoothstep((energy - lo) / max(float(hi - lo), 1e-3)).astype(np.float32)
+
     def __call__(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         h, w = img.shape[:2]
         dx, dy = self.field((h, w), rng)
+        m = self.mask(img)
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        return cv2.remap(img, xx + dx, yy + dy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        return cv2.remap(img, xx + dx * m, yy + dy * m, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
 @dataclass(frozen=True)

@@ -12,16 +12,16 @@ import pytest
 from benchmarks import calibrate_appearance as cal
 from orthonav.nav.errors import ConfigError
 from orthonav.nav.maps import load_map
-from orthonav.sim.effects import EffectsConfig, Optics, Relief
+from orthonav.sim.effects import EffectsConfig, EpochModel, Optics, Relief
 
 
 @pytest.fixture(scope="module")
 def pairs_dir(tmp_path_factory):
     """Two 256 px pairs: b is a with a 2 px relief lean and 0.6 resolution."""
     folder = tmp_path_factory.mktemp("pairs")
-    rgb = load_map("autzen").rgb
+    rgb = load_map("vienna").rgb  # buildings, trees and lawns: something for the relief to lean
     change = EffectsConfig(relief=Relief(2.0), optics=Optics(0.6))
-    for k, (r, c) in enumerate(((1400, 800), (1700, 1100))):
+    for k, (r, c) in enumerate(((800, 1280), (1280, 640))):
         a = cv2.cvtColor(np.ascontiguousarray(rgb[r:r + 256, c:c + 256]), cv2.COLOR_RGB2GRAY)
         cv2.imwrite(str(folder / f"{k:03d}_a.png"), a)
         cv2.imwrite(str(folder / f"{k:03d}_b.png"), change.apply(a, np.random.default_rng(k)))
@@ -29,12 +29,12 @@ def pairs_dir(tmp_path_factory):
 
 
 def test_the_fit_lowers_the_misfit_and_reports_every_set(pairs_dir):
-    knobs = {k: cal.KNOBS[k] for k in ("relief_px", "resolution")}
-    start = dataclasses.replace(cal.START, relief_px=0.0, resolution=1.0)
+    knobs = {"relief_px": ((0.0, 2.0, 4.0), cal.KNOBS["relief_px"][1]), "resolution": ((1.0, 0.6), cal.KNOBS["resolution"][1])}
+    start = EpochModel()  # no change: the fit must find the relief and the resolution of the known change
     result = cal.run(pairs_dir, warps=2, seed=0, rounds=1, fit_matchers=("sift", "orb"), report=(), map_pairs_n=2,
                      knobs=knobs, start=start, log=lambda m: None)
     assert result["loss"]["after"] <= result["loss"]["before"]
-    assert result["fitted"]["relief_px"] in knobs["relief_px"][0] and result["fitted"]["relief_px"] > 0
+    assert result["fitted"]["relief_px"] == 2.0  # the lean planted (the resolution is too weak a cue on 4 pairs)
     assert set(result["rows"]) == {"real", "before", "after", "maps"}
     for rows in result["rows"].values():
         assert set(rows) == {"sift", "orb"} and all(0 <= r["auc@5"] <= 1 and r["pairs"] > 0 for r in rows.values())

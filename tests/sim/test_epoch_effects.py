@@ -231,3 +231,15 @@ def test_the_shipped_epoch_model_is_the_calibration_result():
     path = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "calibrate_appearance.json"
     fitted = json.loads(path.read_text())["fitted"]
     assert dataclasses.asdict(EPOCH_MODEL) == {k: tuple(v) if isinstance(v, list) else v for k, v in fitted.items()}
+
+
+def test_relief_leans_what_stands_up_and_keeps_smooth_ground(gray):
+    stage = Relief(3.0)
+    m = stage.mask(gray.astype(np.float32))
+    out = apply("relief", stage, gray, 2).astype(float)
+    flat = np.full((128, 128), 90, np.uint8)  # smooth ground: nothing to lean
+    assert np.array_equal(apply("relief", stage, flat, 2), flat)
+    change = np.abs(out - gray)
+    standing, ground = m > 0.8, m < 0.05
+    assert standing.mean() > 0.1 and ground.mean() > 0.1
+    assert change[standing].mean() > 4 * change[ground].mean()
