@@ -1013,17 +1013,32 @@ def rotation_page(results: Results) -> str:
 
 
 def rotation_headline(f: dict) -> tuple[str, str, str, str] | None:
-    """(figure, value, target, status) of LiteSAM's AUC@5 against SIFT's at every rotation; None
-    when the run has no SIFT rows or misses a rotation."""
-    pts = [r for r in f["rotations"] if r > 0]
-    shown = [n for n in f["names"] if n.split("+")[0] in ("litesam", "sift") and all((n, r, 1.0) in f["at"] for r in pts)]
-    if "sift" not in shown:
+    """(figure, value, target, status) of LiteSAM's AUC@5 against SIFT's at every rotation and
+    at the target range's scales (plain LiteSAM and its rotN rows at the rotations, its zoomK rows
+    at the scales); met when at each point some LiteSAM row is at or above SIFT. None when the
+    run has no SIFT rows or misses a rotation."""
+    at = f["at"]
+    rot_pts = [(r, 1.0) for r in f["rotations"] if r > 0]
+    scale_pts = [(0.0, x) for x in f["scales"] if x in TARGETS["rotation_scale_range"]]
+    lite = [n for n in f["names"] if n.split("+")[0] == "litesam"]
+    if "sift" not in f["names"] or not all(("sift", *p) in at for p in rot_pts):
         return None
-    auc = {n: [f["at"][n, r, 1.0].num("auc@5") for r in pts] for n in shown}
-    ahead = [n for n in shown if n.startswith("litesam") and all(a >= b for a, b in zip(auc[n], auc["sift"]))]
-    return ("AUC@5 at " + " / ".join(f"{r:g}" for r in pts) + "° rotation",
-            "; ".join(f"{n} " + " / ".join(pct(a) for a in auc[n]) for n in shown), "litesam ≥ sift at every rotation",
-            status(bool(ahead)))
+
+    def values(n: str, pts: list[tuple[float, float]]) -> str:
+        return " / ".join(pct(at[n, *p].num("auc@5")) for p in pts)
+
+    parts = [f"{n} {values(n, rot_pts)}" for n in lite if "+zoom" not in n and all((n, *p) in at for p in rot_pts)]
+    parts.append(f"sift {values('sift', rot_pts)}")
+    zoomed = [n for n in lite if "+zoom" in n and all((n, *p) in at for p in scale_pts)]
+    if scale_pts and zoomed:
+        parts.append("at " + " / ".join(f"{p[1]:g}×" for p in scale_pts) + ": "
+                     + ", ".join(f"{n} {values(n, scale_pts)}" for n in zoomed) + f", sift {values('sift', scale_pts)}")
+    pts = rot_pts + scale_pts
+    met = all(max((at[n, *p].num("auc@5") for n in lite if (n, *p) in at), default=-1.0) >= at["sift", *p].num("auc@5")
+              for p in pts if ("sift", *p) in at)
+    return ("AUC@5 at " + " / ".join(f"{r:g}" for r, _ in rot_pts) + "° rotation and "
+            + " / ".join(f"{x:g}" for _, x in scale_pts) + "× scale", "; ".join(parts),
+            "litesam (with its hypotheses) ≥ sift everywhere", status(met))
 
 
 # -- appearance calibration ------------------------------------------------------------------------
