@@ -21,7 +21,7 @@ import numpy as np
 
 from orthonav import matcher
 from orthonav.matcher import Localizer, NavPrior
-from orthonav.matcher.training.config import DataConfig
+from orthonav.matcher.training.config import data_config
 from orthonav.matcher.training.data import holdout_split_north, load_maps, warp_points
 from orthonav.matcher.training.evaluate import (
     CROSSDATE_ENV,
@@ -177,7 +177,7 @@ def run_eval(matchers=DEFAULT_MATCHERS, *, pairs: int = 100, size: int = 256, se
             raise ConfigError(f"eval-matcher: unknown matcher {n!r}; expected names from {matcher.available()}")
     if effects != "random":
         effects_preset(effects)  # a bad name is an error now, not after the first matcher
-    cfg = DataConfig(size=size, maps=list(maps or []), effects1_preset=None if effects == "random" else effects)
+    cfg = data_config("eval-matcher", size=size, maps=list(maps or []), effects1_preset=None if effects == "random" else effects)
     ortho = load_maps(cfg.maps)
     t0 = time.perf_counter()
     sets = {"heldout": heldout_pairs(ortho, cfg, pairs, seed)}

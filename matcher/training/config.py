@@ -172,6 +172,15 @@ def _fmt_errors(exc: ValidationError, where: str) -> str:
     return f"{where}: " + "; ".join(parts)
 
 
+def data_config(where: str, **fields) -> DataConfig:
+    """A DataConfig from keyword fields, its validation errors as one ConfigError naming `where`
+    (a command's options: `--size` for `size`)."""
+    try:
+        return DataConfig(**fields)
+    except ValidationError as exc:
+        raise ConfigError(_fmt_errors(exc, where)) from None
+
+
 def config_from_dict(d: dict, where: str = "training config") -> TrainingConfig:
     """Validate a plain dict (e.g. a checkpoint's stored config)."""
     try:

@@ -100,6 +100,30 @@ CASES = [
     Case("epoch strength out of range", (*DEMO, "--set", "faults.appearance_shift='epoch:7'"), 2, r"epoch:7"),
     Case("even scale hypotheses", (*DEMO, "--set", "matcher.localizer.scale_hypotheses=2"), 2, r"scale_hypotheses"),
     Case("route off the map", (*DEMO, "--set", "route.center_ne=[5000.0, 0.0]"), 2, r"demo\.toml: route 'demo'"),
+    Case("unknown shipped scenario", ("run", "nonexistent", "--out", "{tmp}/o"), 2, r"nonexistent"),
+    Case("denial window ends before it starts", (*DEMO, "--set", "gps_denial.windows=[[50.0, 10.0]]"), 2, r"gps_denial"),
+    Case("zero camera rate", (*DEMO, "--set", "camera.rate_hz=0"), 2, r"camera\.rate_hz"),
+    Case("unknown estimator", (*DEMO, "--set", "estimator.name='ukf'"), 2, r"ukf"),
+    Case("unknown IMU preset", (*DEMO, "--set", "sensors.imu.preset='toy'"), 2, r"toy"),
+    Case("unknown route kind", (*DEMO, "--set", "route.kind='spiral'"), 2, r"spiral"),
+    Case("unknown aircraft", (*DEMO, "--set", "vehicle.aircraft='Concorde'"), 2, r"Concorde"),
+    Case("unknown image format", (*DEMO, "--set", "record.image_format='gif'"), 2, r"image_format"),
+    Case("LiteSAM input too small", (*DEMO, "--set", "matcher.name='litesam'", "--set", "matcher.input_size=16"), 2,
+         r"input_size"),
+    Case("LiteSAM option on SIFT", (*DEMO, "--set", "matcher.input_size=256"), 2, r"input_size: only applies"),
+    Case("too many rotation hypotheses", (*DEMO, "--set", "matcher.localizer.rotation_hypotheses=100"), 2,
+         r"rotation_hypotheses"),
+    Case("heading offset without a prior start", (*DEMO, "--set", "estimator.prior.heading_offset_deg=10.0"), 2,
+         r"heading_offset_deg: only applies with init = 'prior'"),
+    Case("field of view out of range", (*DEMO, "--set", "camera.hfov_deg=200.0"), 2, r"hfov_deg"),
+    Case("missing sweep file", ("sweep", "{tmp}/none.toml", "--out", "{tmp}/o"), 2, r"none\.toml"),
+    Case("sweep with a bad key", ("sweep", "{sweep}", "--out", "{tmp}/o"), 2, r"vehicle\.wings", lambda t: {
+        "sweep": _write(t, "s.toml", 'name = "s"\nscenario = "demo"\nseeds = [0]\nset = ["vehicle.wings=2"]\n')}),
+    Case("train-matcher missing config", ("train-matcher", "--config", "{tmp}/none.toml"), 2, r"none\.toml"),
+    Case("train-matcher unknown key", ("train-matcher", "--config", "{cfg}"), 2, r"wings", lambda t: {
+        "cfg": _write(t, "c.toml", "[data]\nwings = 2\n")}),
+    Case("export-matcher missing checkpoint", ("export-matcher", "{tmp}/none.pt", "--out", "{tmp}/w.safetensors"), 2,
+         r"none\.pt"),
     # maps
     Case("missing map", (*DEMO, "--set", "map.name='{tmp}/none.tif'"), 2, r"none\.tif"),
     Case("truncated map", (*DEMO, "--set", "map.name='{map}'"), 2, r"cut\.tif: cannot read the orthophoto's pixels", _truncated_map),
@@ -129,6 +153,17 @@ CASES = [
     Case("avl-bench unknown matcher", ("avl-bench", "--matchers", "surf", "--no-progress"), 2, r"surf"),
     Case("avl-bench bad effects", ("avl-bench", "--effects", "epoch:x", "--no-progress"), 2, r"epoch:x"),
     Case("avl-bench missing map", ("avl-bench", "--map", "{tmp}/none.tif", "--no-progress"), 2, r"none\.tif"),
+    Case("avl-bench missing frames folder", ("avl-bench", "--frames-dir", "{tmp}/none", "--matchers", "sift",
+                                             "--no-progress"), 2, r"none"),
+    Case("avl-bench missing render raster", ("avl-bench", "--render", "{tmp}/none.tif", "--matchers", "sift",
+                                             "--frames", "1", "--no-progress"), 2, r"none\.tif"),
+    Case("avl-bench render and frames folder", ("avl-bench", "--render", "{map}", "--frames-dir", "{tmp}", "--matchers",
+                                                "sift", "--no-progress"), 2, r"avl\.render", _truncated_map),
+    Case("avl-bench negative height", ("avl-bench", "--agl", "-5", "--matchers", "sift", "--no-progress"), 2, r"agl"),
+    Case("eval-matcher size not a multiple of 32", ("eval-matcher", "--matchers", "sift", "--size", "100", "--no-crossdate"),
+         2, r"32"),
+    Case("mavlink without a source", ("mavlink",), 2, r"--replay|--scenario"),
+    Case("mavlink replay of a missing file", ("mavlink", "--replay", "{tmp}/none.mcap"), 2, r"none\.mcap"),
     Case("eval-matcher unknown matcher", ("eval-matcher", "--matchers", "surf"), 2, r"surf"),
     Case("eval-matcher bad effects", ("eval-matcher", "--matchers", "sift", "--effects", "bogus", "--no-crossdate",
                                       "--pairs", "1"), 2, r"bogus"),
@@ -149,4 +184,4 @@ def test_bad_input_is_a_clear_error(case: Case, tmp_path: Path):
 
 
 def test_the_suite_holds_enough_cases():
-    assert len(CASES) >= 30 and len({c.name for c in CASES}) == len(CASES)
+    assert len(CASES) >= 57 and len({c.name for c in CASES}) == len(CASES)
