@@ -60,6 +60,7 @@ TARGETS = {
     # BIAS_SETTLE_S after the denial starts
     "heading_flight_max_m": {"heading_fault": ("rmse_h_m", 3.0), "heading_disturbance": ("max_err_h_m", 5.0)},
     "heading_bias_max_deg": 2.0,
+    "cross_epoch_max_m": {"rmse_h_m": 3.0, "max_err_h_m": 10.0},  # LiteSAM through the calibrated epoch model
     "matcher_ms_max": 250.0,  # litesam-opt, bf16, 384 x 384, and faster than aliked-lightglue there
     "matcher_size": 384,
     "avl_hit30_min": {"easy": 0.92, "moderate": 0.88, "hard": 0.77},  # litesam (the paper's Table 4, rounded)
@@ -420,12 +421,24 @@ def heading_target(f: Rec) -> tuple[str, bool] | None:
     return text, ok
 
 
+def cross_epoch_target(f: Rec) -> tuple[str, bool] | None:
+    """(target text, met) of a cross_epoch flight: RMSE_h and max error within their limits,
+    the run completed (no lost / off_map)."""
+    if f["scenario"] != "cross_epoch":
+        return None
+    lim = TARGETS["cross_epoch_max_m"]
+    ok = all(f.num(k) <= v for k, v in lim.items()) and f["status"] == "completed"
+    return f"RMSE_h ≤ {lim['rmse_h_m']:g} m, max ≤ {lim['max_err_h_m']:g} m, completed", ok
+
+
 def flight_target(f: Rec) -> tuple[str, bool] | None:
     """(target text, met) for the flights that have one (LiteSAM in the loop)."""
     if f.get("matcher") != "litesam":
         return None
     if (heading := heading_target(f)) is not None:
         return heading
+    if (cross := cross_epoch_target(f)) is not None:
+        return cross
     if f["scenario"] in TARGETS["flight_rmse_h_max_m"]:
         limit = TARGETS["flight_rmse_h_max_m"][f["scenario"]]
         return f"RMSE_h ≤ {limit:g} m", f.num("rmse_h_m") <= limit
@@ -1188,6 +1201,15 @@ def headline(results: Results, link_prefix: str = "docs/benchmarks/") -> str:
                            for s, (k, v) in TARGETS["heading_flight_max_m"].items())
         add("compass faults, LiteSAM beside the others", "; ".join(parts), limits,
             status(all(t[1] for t in lite)) if lite else DASH, "closed_loop.md")
+    cross = sorted((fl for fl in c["flights"] if fl["scenario"] == "cross_epoch"),
+                   key=lambda fl: matcher_key(fl.get("matcher") or fl["fix_source"]))
+    if cross:
+        lite = [cross_epoch_target(fl) for fl in cross if fl.get("matcher") == "litesam"]
+        add("cross_epoch (calibrated epoch model) RMSE_h (max), LiteSAM beside the others",
+            "; ".join(f"{fl.get('matcher') or fl['fix_source']} {fl.num('rmse_h_m'):.2f} m ({fl.num('max_err_h_m'):.1f})"
+                      + ("" if fl["status"] == "completed" else f", {fl['status']}") for fl in cross)
+            + f"; dead reckoning {cross[0].sub('dead_reckoning').num('rmse_h_m'):.1f} m",
+            lite[0][0] if lite else DASH, status(all(t[1] for t in lite)) if lite else DASH, "closed_loop.md")
     a = avl_figures(results)
     for m, (bands, ok) in sorted(a["hit"].items()):
         others = []
