@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import typer
 
 from orthonav.nav.errors import OrthonavError
 from orthonav.scenarios import cli_avl, cli_logs, cli_matcher
-from orthonav.scenarios.cli_common import EXIT_ENDED_EARLY, exit_code, fail, print_summary, terminate_as_interrupt
+from orthonav.scenarios.cli_common import (
+    EXIT_ENDED_EARLY,
+    exit_code,
+    fail,
+    print_summary,
+    second_interrupt_aborts,
+    terminate_as_interrupt,
+)
 
 app = typer.Typer(help="orthonav: closed-loop GPS-denied UAV navigation over real orthophotos.", no_args_is_help=True)
 
@@ -48,7 +56,8 @@ def _run_scenario(scenario, out: Path, source: str | None = None, overwrite: boo
             fail(OrthonavError(f"{source}: {text}") if source and not text.startswith(source) else exc)
     if result.traceback:
         typer.secho(result.traceback, fg=typer.colors.RED, err=True)
-    metrics = write_outputs(result, out)
+    with second_interrupt_aborts() if result.status == "interrupted" else contextlib.nullcontext():
+        metrics = write_outputs(result, out)
     print_summary(metrics, out)
     return metrics
 

@@ -7,7 +7,9 @@ helpers live here, where every one of them imports them without importing scenar
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -39,6 +41,28 @@ def terminate_as_interrupt() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def second_interrupt_aborts() -> Iterator[None]:
+    """While an interrupted run writes its outputs: another Ctrl-C (or SIGTERM) ends the process
+    at once, with the shell's exit code, instead of a traceback halfway through the plots. The
+    recording is closed by then and metrics.json is written whole or not at all."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def abort(signum, frame) -> None:
+        print(f"aborted by a second {'Ctrl-C' if signum == signal.SIGINT else 'SIGTERM'}: the recording is closed, "
+              "the report and plots may be missing", file=sys.stderr, flush=True)
+        os._exit(EXIT_SIGINT if signum == signal.SIGINT else EXIT_SIGTERM)
+
+    previous = {sig: signal.signal(sig, abort) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def fail(exc: Exception) -> None:

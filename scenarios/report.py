@@ -416,7 +416,10 @@ def write_outputs(r: RunResult, out_dir: str | Path) -> dict:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     metrics = compute_metrics(r)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False, default=_json_default) + "\n")
+    # Whole or not at all (a second Ctrl-C may end the process while the outputs are written).
+    tmp = out / ".metrics.json.partial"
+    tmp.write_text(json.dumps(metrics, indent=2, allow_nan=False, default=_json_default) + "\n")
+    tmp.replace(out / "metrics.json")
     plots = {"horizontal error": "error.png", "track over the orthophoto": "track.png", "NEES": "nees.png"}
     if len(r.t):
         plot_errors(r, out / plots["horizontal error"])

@@ -43,3 +43,18 @@ def test_ctrl_c_in_the_loop_is_a_result(tmp_path):
     r = run(s, Path(tmp_path), progress=progress)
     assert r.status == "interrupted" and r.reason.startswith("interrupted by Ctrl-C at t=")
     assert 5.0 <= r.t_end < 7.0 and len(r.t) > 0
+
+
+def test_a_second_interrupt_while_the_outputs_are_written_aborts_at_once(tmp_path):
+    """A real child process: inside second_interrupt_aborts (what an interrupted run writes its
+    outputs under) a Ctrl-C ends it at once with 130 and a line saying what may be missing."""
+    script = ("import os, signal, time\n"
+              "from orthonav.scenarios.cli_common import second_interrupt_aborts\n"
+              "with second_interrupt_aborts():\n"
+              "    os.kill(os.getpid(), signal.SIGINT)\n"
+              "    time.sleep(30)\n"
+              "print('not reached')\n")
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 130 and time.monotonic() - t0 < 20, proc.stderr
+    assert "aborted by a second Ctrl-C" in proc.stderr and "not reached" not in proc.stdout
