@@ -11,6 +11,7 @@ from orthonav.nav.errors import OrthonavError
 from orthonav.scenarios import cli_avl, cli_logs, cli_matcher
 from orthonav.scenarios.cli_common import (
     EXIT_ENDED_EARLY,
+    EXIT_SIGINT,
     exit_code,
     fail,
     print_summary,
@@ -108,8 +109,12 @@ def sweep(
     ray: bool = typer.Option(False, "--ray", help="run on Ray (a local Ray on loopback unless --ray-address)"),
     ray_address: str = typer.Option(None, "--ray-address", help="address of a running Ray cluster (implies --ray)"),
     workers: int = typer.Option(None, min=1, help="parallel runs (default: the CPU count)"),
+    resume: bool = typer.Option(False, "--resume", help="keep the runs an earlier sweep into --out finished; run the rest"),
 ) -> None:
-    """Run a grid of scenario overrides x seeds; one isolated process per run."""
+    """Run a grid of scenario overrides x seeds; one isolated process per run.
+
+    Ctrl-C keeps every finished run and marks the rest interrupted (exit 130); --resume then
+    runs only those."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -119,12 +124,19 @@ def sweep(
                   console=Console(stderr=True)) as bar:
         task = bar.add_task("runs", total=None)
         try:
-            rows, summary = run_sweep(sweep_file, out, ray=ray or ray_address is not None, address=ray_address,
-                                      workers=workers, progress=lambda i, n: bar.update(task, completed=i, total=n))
+            with terminate_as_interrupt():
+                rows, summary, interrupted = run_sweep(sweep_file, out, ray=ray or ray_address is not None,
+                                                       address=ray_address, workers=workers, resume=resume,
+                                                       progress=lambda i, n: bar.update(task, completed=i, total=n))
         except OrthonavError as exc:
             fail(exc)
     done = sum(r["status"] == "completed" for r in rows)
     typer.echo(f"{done}/{len(rows)} runs completed; summary: {summary}")
+    if interrupted:
+        left = sum(r["status"] == "interrupted" for r in rows)
+        typer.secho(f"interrupted: {left} runs did not finish; `orthonav sweep {sweep_file} --out {out} --resume` runs them",
+                    fg=typer.colors.YELLOW, err=True)
+        raise typer.Exit(code=EXIT_SIGINT)
     raise typer.Exit(code=0 if done == len(rows) else EXIT_ENDED_EARLY)
 
 

@@ -16,6 +16,10 @@ the same seed gives the same per-run metrics on either backend. A run that fails
 with its error. Results: results.parquet and results.csv (one row per run: configuration,
 seed, status, error, the metrics flattened), summary.md (per-configuration mean and std)
 with a plot, and each run's own outputs under runs/<config>/seed_<n>/.
+
+Ctrl-C (or SIGTERM) stops a sweep keeping every finished row; the runs that did not finish are
+rows with status "interrupted", and `resume=True` (`orthonav sweep --resume`) runs only those
+(and any run the results lack), keeping the rest.
 """
 
 from __future__ import annotations
@@ -169,10 +173,12 @@ def run_one(spec: RunSpec) -> dict:
     t0 = time.perf_counter()
     try:
         from orthonav.scenarios.loader import load_scenario
+        from orthonav.scenarios.outputs import prepare_output_folder
         from orthonav.scenarios.report import write_outputs
         from orthonav.scenarios.runner import run
 
         scenario = load_scenario(spec.scenario, spec.all_overrides)
+        prepare_output_folder(Path(spec.out_dir), overwrite=True)  # a resumed run replaces what its attempt left
         result = run(scenario, spec.out_dir)
         metrics = write_outputs(result, spec.out_dir)
         row.update(flatten_metrics(metrics))
@@ -203,6 +209,19 @@ def flatten_metrics(metrics: dict, prefix: str = "") -> dict:
 
 # -- backends --------------------------------------------------------------------------------------
 Progress = Callable[[int, int], None]
+INTERRUPTED = "interrupted"
+
+
+class SweepInterrupted(Exception):
+    """Ctrl-C / SIGTERM during a sweep; `rows` are the runs that finished before it."""
+
+    def __init__(self, rows: list[dict]) -> None:
+        super().__init__(f"{len(rows)} runs finished before the interrupt")
+        self.rows = rows
+
+
+def interrupted_row(spec: RunSpec) -> dict:
+    return {"config": spec.config, "seed": spec.seed, "status": INTERRUPTED, "error": "the sweep was interrupted before this run finished"}
 
 
 def run_local(specs: Sequence[RunSpec], workers: int, progress: Progress | None = None) -> list[dict]:
@@ -211,10 +230,19 @@ def run_local(specs: Sequence[RunSpec], workers: int, progress: Progress | None 
     rows = []
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, max_tasks_per_child=1) as pool:
         futures = [pool.submit(run_one, s) for s in specs]
-        for i, f in enumerate(as_completed(futures), 1):
-            rows.append(f.result())
-            if progress is not None:
-                progress(i, len(specs))
+        try:
+            for i, f in enumerate(as_completed(futures), 1):
+                rows.append(f.result())
+                if progress is not None:
+                    progress(i, len(specs))
+        except KeyboardInterrupt:
+            for f in futures:
+                f.cancel()  # not started: never will; running ones end (a terminal's Ctrl-C reaches them too)
+            pool.shutdown(wait=True)
+            seen = {id(r) for r in rows}
+            rows += [r for f in futures if f.done() and not f.cancelled() and f.exception() is None
+                     and id(r := f.result()) not in seen]
+            raise SweepInterrupted(rows) from None
     return rows
 
 
@@ -233,10 +261,10 @@ def run_ray(specs: Sequence[RunSpec], address: str | None, workers: int, progres
                  log_to_driver=False)
     else:
         ray.init(address=address, log_to_driver=False)
+    rows: list[dict] = []
     try:
         task = ray.remote(num_cpus=1, max_calls=1)(run_one)
         pending = {task.remote(s): s for s in specs}
-        rows = []
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:
@@ -249,6 +277,8 @@ def run_ray(specs: Sequence[RunSpec], address: str | None, workers: int, progres
                 if progress is not None:
                     progress(len(rows), len(specs))
         return rows
+    except KeyboardInterrupt:
+        raise SweepInterrupted(rows) from None
     finally:
         ray.shutdown()
 
@@ -348,15 +378,40 @@ def _plot_summary(stats: list[dict], path: Path) -> bool:
     return True
 
 
+def previous_rows(out_dir: Path, specs: Sequence[RunSpec]) -> list[dict]:
+    """The rows of an earlier run of this sweep in `out_dir` worth keeping: every run of the
+    sweep that finished (any status but "interrupted"). Raises ConfigError when there are no
+    results to resume from."""
+    import polars as pl
+
+    path = out_dir / "results.parquet"
+    if not path.is_file():
+        raise ConfigError(f"--resume: {path} not found: nothing to resume (run the sweep without --resume)")
+    wanted = {(s.config, s.seed) for s in specs}
+    rows = [r for r in pl.read_parquet(path).iter_rows(named=True) if (r["config"], r["seed"]) in wanted]
+    return [{k: v for k, v in r.items() if v is not None} for r in rows if r["status"] != INTERRUPTED]
+
+
 def run_sweep(path: str | Path, out_dir: str | Path, *, ray: bool = False, address: str | None = None,
-              workers: int | None = None, progress: Progress | None = None) -> tuple[list[dict], Path]:
-    """Validate, run every (configuration, seed) and write the results; (rows, summary path)."""
+              workers: int | None = None, progress: Progress | None = None,
+              resume: bool = False) -> tuple[list[dict], Path, bool]:
+    """Validate, run every (configuration, seed) and write the results: (rows, summary path,
+    whether it was interrupted). With `resume`, the runs an earlier sweep into `out_dir`
+    finished are kept and only the others run."""
     sweep = load_sweep(path)
     check_runs(sweep)
     out = Path(out_dir)
     specs = sweep.runs(out)
-    n = workers or max(1, min(len(specs), os.cpu_count() or 1))
-    rows = run_ray(specs, address, n, progress) if ray else run_local(specs, n, progress)
-    rows = _ordered(rows, specs)
+    kept = previous_rows(out, specs) if resume else []
+    have = {(r["config"], r["seed"]) for r in kept}
+    todo = [s for s in specs if (s.config, s.seed) not in have]
+    n = workers or max(1, min(len(todo) or 1, os.cpu_count() or 1))
+    interrupted = False
+    try:
+        rows = (run_ray(todo, address, n, progress) if ray else run_local(todo, n, progress)) if todo else []
+    except SweepInterrupted as stop:
+        rows, interrupted = stop.rows, True
+    done = {(r["config"], r["seed"]) for r in rows}
+    rows = _ordered(kept + rows + [interrupted_row(s) for s in todo if (s.config, s.seed) not in done], specs)
     backend = f"Ray ({address or 'local, loopback'})" if ray else f"a local pool of {n} processes"
-    return rows, write_results(sweep, rows, out, backend)
+    return rows, write_results(sweep, rows, out, backend), interrupted

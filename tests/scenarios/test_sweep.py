@@ -66,8 +66,8 @@ def test_a_run_that_cannot_start_is_a_row_with_its_error(tmp_path):
 
 def test_local_pool_and_ray_give_the_same_per_run_metrics(sweep_file, tmp_path):
     pytest.importorskip("ray")
-    local, summary = run_sweep(sweep_file, tmp_path / "local", workers=2)
-    on_ray, _ = run_sweep(sweep_file, tmp_path / "ray", ray=True, workers=2)
+    local, summary, _ = run_sweep(sweep_file, tmp_path / "local", workers=2)
+    on_ray, _, _ = run_sweep(sweep_file, tmp_path / "ray", ray=True, workers=2)
     assert [r["status"] for r in local] == ["completed", "completed", "solver_failed", "solver_failed"]
     assert "Indeterminate linear system" in local[2]["error"]
     assert len({r["pid"] for r in local}) == 4  # every run in a fresh process
@@ -91,3 +91,41 @@ def test_shipped_sweeps_validate():
     assert files
     for f in files:
         check_runs(load_sweep(f))
+
+
+def test_ctrl_c_keeps_the_finished_runs_and_resume_runs_the_rest(tmp_path):
+    """A real sweep process group gets a Ctrl-C after its first run: exit 130, the finished rows
+    kept, the rest "interrupted"; --resume then runs only those."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / "s.toml").write_text(SCENARIO)
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(SWEEP.replace('set = ["record.enabled=false"]', 'set = ["record.enabled=false", "duration_s=12"]')
+                     .replace('"estimator.gtsam.factorization" = ["QR", "CHOLESKY"]', '"estimator.name" = ["gtsam", "ekf"]'))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-c", "from orthonav.scenarios.cli import app; app()", "sweep", str(sweep), "--out", str(out),
+           "--workers", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+                            env={**os.environ, "COLUMNS": "120"})
+    deadline = time.monotonic() + 240
+    while not list(out.glob("runs/*/seed_*/metrics.json")):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read().decode() if proc.poll() is not None else "slow"
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
+    text = proc.communicate(timeout=240)[0].decode()
+    assert proc.returncode == 130, text
+    assert "--resume" in text and "Traceback" not in text
+    first = pl.read_csv(out / "results.csv")
+    status = first["status"].to_list()
+    assert len(status) == 4 and status.count("completed") >= 1 and status.count("interrupted") >= 1, status
+    rows, _, interrupted = run_sweep(sweep, out, workers=1, resume=True)
+    assert not interrupted and [r["status"] for r in rows] == ["completed"] * 4
+    again = pl.read_csv(out / "results.csv")
+    kept = first.filter(pl.col("status") == "completed")
+    for r in kept.iter_rows(named=True):  # the finished rows are the earlier ones, not re-run
+        new = again.filter((pl.col("config") == r["config"]) & (pl.col("seed") == r["seed"])).row(0, named=True)
+        assert new["pid"] == r["pid"] and new["rmse_h_m"] == r["rmse_h_m"]
