@@ -103,6 +103,26 @@ def replay(
     raise typer.Exit(code=0 if all(m["status"] == "completed" for _, m in results) else EXIT_ENDED_EARLY)
 
 
+GPS_EPOCH = "1980-01-06T00:00:00+00:00"
+GPS_LEAP_S = 18  # GPS - UTC since 2017-01-01 (no leap second announced since)
+
+
+def gps_seconds(utc: str | None) -> float:
+    """GPS seconds since the GPS epoch of the UTC instant `utc` (ISO 8601; None: now)."""
+    import datetime as dt
+
+    try:
+        when = dt.datetime.now(dt.UTC) if utc is None else dt.datetime.fromisoformat(utc)
+    except ValueError:
+        raise ConfigError(f"--gps-start: expected an ISO 8601 UTC time such as 2026-06-01T10:00:00Z, got {utc!r}") from None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=dt.UTC)
+    seconds = (when - dt.datetime.fromisoformat(GPS_EPOCH)).total_seconds() + GPS_LEAP_S
+    if seconds <= 0:
+        raise ConfigError(f"--gps-start: {utc!r} is before the GPS epoch (1980-01-06)")
+    return seconds
+
+
 def _write_sweep(flight, overrides: list[str], results: list[tuple[str, dict]], out: Path) -> Path:
     """One row per setting through the sweep's own results writer (CSV, Parquet, summary.md)."""
     from orthonav.scenarios.sweep import Sweep, flatten_metrics, write_results
@@ -127,6 +147,13 @@ def mavlink(
     set_: list[str] = typer.Option([], "--set", help="override (estimator.* for a replay; any key for a scenario)"),
     run_out: Path = typer.Option(None, "--run-out", help="with --scenario: folder for the run's outputs"),
     allow_remote: bool = typer.Option(False, "--allow-remote", help="allow a non-loopback address"),
+    messages: str = typer.Option("GPS_INPUT,ODOMETRY", "--messages", help="which to send (comma-separated)"),
+    sysid: int = typer.Option(1, "--sysid", help="MAVLink system id (the vehicle's, for a companion computer)"),
+    compid: int = typer.Option(197, "--compid", help="MAVLink component id (197: visual-inertial odometry)"),
+    gps_start: str = typer.Option(None, "--gps-start", help="UTC of estimate time 0 (ISO 8601) for GPS_INPUT's "
+                                                            "week and ms (default: now; ArduPilot needs week > 0)"),
+    geoid: float = typer.Option(0.0, "--geoid-undulation-m", help="geoid height above the ellipsoid, subtracted "
+                                                                  "for GPS_INPUT's MSL alt (orthonav has no geoid model)"),
 ) -> None:
     """Stream the estimate of a replay or a run as MAVLink GPS_INPUT and ODOMETRY.
 
@@ -139,6 +166,10 @@ def mavlink(
     if speed < 0:
         fail(ConfigError(f"--speed: expected >= 0 (0: no pacing), got {speed}"))
     try:
+        gps_t0 = gps_seconds(gps_start)
+    except ConfigError as exc:
+        fail(exc)
+    try:
         if replay_file is not None:
             flight = _load(replay_file)
             frame, source = flight.frame, lambda hook: _replay_with(flight, set_, hook)
@@ -149,7 +180,14 @@ def mavlink(
             sc = load_scenario(scenario, set_)
             world = build_world(sc)
             frame, source = world.nav_map.frame, lambda hook: _run_with(sc, world, run_out, hook)
-        with MavlinkBridge(frame, out, rate_hz, allow_remote=allow_remote) as bridge:
+        if replay_file is not None and len(flight.estimates) > 1:
+            recorded_hz = (len(flight.estimates) - 1) / max(flight.estimates[-1].t - flight.estimates[0].t, 1e-9)
+            if rate_hz > 1.05 * recorded_hz:
+                typer.secho(f"warning: --rate-hz {rate_hz:g} exceeds the recording's estimate rate ({recorded_hz:.3g} Hz): "
+                            "at most that many are sent", fg=typer.colors.YELLOW, err=True)
+        names = tuple(n.strip() for n in messages.split(",") if n.strip())
+        with MavlinkBridge(frame, out, rate_hz, allow_remote=allow_remote, messages=names, source_system=sysid,
+                           source_component=compid, geoid_undulation_m=geoid, gps_time_at_t0_s=gps_t0) as bridge:
             bridge.send_origin()
             pace = _Pacer(speed)
 

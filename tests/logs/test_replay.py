@@ -253,3 +253,20 @@ def test_missing_channels_imu_is_an_error_fixes_and_baro_are_warnings(recorded, 
     m = json.loads((out / "metrics.json").read_text())
     assert len(m["warnings"]) == 2 and m["fixes_accepted"] == 0  # (a fix still pending at the end is in run_end)
     assert "warning: " in (out / "report.md").read_text()
+
+
+def test_mavlink_options_reach_the_peer(recorded):
+    """--messages, --sysid/--compid, --gps-start (GPS week and ms) and a rate above the
+    recording's (a warning) through a real pymavlink peer."""
+    mcap, _ = recorded
+    r, got = _stream(["--replay", str(mcap), "--rate-hz", "50", "--speed", "0", "--messages", "GPS_INPUT", "--sysid", "7",
+                      "--compid", "191", "--gps-start", "2026-06-01T00:00:00Z"])
+    assert r.exit_code == 0, r.output
+    assert "exceeds the recording's estimate rate" in r.output
+    assert got["GPS_INPUT"] and not got["ODOMETRY"]
+    g = got["GPS_INPUT"][0]
+    assert g.get_srcSystem() == 7 and g.get_srcComponent() == 191
+    # 2026-06-01 00:00 UTC is GPS week 2421, Monday: 86400 s + 18 leap seconds into the week, plus the estimate time
+    assert g.time_week == 2421 and abs(g.time_week_ms - (86400 + 18) * 1000 - g.time_usec / 1000) <= 1
+    bad = CliRunner().invoke(app, ["mavlink", "--replay", str(mcap), "--gps-start", "yesterday"])
+    assert bad.exit_code == 2 and "--gps-start" in bad.output
