@@ -25,7 +25,10 @@ Two paths, both sent by default:
 
 Rate: at most `rate_hz` per message in *estimate time* (sim time), plus a HEARTBEAT at
 `heartbeat_hz`; pacing against the wall clock is the caller's business (a replay may run
-faster than real time). Addresses: only loopback unless `allow_remote=True`.
+faster than real time). Addresses: only loopback unless `allow_remote=True`. With ``udpin:``
+the bridge listens: it can only answer a peer it has heard, so it waits (`peer_timeout_s`) for
+the first message of one (a GCS or autopilot connecting with udpout) before streaming, and
+raises ConfigError naming the address when none comes.
 """
 
 from __future__ import annotations
@@ -224,7 +227,7 @@ class MavlinkBridge:
                  messages: tuple[str, ...] = MESSAGES, allow_remote: bool = False, source_system: int = 1,
                  source_component: int = MAV.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, heartbeat_hz: float = 1.0,
                  satellites_visible: int = 12, dop_reference_m: float = 1.0, geoid_undulation_m: float = 0.0,
-                 gps_time_at_t0_s: float | None = None):
+                 gps_time_at_t0_s: float | None = None, peer_timeout_s: float = 30.0):
         if not isinstance(frame, LocalFrame):
             raise ConfigError(f"MavlinkBridge.frame: expected a nav.geo.LocalFrame, got {type(frame).__name__}")
         self.url = parse_url(url, allow_remote)
@@ -251,6 +254,9 @@ class MavlinkBridge:
                                                     source_component=source_component, retries=0)
         except OSError as exc:
             raise ConfigError(f"mavlink url {self.url}: cannot open: {exc}") from exc
+        self.peer: tuple | None = None
+        if self.url.scheme == "udpin":
+            self.peer = self._wait_for_peer(positive(peer_timeout_s, "MavlinkBridge.peer_timeout_s", ConfigError))
         self._last_sent: float | None = None
         self._last_heartbeat: float | None = None
         self.reset_counter = 0
@@ -280,6 +286,17 @@ class MavlinkBridge:
             self.sent["ODOMETRY"] += 1
         self._last_sent = t
         return True
+
+    def _wait_for_peer(self, timeout_s: float) -> tuple:
+        """Block until a peer sends anything to our udpin port; its address (pymavlink then
+        writes to it). Raises ConfigError after `timeout_s` without one."""
+        msg = self._conn.recv_match(blocking=True, timeout=timeout_s)
+        if msg is None:
+            self._conn.close()
+            raise ConfigError(f"mavlink url {self.url}: no peer sent anything within {timeout_s:g} s; with udpin the "
+                              "autopilot or GCS connects first (udpout to this port), or use udpout: to send to it")
+        heard = sorted(getattr(self._conn, "clients", ()) or ()) or [getattr(self._conn, "last_address", None)]
+        return tuple(heard[0] or ())
 
     def send_origin(self, t: float = 0.0) -> None:
         """SET_GPS_GLOBAL_ORIGIN at the local frame origin (ellipsoid height, mm)."""

@@ -186,6 +186,8 @@ def mavlink(
                 typer.secho(f"warning: --rate-hz {rate_hz:g} exceeds the recording's estimate rate ({recorded_hz:.3g} Hz): "
                             "at most that many are sent", fg=typer.colors.YELLOW, err=True)
         names = tuple(n.strip() for n in messages.split(",") if n.strip())
+        if out.startswith("udpin:"):
+            typer.echo(f"listening on {out}: waiting up to 30 s for the autopilot or GCS to send first", err=True)
         with MavlinkBridge(frame, out, rate_hz, allow_remote=allow_remote, messages=names, source_system=sysid,
                            source_component=compid, geoid_undulation_m=geoid, gps_time_at_t0_s=gps_t0) as bridge:
             bridge.send_origin()

@@ -206,3 +206,35 @@ def test_options_are_checked(frame):
     with MavlinkBridge(frame, f"udpout:127.0.0.1:{_free_port()}") as bridge:
         with pytest.raises(MeasurementError, match="NavEstimate"):
             bridge.send(m.BaroSample(0.0, 1.0, 1.0))
+
+
+def test_udpin_waits_for_a_peer_then_streams_to_it(frame):
+    """udpin listens: a GCS that connects first (udpout to our port, a heartbeat) receives the
+    stream; with no peer the bridge says so instead of 'sending' into the void."""
+    import threading
+
+    port = _free_port()
+    est = _estimates(np.random.default_rng(5), 1)[0]
+    peer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255)
+
+    def knock() -> None:  # the peer speaks first, as a GCS would, until the bridge has heard it
+        for _ in range(50):
+            peer.mav.heartbeat_send(MAV.MAV_TYPE_GCS, MAV.MAV_AUTOPILOT_INVALID, 0, 0, MAV.MAV_STATE_ACTIVE)
+            if stop.wait(0.1):
+                return
+
+    stop = threading.Event()
+    threading.Thread(target=knock, daemon=True).start()
+    try:
+        with MavlinkBridge(frame, f"udpin:127.0.0.1:{port}", messages=("GPS_INPUT",), peer_timeout_s=10.0) as bridge:
+            stop.set()
+            assert bridge.peer
+            bridge.send(est)
+            got = _receive(peer, 1, ("GPS_INPUT",))
+    finally:
+        stop.set()
+        peer.close()
+    assert len(got["GPS_INPUT"]) == 1 and got["GPS_INPUT"][0].fix_type == 3
+    lonely = _free_port()
+    with pytest.raises(ConfigError, match=f"udpin:127.0.0.1:{lonely}: no peer sent anything within 0.3 s"):
+        MavlinkBridge(frame, f"udpin:127.0.0.1:{lonely}", peer_timeout_s=0.3)
