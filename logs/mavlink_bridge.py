@@ -10,7 +10,9 @@ Two paths, both sent by default:
   (the worst horizontal direction), ``vert_accuracy`` = sqrt(P_dd), ``speed_accuracy`` = sqrt
   of the largest eigenvalue of the velocity block. HDOP/VDOP have no meaning for a map fix;
   they are sent as accuracy / `dop_reference_m` (1 m) so DOP-based arming checks scale with our
-  uncertainty. ``yaw`` in cdeg (1..36000, 36000 = north; 0 would mean "no yaw").
+  uncertainty. ``yaw`` in cdeg (1..36000, 36000 = north), or 0 ("no yaw") with `send_yaw=False`:
+  ArduPilot takes a GPS that sends yaw as a yaw source (EK3_SRC1_YAW = GPS), so leave it out
+  unless the autopilot is meant to steer by our heading.
   A FAILED estimate goes out as fix_type 1 (no fix), so the autopilot stops trusting it.
 * ``ODOMETRY`` - PX4's external-vision input: pose in MAV_FRAME_LOCAL_NED relative to the
   local frame origin (send `send_origin()` once so the autopilot's EKF origin matches),
@@ -117,7 +119,7 @@ def _sqrt_max_eig(cov: np.ndarray) -> float:
 
 def gps_input_fields(est: m.NavEstimate, frame: LocalFrame, *, gps_id: int = 0, satellites_visible: int = 12,
                      dop_reference_m: float = 1.0, geoid_undulation_m: float = 0.0,
-                     gps_time_at_t0_s: float | None = None) -> dict:
+                     gps_time_at_t0_s: float | None = None, send_yaw: bool = True) -> dict:
     """The GPS_INPUT fields for one estimate (see the module doc for each choice)."""
     lat, lon, h = frame.ned_to_geodetic(est.position_ned)
     cov = est.covariance
@@ -136,7 +138,7 @@ def gps_input_fields(est: m.NavEstimate, frame: LocalFrame, *, gps_id: int = 0, 
         "hdop": min(h_acc / dop_reference_m, 99.0), "vdop": min(v_acc / dop_reference_m, 99.0),
         "vn": float(est.velocity_ned[0]), "ve": float(est.velocity_ned[1]), "vd": float(est.velocity_ned[2]),
         "speed_accuracy": _sqrt_max_eig(cov[3:6, 3:6]), "horiz_accuracy": h_acc, "vert_accuracy": v_acc,
-        "satellites_visible": satellites_visible, "yaw": yaw_cdeg or 36000,
+        "satellites_visible": satellites_visible, "yaw": (yaw_cdeg or 36000) if send_yaw else 0,
     }
 
 
@@ -227,7 +229,7 @@ class MavlinkBridge:
                  messages: tuple[str, ...] = MESSAGES, allow_remote: bool = False, source_system: int = 1,
                  source_component: int = MAV.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, heartbeat_hz: float = 1.0,
                  satellites_visible: int = 12, dop_reference_m: float = 1.0, geoid_undulation_m: float = 0.0,
-                 gps_time_at_t0_s: float | None = None, peer_timeout_s: float = 30.0):
+                 gps_time_at_t0_s: float | None = None, peer_timeout_s: float = 30.0, send_yaw: bool = True):
         if not isinstance(frame, LocalFrame):
             raise ConfigError(f"MavlinkBridge.frame: expected a nav.geo.LocalFrame, got {type(frame).__name__}")
         self.url = parse_url(url, allow_remote)
@@ -248,6 +250,7 @@ class MavlinkBridge:
             "geoid_undulation_m": finite(geoid_undulation_m, "MavlinkBridge.geoid_undulation_m", ConfigError),
             "gps_time_at_t0_s": None if gps_time_at_t0_s is None else non_negative(
                 gps_time_at_t0_s, "MavlinkBridge.gps_time_at_t0_s", ConfigError),
+            "send_yaw": bool(send_yaw),
         }
         try:
             self._conn = mavutil.mavlink_connection(str(self.url), source_system=source_system,

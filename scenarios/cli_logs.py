@@ -152,6 +152,8 @@ def mavlink(
     compid: int = typer.Option(197, "--compid", help="MAVLink component id (197: visual-inertial odometry)"),
     gps_start: str = typer.Option(None, "--gps-start", help="UTC of estimate time 0 (ISO 8601) for GPS_INPUT's "
                                                             "week and ms (default: now; ArduPilot needs week > 0)"),
+    yaw: bool = typer.Option(True, "--yaw/--no-yaw", help="GPS_INPUT carries our heading (ArduPilot then may use it "
+                                                         "as its yaw source; --no-yaw leaves it to the compass)"),
     geoid: float = typer.Option(0.0, "--geoid-undulation-m", help="geoid height above the ellipsoid, subtracted "
                                                                   "for GPS_INPUT's MSL alt (orthonav has no geoid model)"),
 ) -> None:
@@ -189,7 +191,8 @@ def mavlink(
         if out.startswith("udpin:"):
             typer.echo(f"listening on {out}: waiting up to 30 s for the autopilot or GCS to send first", err=True)
         with MavlinkBridge(frame, out, rate_hz, allow_remote=allow_remote, messages=names, source_system=sysid,
-                           source_component=compid, geoid_undulation_m=geoid, gps_time_at_t0_s=gps_t0) as bridge:
+                           source_component=compid, geoid_undulation_m=geoid, gps_time_at_t0_s=gps_t0,
+                           send_yaw=yaw) as bridge:
             bridge.send_origin()
             pace = _Pacer(speed)
 

@@ -260,12 +260,12 @@ def test_mavlink_options_reach_the_peer(recorded):
     recording's (a warning) through a real pymavlink peer."""
     mcap, _ = recorded
     r, got = _stream(["--replay", str(mcap), "--rate-hz", "50", "--speed", "0", "--messages", "GPS_INPUT", "--sysid", "7",
-                      "--compid", "191", "--gps-start", "2026-06-01T00:00:00Z"])
+                      "--compid", "191", "--gps-start", "2026-06-01T00:00:00Z", "--no-yaw"])
     assert r.exit_code == 0, r.output
     assert "exceeds the recording's estimate rate" in r.output
     assert got["GPS_INPUT"] and not got["ODOMETRY"]
     g = got["GPS_INPUT"][0]
-    assert g.get_srcSystem() == 7 and g.get_srcComponent() == 191
+    assert g.get_srcSystem() == 7 and g.get_srcComponent() == 191 and g.yaw == 0  # 0: no yaw
     # 2026-06-01 00:00 UTC is GPS week 2421, Monday: 86400 s + 18 leap seconds into the week, plus the estimate time
     assert g.time_week == 2421 and abs(g.time_week_ms - (86400 + 18) * 1000 - g.time_usec / 1000) <= 1
     bad = CliRunner().invoke(app, ["mavlink", "--replay", str(mcap), "--gps-start", "yesterday"])
