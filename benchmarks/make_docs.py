@@ -1205,10 +1205,11 @@ def headline(results: Results, link_prefix: str = "docs/benchmarks/") -> str:
                    key=lambda fl: matcher_key(fl.get("matcher") or fl["fix_source"]))
     if cross:
         lite = [cross_epoch_target(fl) for fl in cross if fl.get("matcher") == "litesam"]
-        add("cross_epoch (calibrated epoch model) RMSE_h (max), LiteSAM beside the others",
-            "; ".join(f"{fl.get('matcher') or fl['fix_source']} {fl.num('rmse_h_m'):.2f} m ({fl.num('max_err_h_m'):.1f})"
-                      + ("" if fl["status"] == "completed" else f", {fl['status']}") for fl in cross)
-            + f"; dead reckoning {cross[0].sub('dead_reckoning').num('rmse_h_m'):.1f} m",
+        add("cross_epoch (calibrated epoch model) RMSE_h (max; its dead-reckoning twin), LiteSAM beside the others",
+            "; ".join(f"{fl.get('matcher') or fl['fix_source']} {fl.num('rmse_h_m'):.2f} m ({fl.num('max_err_h_m'):.1f}; "
+                      f"{fl.sub('dead_reckoning').num('rmse_h_m'):.1f})"
+                      + ("" if fl["status"] == "completed" else f", {fl['status']} at {fl.num('duration_s'):.0f} s")
+                      for fl in cross),
             lite[0][0] if lite else DASH, status(all(t[1] for t in lite)) if lite else DASH, "closed_loop.md")
     a = avl_figures(results)
     for m, (bands, ok) in sorted(a["hit"].items()):
