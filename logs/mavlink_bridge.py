@@ -57,6 +57,27 @@ MAV = mavutil.mavlink
 SCHEMES = ("udpout", "udpin", "tcp")
 MESSAGES = ("GPS_INPUT", "ODOMETRY")
 GPS_WEEK_S = 604800.0
+PEER_TIMEOUT_S = 30.0  # how long a udpin bridge waits for its peer to speak first
+
+
+GPS_EPOCH = "1980-01-06T00:00:00+00:00"
+GPS_LEAP_S = 18  # GPS - UTC since 2017-01-01 (no leap second announced since)
+
+
+def gps_seconds(utc: str | None) -> float:
+    """GPS seconds since the GPS epoch of the UTC instant `utc` (ISO 8601; None: now)."""
+    import datetime as dt
+
+    try:
+        when = dt.datetime.now(dt.UTC) if utc is None else dt.datetime.fromisoformat(utc)
+    except ValueError:
+        raise ConfigError(f"--gps-start: expected an ISO 8601 UTC time such as 2026-06-01T10:00:00Z, got {utc!r}") from None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=dt.UTC)
+    seconds = (when - dt.datetime.fromisoformat(GPS_EPOCH)).total_seconds() + GPS_LEAP_S
+    if seconds <= 0:
+        raise ConfigError(f"--gps-start: {utc!r} is before the GPS epoch (1980-01-06)")
+    return seconds
 _QUALITY = {m.EstimatorStatus.HEALTHY: 100, m.EstimatorStatus.DEGRADED: 50, m.EstimatorStatus.FAILED: -1}
 
 
@@ -229,7 +250,7 @@ class MavlinkBridge:
                  messages: tuple[str, ...] = MESSAGES, allow_remote: bool = False, source_system: int = 1,
                  source_component: int = MAV.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, heartbeat_hz: float = 1.0,
                  satellites_visible: int = 12, dop_reference_m: float = 1.0, geoid_undulation_m: float = 0.0,
-                 gps_time_at_t0_s: float | None = None, peer_timeout_s: float = 30.0, send_yaw: bool = True):
+                 gps_time_at_t0_s: float | None = None, peer_timeout_s: float = PEER_TIMEOUT_S, send_yaw: bool = True):
         if not isinstance(frame, LocalFrame):
             raise ConfigError(f"MavlinkBridge.frame: expected a nav.geo.LocalFrame, got {type(frame).__name__}")
         self.url = parse_url(url, allow_remote)

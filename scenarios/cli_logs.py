@@ -103,26 +103,6 @@ def replay(
     raise typer.Exit(code=0 if all(m["status"] == "completed" for _, m in results) else EXIT_ENDED_EARLY)
 
 
-GPS_EPOCH = "1980-01-06T00:00:00+00:00"
-GPS_LEAP_S = 18  # GPS - UTC since 2017-01-01 (no leap second announced since)
-
-
-def gps_seconds(utc: str | None) -> float:
-    """GPS seconds since the GPS epoch of the UTC instant `utc` (ISO 8601; None: now)."""
-    import datetime as dt
-
-    try:
-        when = dt.datetime.now(dt.UTC) if utc is None else dt.datetime.fromisoformat(utc)
-    except ValueError:
-        raise ConfigError(f"--gps-start: expected an ISO 8601 UTC time such as 2026-06-01T10:00:00Z, got {utc!r}") from None
-    if when.tzinfo is None:
-        when = when.replace(tzinfo=dt.UTC)
-    seconds = (when - dt.datetime.fromisoformat(GPS_EPOCH)).total_seconds() + GPS_LEAP_S
-    if seconds <= 0:
-        raise ConfigError(f"--gps-start: {utc!r} is before the GPS epoch (1980-01-06)")
-    return seconds
-
-
 def _write_sweep(flight, overrides: list[str], results: list[tuple[str, dict]], out: Path) -> Path:
     """One row per setting through the sweep's own results writer (CSV, Parquet, summary.md)."""
     from orthonav.scenarios.sweep import Sweep, flatten_metrics, write_results
@@ -161,7 +141,7 @@ def mavlink(
 
     GPS_INPUT is ArduPilot's external-GPS path, ODOMETRY PX4's external-vision path; the
     stream is paced to the wall clock by --speed."""
-    from orthonav.logs.mavlink_bridge import MavlinkBridge
+    from orthonav.logs.mavlink_bridge import PEER_TIMEOUT_S, MavlinkBridge, gps_seconds
 
     if (replay_file is None) == (scenario is None):
         fail(ConfigError("mavlink: give exactly one of --replay FLIGHT.mcap or --scenario SCENARIO"))
@@ -189,7 +169,8 @@ def mavlink(
                             "at most that many are sent", fg=typer.colors.YELLOW, err=True)
         names = tuple(n.strip() for n in messages.split(",") if n.strip())
         if out.startswith("udpin:"):
-            typer.echo(f"listening on {out}: waiting up to 30 s for the autopilot or GCS to send first", err=True)
+            typer.echo(f"listening on {out}: waiting up to {PEER_TIMEOUT_S:g} s for the autopilot or GCS to send first",
+                       err=True)
         with MavlinkBridge(frame, out, rate_hz, allow_remote=allow_remote, messages=names, source_system=sysid,
                            source_component=compid, geoid_undulation_m=geoid, gps_time_at_t0_s=gps_t0,
                            send_yaw=yaw) as bridge:
