@@ -119,6 +119,18 @@ CASES = [
     Case("missing sweep file", ("sweep", "{tmp}/none.toml", "--out", "{tmp}/o"), 2, r"none\.toml"),
     Case("sweep with a bad key", ("sweep", "{sweep}", "--out", "{tmp}/o"), 2, r"vehicle\.wings", lambda t: {
         "sweep": _write(t, "s.toml", 'name = "s"\nscenario = "demo"\nseeds = [0]\nset = ["vehicle.wings=2"]\n')}),
+    Case("sweep file TOML syntax error", ("sweep", "{sweep}", "--out", "{tmp}/o"), 2, r"s\.toml: TOML syntax error",
+         lambda t: {"sweep": _write(t, "s.toml", 'name = "s"\nscenario = \n')}),
+    Case("sweep grid over seeds", ("sweep", "{sweep}", "--out", "{tmp}/o"), 2, r"grid\.seed", lambda t: {
+        "sweep": _write(t, "s.toml", 'name = "s"\nscenario = "demo"\nseeds = [0]\n[grid]\nseed = [1, 2]\n')}),
+    Case("sweep resume without results", ("sweep", "{sweep}", "--out", "{tmp}/o", "--resume"), 2, r"nothing to resume",
+         lambda t: {"sweep": _write(t, "s.toml", 'name = "s"\nscenario = "demo"\nseeds = [0]\n')}),
+    Case("demo negative duration", ("demo", "--out", "{tmp}/o", "--duration", "-5"), 2, r"duration_s"),
+    Case("train-matcher TOML syntax error", ("train-matcher", "--config", "{cfg}"), 2, r"c\.toml", lambda t: {
+        "cfg": _write(t, "c.toml", "[data\n")}),
+    Case("export-matcher not a checkpoint", ("export-matcher", "{ckpt}", "--out", "{tmp}/w.safetensors"), 2, r"x\.pt",
+         lambda t: {"ckpt": _write(t, "x.pt", b"not a torch checkpoint")}),
+    Case("eval-matcher zero pairs", ("eval-matcher", "--matchers", "sift", "--pairs", "0"), 2, r"pairs"),
     Case("train-matcher missing config", ("train-matcher", "--config", "{tmp}/none.toml"), 2, r"none\.toml"),
     Case("train-matcher unknown key", ("train-matcher", "--config", "{cfg}"), 2, r"wings", lambda t: {
         "cfg": _write(t, "c.toml", "[data]\nwings = 2\n")}),
@@ -184,4 +196,4 @@ def test_bad_input_is_a_clear_error(case: Case, tmp_path: Path):
 
 
 def test_the_suite_holds_enough_cases():
-    assert len(CASES) >= 57 and len({c.name for c in CASES}) == len(CASES)
+    assert len(CASES) >= 60 and len({c.name for c in CASES}) == len(CASES)
