@@ -117,20 +117,23 @@ def similarity_inliers(m: Matches, threshold_px: float) -> int:
 def points_back(m: Matches, transform: np.ndarray, shape0: tuple[int, int], scale1=(1.0, 1.0)) -> Matches:
     """Matches of a turned (zoomed) image 0 in the original image 0's pixels, image 1's points
     scaled by `scale1` (points that fell on the turned canvas's padding are dropped)."""
-    keep = inside(m, transform, shape0)
     if len(m) == 0:
         return m
-    inv = np.linalg.inv(transform)
-    k0 = m.kpts0 @ inv[:2, :2].T + inv[:2, 2]
+    k0, keep = _in_image0(m, transform, shape0)
     return Matches(k0[keep], m.kpts1[keep] * np.asarray(scale1, float), m.conf[keep])
 
 
 def inside(m: Matches, transform: np.ndarray, shape0: tuple[int, int]) -> np.ndarray:
     """Which of `m`'s image-0 points map back inside the original image 0 (not the padding)."""
+    return _in_image0(m, transform, shape0)[1]
+
+
+def _in_image0(m: Matches, transform: np.ndarray, shape0: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """`m`'s image-0 points in the original image 0's pixels, and which of them lie inside it."""
     inv = np.linalg.inv(transform)
     k0 = m.kpts0 @ inv[:2, :2].T + inv[:2, 2]
     h, w = shape0
-    return (k0[:, 0] >= 0) & (k0[:, 0] <= w) & (k0[:, 1] >= 0) & (k0[:, 1] <= h)
+    return k0, (k0[:, 0] >= 0) & (k0[:, 0] <= w) & (k0[:, 1] >= 0) & (k0[:, 1] <= h)
 
 
 class RotationSearch(Matcher):
