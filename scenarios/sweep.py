@@ -230,18 +230,19 @@ def run_local(specs: Sequence[RunSpec], workers: int, progress: Progress | None 
     rows = []
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, max_tasks_per_child=1) as pool:
         futures = [pool.submit(run_one, s) for s in specs]
+        taken: set = set()
         try:
             for i, f in enumerate(as_completed(futures), 1):
                 rows.append(f.result())
+                taken.add(f)
                 if progress is not None:
                     progress(i, len(specs))
         except KeyboardInterrupt:
             for f in futures:
                 f.cancel()  # not started: never will; running ones end (a terminal's Ctrl-C reaches them too)
             pool.shutdown(wait=True)
-            seen = {id(r) for r in rows}
-            rows += [r for f in futures if f.done() and not f.cancelled() and f.exception() is None
-                     and id(r := f.result()) not in seen]
+            rows += [f.result() for f in futures
+                     if f not in taken and f.done() and not f.cancelled() and f.exception() is None]
             raise SweepInterrupted(rows) from None
     return rows
 
