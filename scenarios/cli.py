@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from orthonav.nav.errors import OrthonavError
-from orthonav.scenarios import cli_avl, cli_logs, cli_matcher
+from orthonav.scenarios import cli_avl, cli_export, cli_logs, cli_matcher
 from orthonav.scenarios.cli_common import (
     EXIT_ENDED_EARLY,
     EXIT_SIGINT,
@@ -143,12 +143,13 @@ def sweep(
 def _register_commands() -> None:
     """The commands of scenarios.cli_matcher (train-, export-, eval-matcher), cli_logs (replay and
     mavlink: recorded flights) and cli_avl (avl-bench: the absolute-visual-localization
-    benchmark), after run, demo and sweep (the order `--help` lists them in)."""
+    benchmark) and cli_export (export tum), after run, demo and sweep (the order `--help` lists them in)."""
     for name in ("train_matcher", "export_matcher", "eval_matcher"):
         app.command(name.replace("_", "-"))(getattr(cli_matcher, name))
     app.command()(cli_logs.replay)
     app.command()(cli_logs.mavlink)
     app.command("avl-bench")(cli_avl.avl_bench)
+    app.add_typer(cli_export.export_app, name="export")
 
 
 _register_commands()

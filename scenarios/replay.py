@@ -174,6 +174,7 @@ class _Replay:
         self.heading_track = HeadingTrack()
         self.times: list[float] = []
         self.truth: list[np.ndarray] = []
+        self.truth_attitude: list[np.ndarray] = []
         self.queue: list[tuple[float, int, AbsoluteFix, int]] = []
         self._seq = itertools.count()
         self._step_t = -math.inf
@@ -231,6 +232,7 @@ class _Replay:
             fixes=self.fixes, frames=self.frames, stage_seconds=self.timers, counts=self.counts,
             estimator_log=self.est.log.summary(), dead_reckoning_log=self.dr.log.summary(), world=self.world,
             heading=self.heading_track.arrays(), heading_widenings=restart_counts(self.est),
+            truth_attitude=np.array(self.truth_attitude).reshape(-1, 4), estimate_attitude=self.main_track.attitudes(),
         )
 
     # -- what the live loop does per message -------------------------------------------------------
@@ -334,6 +336,7 @@ class _Replay:
         est, dr = self.est.estimate(truth.t), self.dr.estimate(truth.t)
         self.times.append(truth.t)
         self.truth.append(truth.position_ned)
+        self.truth_attitude.append(truth.attitude)
         self.main_track.add(est, self.est.initialized)
         self.heading_track.add(est, self.est, truth, self.world.compass_bias_at(truth.t))
         self.dr_track.add(dr, self.dr.initialized)

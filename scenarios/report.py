@@ -1,4 +1,4 @@
-"""What a run leaves behind: metrics.json, report.md with plots, and flight.rrd.
+"""What a run leaves behind: metrics.json, report.md with plots, estimate.tum/truth.tum and flight.rrd.
 
 Every figure comes from `nav.metrics` (unaligned, in the local NED frame). The headline
 figures are scored over the GPS-denied epochs (or the whole run when nothing is denied), on
@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from orthonav.logs.tum import TumTrajectory, write_tum
 from orthonav.nav.errors import MetricsError
 from orthonav.nav.metrics import chi2_band, denial_growth, error_stats, hit_rate, nees, reconvergence_time
 from orthonav.nav.rotation import wrap_angle
@@ -172,6 +173,7 @@ def compute_metrics(r: RunResult) -> dict:
         "stage_seconds": r.stage_seconds,
         "stage_share": {k: r.stage_seconds.get(k, 0.0) / loop for k in STAGES},
         "heights": "metres above the WGS84 ellipsoid (no geoid model)",
+        **({"tum": tum} if (tum := tum_summary(r)) is not None else {}),
     }
     return out
 
@@ -410,12 +412,46 @@ def write_rerun(r: RunResult, path: Path) -> bool:
     return True
 
 
+def scored_epochs(r: RunResult) -> np.ndarray:
+    """The epochs metrics.json's error figures average over: scored (`scored_mask`) with a finite estimate."""
+    mask, _ = scored_mask(r)
+    return mask & _finite_rows(r.estimate) & _finite_rows(r.estimate_cov)
+
+
+def _tum_epochs(r: RunResult) -> np.ndarray | None:
+    if r.truth_attitude is None or r.estimate_attitude is None:
+        return None
+    return scored_epochs(r) & _finite_rows(r.estimate_attitude)
+
+
+def tum_summary(r: RunResult) -> dict | None:
+    """What metrics.json says of estimate.tum/truth.tum (None for a run without attitudes)."""
+    m = _tum_epochs(r)
+    if m is None:
+        return None
+    return {"estimate": "estimate.tum", "truth": "truth.tum", "epochs": int(m.sum()), "scored_over": scored_mask(r)[1],
+            "frame": "local NED (x north, y east, z down), m; s since scenario start",
+            "rmse_h_m": "evo_ape tum truth.tum estimate.tum --project_to_plane xy"}
+
+
+def write_tum_files(r: RunResult, out: Path) -> bool:
+    """estimate.tum and truth.tum at exactly the epochs `rmse_h_m` is taken over (`scored_epochs`),
+    so evo reproduces it; False for a run without attitudes."""
+    m = _tum_epochs(r)
+    if m is None:
+        return False
+    write_tum(out / "estimate.tum", TumTrajectory(r.t[m], r.estimate[m], r.estimate_attitude[m]))
+    write_tum(out / "truth.tum", TumTrajectory(r.t[m], r.truth[m], r.truth_attitude[m]))
+    return True
+
+
 def write_outputs(r: RunResult, out_dir: str | Path) -> dict:
-    """metrics.json, report.md + PNG plots and (with rerun-sdk) flight.rrd in `out_dir`;
-    returns the metrics."""
+    """metrics.json, report.md + PNG plots, estimate.tum/truth.tum and (with rerun-sdk)
+    flight.rrd in `out_dir`; returns the metrics."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     metrics = compute_metrics(r)
+    tum = write_tum_files(r, out)
     # Whole or not at all (a second Ctrl-C may end the process while the outputs are written).
     tmp = out / ".metrics.json.partial"
     tmp.write_text(json.dumps(metrics, indent=2, allow_nan=False, default=_json_default) + "\n")
@@ -432,7 +468,8 @@ def write_outputs(r: RunResult, out_dir: str | Path) -> dict:
     else:
         plots_note = None
     text = report_markdown(r, metrics, plots)
-    files = ["metrics.json", "flight.mcap" if (out / "flight.mcap").is_file() else None, plots_note]
+    files = ["metrics.json", "flight.mcap" if (out / "flight.mcap").is_file() else None, plots_note,
+             *(("estimate.tum", "truth.tum") if tum else ())]
     text += "\nFiles: " + ", ".join(f"`{f}`" for f in files if f) + "\n"
     (out / "report.md").write_text(text)
     return metrics

@@ -75,15 +75,20 @@ class Track:
     position: list[np.ndarray] = field(default_factory=list)
     cov: list[np.ndarray] = field(default_factory=list)
     status: list[str] = field(default_factory=list)
+    attitude: list[np.ndarray] = field(default_factory=list)  # body->NED (w, x, y, z), for the TUM files
 
     def add(self, est: NavEstimate, initialized: bool) -> None:
         ok = initialized and est.status != EstimatorStatus.FAILED
         self.position.append(est.position_ned if ok else np.full(3, np.nan))
         self.cov.append(est.covariance[:3, :3] if ok else np.full((3, 3), np.nan))
         self.status.append(est.status.value if initialized else "uninitialized")
+        self.attitude.append(est.attitude if ok else np.full(4, np.nan))
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array(self.position).reshape(-1, 3), np.array(self.cov).reshape(-1, 3, 3)
+
+    def attitudes(self) -> np.ndarray:
+        return np.array(self.attitude).reshape(-1, 4)
 
 
 @dataclass
@@ -179,6 +184,8 @@ class RunResult:
     heading: dict[str, np.ndarray] = field(default_factory=dict)  # HeadingTrack.arrays() at the times `t`
     heading_widenings: dict[str, int] = field(default_factory=dict)  # the estimator's restarts by kind
     warnings: list[str] = field(default_factory=list)  # what the run lacked (a replay's missing channels)
+    truth_attitude: np.ndarray | None = None     # (n, 4) body->NED at the times `t` (the TUM files)
+    estimate_attitude: np.ndarray | None = None  # (n, 4), NaN where `estimate` is
 
     @property
     def realtime_factor(self) -> float:
@@ -248,6 +255,7 @@ class _Loop:
         self.thumbnails: list[tuple[float, np.ndarray]] = []
         self.times: list[float] = []
         self.truth: list[np.ndarray] = []
+        self.truth_attitude: list[np.ndarray] = []
         self.main_track, self.dr_track = Track(), Track()
         self.heading_track = HeadingTrack()
         self.recorder: Recorder | None = None
@@ -311,7 +319,8 @@ class _Loop:
             fixes=self.fixes, frames=self.frames, stage_seconds={k: self.timers[k] for k in STAGES},
             counts=dict(self.counts), estimator_log=self.est.log.summary(), dead_reckoning_log=self.dr.log.summary(),
             world=self.world, out_dir=self.out, thumbnails=self.thumbnails, heading=self.heading_track.arrays(),
-            heading_widenings=restart_counts(self.est),
+            heading_widenings=restart_counts(self.est), truth_attitude=np.array(self.truth_attitude).reshape(-1, 4),
+            estimate_attitude=self.main_track.attitudes(),
         )
 
     def _step(self) -> None:
@@ -411,6 +420,7 @@ class _Loop:
         self.timers["dead_reckoning"] += c - b
         self.times.append(truth.t)
         self.truth.append(truth.position_ned)
+        self.truth_attitude.append(truth.attitude)
         self.main_track.add(est, self.est.initialized)
         self.dr_track.add(dr, self.dr.initialized)
         self.heading_track.add(est, self.est, truth, self.world.compass_bias_at(truth.t))
