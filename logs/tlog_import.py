@@ -1,4 +1,5 @@
-"""Import recorded ArduPilot flights (.tlog telemetry, .bin DataFlash) as nav messages.
+"""Import recorded autopilot flights (ArduPilot .tlog telemetry and .bin DataFlash, PX4 .ulg ULog)
+as nav messages.
 
 The point is replay: run our estimator on a real flight's IMU, with the flight's GPS cut out in
 chosen windows (`gps_denied=[(t0, t1), ...]`, seconds from the log start), and score it against
@@ -24,6 +25,11 @@ the GPS that was cut. What becomes what, and the conventions assumed:
   the gps_denied cut (-down) at that fix's time, else 0 at the first sample.
 * Heading (`HeadingSample`): ``ATTITUDE.yaw`` / ``ATT.Yaw`` - the autopilot's EKF yaw (true
   north), not a raw compass; sigma `heading_sigma_rad`.
+* PX4 ULog (read with pyulog): IMU ``sensor_combined`` (m/s², rad/s, body FRD, specific force:
+  PX4's conventions are ours), GPS ``vehicle_gps_position`` / ``sensor_gps`` (ellipsoid height
+  when logged, eph/epv/s_variance_m_s as sigmas, NED velocity), baro ``vehicle_air_data``
+  pressure (else ``sensor_baro``), heading from ``vehicle_attitude.q`` (the EKF's). Instance 0
+  of each topic (sensor_combined has one).
 
 Time: the autopilot's boot clock (time_boot_ms / time_usec / TimeUS), shifted so the first
 imported sample is t = 0; messages without one (VFR_HUD, UNIX-stamped times) are placed via
@@ -63,6 +69,11 @@ _SCALED_IMU_BY_INSTANCE = {0: "SCALED_IMU", 1: "SCALED_IMU2", 2: "SCALED_IMU3"}
 _TLOG_WANTED = {"HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "GPS_RAW_INT",
                 "GLOBAL_POSITION_INT", "SCALED_PRESSURE", "VFR_HUD", "ATTITUDE"}
 _BIN_WANTED = ["IMU", "GPS", "GPA", "BARO", "ATT"]
+ULOG_IMU = ("sensor_combined",)
+ULOG_GPS = ("vehicle_gps_position", "sensor_gps")
+ULOG_BARO = ("vehicle_air_data", "sensor_baro")
+ULOG_HEADING = ("vehicle_attitude",)
+_ULOG_MAGIC = b"ULog\x01\x12\x35"
 _UNIX_US = 1e15  # a time_usec above this (year 2001+) is UNIX time, not boot time
 
 
@@ -140,7 +151,7 @@ def _windows(gps_denied) -> list[tuple[float, float]]:
 def import_log(path: str | Path, *, frame: LocalFrame | None = None, gps_denied=(), imu_instance: int = 0,
                gps_sigma: tuple[float, float, float] = (2.5, 5.0, 0.5), vd_unknown_sigma: float = 10.0,
                baro_sigma_m: float = 0.5, heading_sigma_rad: float = 0.05, recover: bool = False) -> ImportedLog:
-    """Read a `.tlog` or `.bin` log into nav messages (see the module doc for the mapping).
+    """Read a `.tlog`, `.bin` or `.ulg` log into nav messages (see the module doc for the mapping).
 
     A log that is not what its suffix says, is empty, truncated or corrupt raises LogError
     naming the file and byte offset; `recover=True` keeps the readable prefix instead."""
@@ -165,8 +176,11 @@ def import_log(path: str | Path, *, frame: LocalFrame | None = None, gps_denied=
         kind, (raw, problem) = "tlog", _read_tlog(p, p.read_bytes(), imu_instance, sigmas)
     elif suffix == ".bin":
         kind, (raw, problem) = "dataflash", _read_dataflash(p, imu_instance, sigmas)
+    elif suffix == ".ulg":
+        kind, (raw, problem) = "ulog", _read_ulog(p, sigmas)
     else:
-        raise LogError(f"{p}: unknown log type {suffix!r}; expected .tlog (MAVLink telemetry) or .bin (DataFlash)")
+        raise LogError(f"{p}: unknown log type {suffix!r}; expected .tlog (MAVLink telemetry), .bin (DataFlash) "
+                       "or .ulg (PX4 ULog)")
     n_read = sum(raw.counts.values())
     if problem is not None and not recover:
         raise LogError(f"{p}: {problem}; {n_read} messages before it are readable with recover=True")
@@ -344,6 +358,67 @@ def _dataflash_tail_problem(reader, size: int) -> str | None:
     return None
 
 
+# --------------------------------------------------------------------------- .ulg
+def _read_ulog(path: Path, sigmas: tuple) -> tuple[_Raw, str | None]:
+    with open(path, "rb") as f:
+        head = f.read(len(_ULOG_MAGIC))
+    if head != _ULOG_MAGIC:
+        raise LogError(f"{path}: not a PX4 ULog: it must start with 'ULog' 01 12 35, starts with {head.hex(' ')}")
+    from pyulog import ULog
+
+    topics = [*ULOG_IMU, *ULOG_GPS, *ULOG_BARO, *ULOG_HEADING]
+    chatter = io.StringIO()
+    with contextlib.redirect_stderr(chatter), contextlib.redirect_stdout(chatter):
+        try:
+            ulog = ULog(str(path), topics)
+        except Exception as exc:  # pyulog raises assorted types on damaged files
+            raise LogError(f"{path}: ULog does not parse: {type(exc).__name__}: {exc}") from exc
+    raw = _Raw()
+    if chatter.getvalue().strip():
+        raw.notes["ulog_reader"] = " | ".join(chatter.getvalue().strip().splitlines()[:5])
+    for d in ulog.data_list:
+        raw.counts[d.name] = raw.counts.get(d.name, 0) + len(d.data["timestamp"])
+        if d.multi_id == 0:
+            _ulog_topic(raw, d.name, d.data, sigmas)
+    problem = "corrupt data inside the file (pyulog skipped it)" if ulog.file_corruption else None
+    return raw, problem
+
+
+def _ulog_topic(raw: _Raw, name: str, d: dict, sigmas: tuple) -> None:
+    t = d["timestamp"] * 1e-6
+    if name == "sensor_combined":
+        acc = np.stack([d[f"accelerometer_m_s2[{i}]"] for i in range(3)], 1).astype(float)
+        gyro = np.stack([d[f"gyro_rad[{i}]"] for i in range(3)], 1).astype(float)
+        raw.imu[name] = [(float(ti), a, w) for ti, a, w in zip(t, acc, gyro)]
+    elif name in ULOG_GPS:
+        new = "latitude_deg" in d  # PX4 >= 1.14 names
+        lat = d["latitude_deg"] if new else d["lat"] * 1e-7
+        lon = d["longitude_deg"] if new else d["lon"] * 1e-7
+        ell = d.get("altitude_ellipsoid_m" if new else "alt_ellipsoid")
+        msl = d["altitude_msl_m"] if new else d["alt"] * 1e-3
+        h = ell * (1.0 if new else 1e-3) if ell is not None and np.any(ell) else msl
+        raw.notes.setdefault("gps_height", "ellipsoid" if h is not msl else "MSL (no geoid model)")
+        for i, ti in enumerate(t):
+            if d["fix_type"][i] < 3:
+                raw.skip(f"{name} without a 3D fix")
+                continue
+            s_acc = float(d.get("s_variance_m_s", np.zeros(len(t)))[i]) or sigmas[2]
+            raw.gps.setdefault(name, []).append(_Gps(
+                float(ti), float(lat[i]), float(lon[i]), float(h[i]),
+                (float(d["vel_n_m_s"][i]), float(d["vel_e_m_s"][i]), float(d["vel_d_m_s"][i])),
+                (float(d["eph"][i]) or sigmas[0], float(d["epv"][i]) or sigmas[1], s_acc, s_acc)))
+    elif name in ULOG_BARO:
+        pressure = d["baro_pressure_pa"] if name == "vehicle_air_data" else d["pressure"]
+        ok = pressure > 0
+        if (~ok).any():
+            raw.skipped[f"{name} with pressure <= 0"] = int((~ok).sum())
+        raw.baro[name] = [(float(ti), float(a)) for ti, a in zip(t[ok], pressure_altitude(pressure[ok]))]
+    elif name == "vehicle_attitude":
+        w, x, y, z = (d[f"q[{i}]"].astype(float) for i in range(4))
+        yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        raw.heading[name] = [(float(ti), float(v)) for ti, v in zip(t, yaw)]
+
+
 # --------------------------------------------------------------------------- build
 def _pick(streams: dict[str, list], order: tuple[str, ...], what: str, notes: dict) -> list:
     for name in order:
@@ -356,7 +431,8 @@ def _pick(streams: dict[str, list], order: tuple[str, ...], what: str, notes: di
 def _build(path: Path, kind: str, raw: _Raw, frame: LocalFrame | None, windows: list, baro_sigma: float,
            heading_sigma: float, problem: str | None) -> ImportedLog:
     order = {"tlog": (TLOG_IMU, TLOG_GPS, TLOG_BARO, ("ATTITUDE",)),
-             "dataflash": (("IMU",), ("GPS",), ("BARO",), ("ATT",))}[kind]
+             "dataflash": (("IMU",), ("GPS",), ("BARO",), ("ATT",)),
+             "ulog": (ULOG_IMU, ULOG_GPS, ULOG_BARO, ULOG_HEADING)}[kind]
     notes = dict(raw.notes)
     imu = sorted(_pick(raw.imu, order[0], "imu", notes), key=lambda r: r[0])
     gps = sorted(_pick(raw.gps, order[1], "gps", notes), key=lambda r: r.t)

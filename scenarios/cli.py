@@ -147,6 +147,7 @@ def _register_commands() -> None:
     for name in ("train_matcher", "export_matcher", "eval_matcher"):
         app.command(name.replace("_", "-"))(getattr(cli_matcher, name))
     app.command()(cli_logs.replay)
+    app.command("import-log")(cli_logs.import_log)
     app.command()(cli_logs.mavlink)
     app.command("avl-bench")(cli_avl.avl_bench)
     app.add_typer(cli_export.export_app, name="export")

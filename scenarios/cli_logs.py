@@ -15,10 +15,18 @@ from pathlib import Path
 import typer
 
 from orthonav.nav.errors import ConfigError, OrthonavError
-from orthonav.scenarios.cli_common import EXIT_ENDED_EARLY, exit_code, fail, print_summary
+from orthonav.scenarios.cli_common import (
+    EXIT_ENDED_EARLY,
+    exit_code,
+    fail,
+    print_summary,
+    second_interrupt_aborts,
+    terminate_as_interrupt,
+)
+from orthonav.scenarios.log_replay import is_imported
 
 
-def _load(flight: Path):
+def _load(flight: Path, imported_ok: bool = False):
     """Read a recording for replay; a truncated one warns on stderr and yields its prefix."""
     from orthonav.logs.reader import TruncatedLogWarning
     from orthonav.scenarios.replay import load_recording
@@ -26,7 +34,7 @@ def _load(flight: Path):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", TruncatedLogWarning)
         try:
-            f = load_recording(flight)
+            f = load_recording(flight, imported_ok=imported_ok)
         except OrthonavError as exc:
             fail(exc)
     for w in caught:
@@ -68,12 +76,14 @@ def replay(
     from orthonav.scenarios.replay import replay as run_replay
     from orthonav.scenarios.report import write_outputs
 
-    f = _load(flight)
+    f = _load(flight, imported_ok=True)
     try:
         prepare_output_folder(out, overwrite)  # before the work: a bad --out is not found at the end
     except OrthonavError as exc:
         fail(exc)
     overrides = [*(["estimator.name=" + estimator] if estimator else []), *set_]
+    if is_imported(f):
+        _replay_imported(f, out, overrides, rematch, sweep)
     try:
         configs = parse_sweep(sweep) if sweep else [("", ())]
         if sweep:
@@ -101,6 +111,81 @@ def replay(
         typer.echo(f"{label}: {m['status']}, horizontal RMSE {m['rmse_h_m']}")
     typer.echo(f"summary: {summary}")
     raise typer.Exit(code=0 if all(m["status"] == "completed" for _, m in results) else EXIT_ENDED_EARLY)
+
+
+def parse_window(text: str) -> list[float]:
+    """`START:END` in seconds from the log's first sample (`START:` or `START:end`: to the end)."""
+    start, sep, end = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        window = [float(start), float("inf") if end.strip() in ("", "end") else float(end)]
+    except ValueError:
+        raise ConfigError(f"--gps-denied {text!r}: expected START:END in seconds (START: or START:end for the rest of "
+                          "the log)") from None
+    return window
+
+
+def import_log(
+    log: Path = typer.Argument(..., help="an autopilot log: ArduPilot .tlog or .bin (DataFlash), PX4 .ulg"),
+    out: Path = typer.Option(..., "--out", help="output folder: flight.mcap (replay it with `orthonav replay`)"),
+    gps_denied: list[str] = typer.Option([], "--gps-denied", help="START:END (s from the log start) without GPS in "
+                                                                  "the replay (repeatable; START: = to the end)"),
+    imu: str = typer.Option(None, "--imu", help="IMU noise preset the replay's estimator assumes (default: "
+                                                "consumer-mems; --set imu.* at replay)"),
+    imu_instance: int = typer.Option(0, "--imu-instance", help="which IMU of the log (0, 1, 2)"),
+    recover: bool = typer.Option(False, "--recover", help="keep the readable prefix of a truncated log"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace another import's or run's outputs in --out"),
+) -> None:
+    """Import an autopilot log as a replayable recording (every GPS fix kept; the windows apply at replay)."""
+    from orthonav.logs.tlog_import import import_log as read_log
+    from orthonav.logs.tlog_import import write_mcap
+    from orthonav.scenarios.log_replay import SETTINGS_KEY, LogReplaySettings, ready_windows
+    from orthonav.scenarios.outputs import prepare_output_folder
+
+    try:
+        windows = [parse_window(w) for w in gps_denied]
+        settings = LogReplaySettings.model_validate({"gps_denied": windows, **({"imu": {"preset": imu}} if imu else {})})
+        prepare_output_folder(out, overwrite)
+        imported = read_log(log, imu_instance=imu_instance, recover=recover)
+        meta = {SETTINGS_KEY: {**settings.model_dump(mode="json", exclude={"gps_denied"}),
+                               "gps_denied": ready_windows(settings.gps_denied, imported.messages())}}
+        write_mcap(imported, out / "flight.mcap", metadata=meta)
+    except OrthonavError as exc:
+        fail(exc)
+    except ValueError as exc:  # a settings value pydantic refused
+        fail(ConfigError(f"import-log: {exc}"))
+    st = imported.stats
+    typer.echo(f"{log}: {imported.kind}, {st['imported']['imu']} IMU ({st.get('imu_rate_hz', 0):.0f} Hz), "
+               f"{st['imported']['gps']} GPS, {st['imported']['baro']} baro, {st['imported']['heading']} heading")
+    for key, note in imported.notes.items():
+        typer.echo(f"  {key}: {note}")
+    if imported.truncated:
+        typer.secho(f"warning: {imported.problem}; its readable prefix was imported", fg=typer.colors.YELLOW, err=True)
+    typer.echo(f"wrote {out / 'flight.mcap'}; replay: orthonav replay {out / 'flight.mcap'} --out {out / 'replay'}")
+
+
+def _replay_imported(flight, out: Path, overrides: list[str], rematch: bool, sweep: list[str]) -> None:
+    """`replay` of a log written by `import-log`: the estimator on the autopilot's sensors, scored
+    against the log's GPS inside the denied windows (scenarios.log_replay)."""
+    from orthonav.scenarios.log_replay import replay_log, replay_settings, write_log_outputs
+
+    if rematch or sweep:
+        fail(ConfigError(f"{flight.path}: an imported log has no camera frames to re-match and is replayed once per "
+                         "call: --rematch and --sweep are for recorded runs"))
+    try:
+        settings = replay_settings(flight, overrides)
+        with terminate_as_interrupt():
+            result = replay_log(flight, settings)
+        with second_interrupt_aborts():
+            metrics = write_log_outputs(result, out)
+    except OrthonavError as exc:
+        fail(exc)
+    windows = ", ".join(f"{a:g}-{b:g} s" for a, b in result.denial) or "none"
+    typer.echo(f"{metrics['status']}: {metrics['kind']} log, {metrics['duration_s']:.1f} s, GPS denied {windows}; "
+               f"horizontal RMSE {metrics['rmse_h_m'] if metrics['rmse_h_m'] is None else round(metrics['rmse_h_m'], 3)} m "
+               f"over {metrics['n_epochs']} GPS epochs -> {out / 'report.md'}")
+    raise typer.Exit(code=exit_code(metrics))
 
 
 def _write_sweep(flight, overrides: list[str], results: list[tuple[str, dict]], out: Path) -> Path:

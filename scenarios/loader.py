@@ -21,6 +21,7 @@ from orthonav.nav.errors import ConfigError
 from orthonav.nav.maps import shipped_maps
 from orthonav.scenarios.schema import Scenario
 
+ModelT = typing.TypeVar("ModelT", bound=BaseModel)
 LIBRARY = Path(__file__).resolve().parent  # the shipped scenario library (scenarios/*.toml)
 
 
@@ -62,14 +63,20 @@ def load_scenario(name_or_path: str | Path, overrides: Sequence[str] = ()) -> Sc
 def scenario_from_dict(data: dict, *, source: str = "<scenario>", base_dir: str | Path | None = None,
                        overrides: Sequence[str] = ()) -> Scenario:
     """Validate scenario data (a parsed TOML document, or `Scenario.as_run()` from a recording)."""
+    scenario = validate_tables(Scenario, data, source=source, overrides=overrides)
+    return _resolve_paths(scenario, Path(base_dir) if base_dir is not None else Path.cwd(), source)
+
+
+def validate_tables(model: type[ModelT], data: dict, *, source: str, overrides: Sequence[str] = ()) -> ModelT:
+    """`data` with `overrides` applied, validated as `model` (a scenario, or another settings
+    table such as a log replay's); ScenarioError naming `source` and each bad key."""
     if not isinstance(data, dict):
-        raise ScenarioError(source, [f"expected a table of scenario sections, got {type(data).__name__}"])
+        raise ScenarioError(source, [f"expected a table of {model.__name__} sections, got {type(data).__name__}"])
     data, origin = apply_overrides(data, overrides, source)
     try:
-        scenario = Scenario.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as exc:
         raise ScenarioError(source, [_describe(e, origin) for e in exc.errors()]) from None
-    return _resolve_paths(scenario, Path(base_dir) if base_dir is not None else Path.cwd(), source)
 
 
 # -- overrides --------------------------------------------------------------------------------------

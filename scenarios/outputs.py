@@ -12,7 +12,8 @@ from orthonav.nav.errors import ConfigError
 
 # Everything `orthonav run` writes (scenarios.report.write_outputs and the recorder); a replay
 # writes the same minus the recordings.
-RUN_OUTPUTS = ("metrics.json", "report.md", "error.png", "track.png", "nees.png", "flight.mcap", "flight.rrd")
+RUN_OUTPUTS = ("metrics.json", "report.md", "error.png", "track.png", "nees.png", "estimate.tum", "truth.tum",
+               "flight.mcap", "flight.rrd")
 
 
 def previous_outputs(out: Path) -> list[str]:

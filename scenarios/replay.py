@@ -51,6 +51,7 @@ from orthonav.nav.errors import ConfigError, LogError
 from orthonav.nav.messages import AbsoluteFix, BaroSample, CameraFrame, GpsFix, HeadingSample, ImuSample, TruthState
 from orthonav.scenarios.fix_source import localize_trigger
 from orthonav.scenarios.loader import parse_override, scenario_from_dict
+from orthonav.scenarios.log_replay import is_imported
 from orthonav.scenarios.runner import (
     STAGES,
     FixRecord,
@@ -74,13 +75,20 @@ _MEASUREMENTS = (ImuSample, GpsFix, BaroSample, HeadingSample)
 Progress = Callable[[float, float], None]
 
 
-def load_recording(path: str | Path) -> Flight:
+def load_recording(path: str | Path, *, imported_ok: bool = False) -> Flight:
     """Read a recording for replay; a truncated one yields its readable prefix with a
-    `TruncatedLogWarning` (a missing, empty or non-orthonav file raises LogError)."""
+    `TruncatedLogWarning` (a missing, empty or non-orthonav file raises LogError). A log
+    written by `orthonav import-log` is returned as it is with `imported_ok` (it replays
+    through scenarios.log_replay), else refused."""
     flight = read_flight(path, recover=True)
+    if is_imported(flight):
+        if imported_ok:
+            return flight
+        raise LogError(f"{flight.path}: an imported autopilot log, not a recorded run: `orthonav replay` replays it, "
+                       "but this needs a run recorded by `orthonav run` (its scenario and truth)")
     if "scenario" not in flight.run:
         raise LogError(f"{flight.path}: the recording holds no scenario (metadata 'run'.scenario); "
-                       "only runs recorded by `orthonav run` can be replayed")
+                       "only runs recorded by `orthonav run` and logs imported by `orthonav import-log` can be replayed")
     if not flight.truth:
         raise LogError(f"{flight.path}: the recording holds no truth samples to score a replay against")
     return flight

@@ -40,7 +40,7 @@ BIAS_SETTLE_S = 60.0  # the compass bias is judged this long after the denial st
 TIMING_KEYS = ("realtime_factor", "wall_s", "setup_s", "stage_seconds", "stage_share", "matcher_ms_median")
 
 
-def _in_windows(t: np.ndarray, windows: list[tuple[float, float]]) -> np.ndarray:
+def in_windows(t: np.ndarray, windows: list[tuple[float, float]]) -> np.ndarray:
     inside = np.zeros(len(t), bool)
     for t0, t1 in windows:
         inside |= (t >= t0) & (t < t1)
@@ -51,7 +51,7 @@ def _finite_rows(a: np.ndarray) -> np.ndarray:
     return np.all(np.isfinite(a.reshape(len(a), -1)), axis=1)
 
 
-def _errors(est: np.ndarray, cov: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> dict:
+def error_figures(est: np.ndarray, cov: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> dict:
     """The error figures of one estimate over `mask` (None when there is nothing to score)."""
     keys = ("rmse_h_m", "rmse_3d_m", "cep50_m", "cep95_m", "max_err_h_m", "final_err_h_m")
     nees_keys = {"nees_pos_mean": slice(0, 3), "nees_h_mean": slice(0, 2), "nees_v_mean": slice(2, 3)}
@@ -119,7 +119,7 @@ def heading_figures(r: RunResult, mask: np.ndarray) -> dict:
 
 def scored_mask(r: RunResult) -> tuple[np.ndarray, str]:
     if r.denial:
-        return _in_windows(r.t, r.denial), "gps_denied"
+        return in_windows(r.t, r.denial), "gps_denied"
     return np.ones(len(r.t), bool), "whole_run"
 
 
@@ -127,18 +127,18 @@ def compute_metrics(r: RunResult) -> dict:
     """metrics.json (see the module docstring for what each figure covers)."""
     s = r.scenario
     mask, scored = scored_mask(r)
-    main = _errors(r.estimate, r.estimate_cov, r.truth, mask)
+    main = error_figures(r.estimate, r.estimate_cov, r.truth, mask)
     converged = converged_at(r)
-    dr = _errors(r.dead_reckoning, r.dead_reckoning_cov, r.truth, mask)
+    dr = error_figures(r.dead_reckoning, r.dead_reckoning_cov, r.truth, mask)
     dr["growth_rate_mps"] = None  # least-squares slope of the error over the first denial window
-    first = _in_windows(r.t, r.denial[:1]) & _finite_rows(r.dead_reckoning) if r.denial else np.zeros(0, bool)
+    first = in_windows(r.t, r.denial[:1]) & _finite_rows(r.dead_reckoning) if r.denial else np.zeros(0, bool)
     if first.sum() >= 2:
         dr["growth_rate_mps"] = denial_growth(r.t[first], r.dead_reckoning[first], r.truth[first],
                                               r.denial[0]).growth_rate_mps
 
     frame_t = np.array([f.t for f in r.frames])
-    frames_scored = int(_in_windows(frame_t, r.denial).sum()) if r.denial else len(r.frames)
-    fixes = [f for f in r.fixes if (not r.denial or _in_windows(np.array([f.t]), r.denial)[0])]
+    frames_scored = int(in_windows(frame_t, r.denial).sum()) if r.denial else len(r.frames)
+    fixes = [f for f in r.fixes if (not r.denial or in_windows(np.array([f.t]), r.denial)[0])]
     accepted = [f for f in fixes if f.outcome == "accepted"]
     hits = hit_rate(np.array([f.position for f in fixes]), np.array([f.truth for f in fixes]), HIT_RADIUS_M) if fixes else None
     nis = [f.nis for f in accepted if f.nis is not None]
@@ -153,7 +153,7 @@ def compute_metrics(r: RunResult) -> dict:
         "estimator": s.estimator.name, "autopilot_on_estimate_from_s": r.on_estimate_from,
         **main,
         "converged_at_s": converged, "converged_error_m": CONVERGED_ERROR_M,
-        "rmse_h_after_convergence_m": _errors(r.estimate, r.estimate_cov, r.truth, mask & (r.t >= converged))["rmse_h_m"]
+        "rmse_h_after_convergence_m": error_figures(r.estimate, r.estimate_cov, r.truth, mask & (r.t >= converged))["rmse_h_m"]
         if converged is not None else None,
         "nis_fix_mean": float(np.mean(nis)) if nis else None,
         "frames": frames_scored, "fixes_made": len(fixes), "fixes_accepted": len(accepted),
@@ -207,18 +207,32 @@ def _sigma_h(cov: np.ndarray) -> np.ndarray:
     return out
 
 
+def _error_panel(ax, t: np.ndarray, err: np.ndarray, cov: np.ndarray, windows) -> None:
+    _shade(ax, windows)
+    ax.plot(t, err, color="tab:red", lw=1.2, label="estimate: horizontal error")
+    ax.plot(t, 3 * _sigma_h(cov), color="tab:red", lw=0.8, ls="--", label="estimate: 3σ (largest axis)")
+    ax.set_ylabel("m")
+
+
+def plot_error_series(t: np.ndarray, err: np.ndarray, cov: np.ndarray, windows, title: str, path: Path) -> None:
+    """One panel: a horizontal error against time with the estimate's 3σ, denied windows shaded."""
+    plt = _plt()
+    fig, ax = plt.subplots(1, 1, figsize=(10, 4))
+    _error_panel(ax, t, err, cov, windows)
+    ax.set_title(title)
+    ax.set_xlabel("t (s)")
+    _save(plt, fig, (ax,), path)
+
+
 def plot_errors(r: RunResult, path: Path) -> None:
     plt = _plt()
     err = np.linalg.norm((r.estimate - r.truth)[:, :2], axis=1)
     dr = np.linalg.norm((r.dead_reckoning - r.truth)[:, :2], axis=1)
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
-    _shade(a1, r.denial)
-    a1.plot(r.t, err, color="tab:red", lw=1.2, label="estimate: horizontal error")
-    a1.plot(r.t, 3 * _sigma_h(r.estimate_cov), color="tab:red", lw=0.8, ls="--", label="estimate: 3σ (largest axis)")
+    _error_panel(a1, r.t, err, r.estimate_cov, r.denial)
     rej = [f.t for f in r.fixes if f.outcome.startswith("rejected")]
     if rej:
         a1.plot(rej, np.zeros(len(rej)), "x", color="k", ms=4, label="fix rejected by the estimator")
-    a1.set_ylabel("m")
     a1.set_title(f"{r.scenario.name}: horizontal position error ({r.status})")
     _shade(a2, r.denial)
     a2.semilogy(r.t, np.maximum(err, 1e-3), color="tab:red", lw=1.0, label="estimate (fixes)")
