@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -60,7 +61,7 @@ class Recorder:
 
     def __init__(self, path: str | Path, frame: LocalFrame, metadata: dict | None = None, *,
                  chunk_size: int = 256 * 1024, flush_every_s: float | None = 1.0,
-                 image_format: str = "png", compression: str = "zstd"):
+                 image_format: str = "png", compression: str = "zstd", start_unix_ns: int | None = None):
         if not isinstance(frame, LocalFrame):
             raise ConfigError(f"Recorder.frame: expected a nav.geo.LocalFrame, got {type(frame).__name__}")
         if not isinstance(chunk_size, int) or not 1024 <= chunk_size <= 64 * 2**20:
@@ -73,8 +74,14 @@ class Recorder:
             raise ConfigError(f"Recorder.compression: expected one of {sorted(_COMPRESSION)}, got {compression!r}")
         if metadata is not None and not isinstance(metadata, dict):
             raise ConfigError(f"Recorder.metadata: expected a dict, got {type(metadata).__name__}")
+        if start_unix_ns is not None and not (isinstance(start_unix_ns, int) and start_unix_ns >= 0):
+            raise ConfigError(f"Recorder.start_unix_ns: expected the Unix time of t = 0 in ns (an int >= 0), got {start_unix_ns!r}")
         self.path = Path(path)
         self.frame = frame
+        # Log times are Unix time (t = 0 at this instant), so viewers show dates, not 1970.
+        self.start_ns = s.utc_ns(s.DEFAULT_START_UTC) if start_unix_ns is None else start_unix_ns
+        self._next_tf_t = 0.0
+        self._truth: m.TruthState | None = None  # the last truth sample, for the error display channel
         self.image_format = image_format
         self._flush_ns = None if flush_every_s is None else int(flush_every_s * 1e9)
         try:
@@ -93,7 +100,7 @@ class Recorder:
         self._writer.start(profile="", library=f"orthonav {orthonav_version()}; {LIBRARY_IDENTIFIER}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._last_flush_ns = 0
+        self._last_flush_ns = self.start_ns
         self._last_t = 0.0
         self._image_seq = 0
         self._closed = False
@@ -107,7 +114,8 @@ class Recorder:
         self._writer.add_metadata("orthonav", {
             "format": s.FORMAT_NAME, "format_version": s.FORMAT_VERSION,
             "frame": json.dumps(s.frame_to_dict(frame)),
-            "time": "log_time_ns = round(t * 1e9), t = seconds since the scenario start",
+            "time": "log_time_ns = start_unix_ns + round(t * 1e9), t = seconds since the scenario start",
+            "start_unix_ns": str(self.start_ns),
             "heights": "metres above the WGS84 ellipsoid (no geoid model)",
             "pose_frame": f"{s.POSE_FRAME_ID}: local NED at the frame origin; body FRD; quaternion body->NED",
             "image_format": self.image_format,
@@ -146,7 +154,7 @@ class Recorder:
         """A match-visualisation image (display only; not read back)."""
         self._check_open()
         data = s.encode_image(image, fmt)
-        self._add_protobuf(topic, s.compressed_image(float(t), data, fmt, "overlay"), float(t))
+        self._add_protobuf(topic, s.compressed_image(float(t), data, fmt, "overlay", self.start_ns), float(t))
 
     def add_metadata(self, name: str, data: dict) -> None:
         """An MCAP metadata record; values are stored as JSON text (read back by the reader)."""
@@ -204,7 +212,7 @@ class Recorder:
         return channel
 
     def _add(self, channel: int, topic: str, t: float, data: bytes, sequence: int = 0) -> None:
-        ns = s.log_time_ns(t, f"{topic} message time")
+        ns = s.log_time_ns(t, f"{topic} message time", self.start_ns)
         self._writer.add_message(channel_id=channel, log_time=ns, data=data, publish_time=ns, sequence=sequence)
         self.counts[topic] = self.counts.get(topic, 0) + 1
         self._last_t = max(self._last_t, t)
@@ -239,35 +247,62 @@ class Recorder:
     def _write_gps(self, msg: m.GpsFix) -> None:
         self._write_lossless(msg)
         self._add_protobuf(s.TOPIC_GPS_FIX, s.location_fix(msg.t, self._geodetic(msg.position_ned), msg.cov_position,
-                                                           "gps", "gps", velocity_ned=msg.velocity_ned), msg.t)
+                                                           "gps", "gps", velocity_ned=msg.velocity_ned,
+                                                           start_ns=self.start_ns), msg.t)
 
     def _write_fix(self, msg: m.AbsoluteFix) -> None:
         # Logged when the estimator could first use it (arrival); stamped with the capture time.
         self._write_lossless(msg, msg.t_arrival)
         self._add_protobuf(s.fix_topic(msg.source), s.location_fix(msg.t, self._geodetic(msg.position_ned),
-                                                                   msg.cov_position, "fix", msg.source), msg.t_arrival)
+                                                                   msg.cov_position, "fix", msg.source,
+                                                                   start_ns=self.start_ns), msg.t_arrival)
 
     def _write_estimate(self, msg: m.NavEstimate) -> None:
         self._write_lossless(msg)
         fix = s.location_fix(msg.t, self._geodetic(msg.position_ned), msg.cov_position, "estimate", "estimate",
-                             velocity_ned=msg.velocity_ned, yaw_rad=s.yaw_of(msg.attitude))
+                             velocity_ned=msg.velocity_ned, yaw_rad=s.yaw_of(msg.attitude), start_ns=self.start_ns)
         self._add_protobuf(s.TOPIC_ESTIMATE_FIX, fix, msg.t)
-        self._add_protobuf(s.TOPIC_ESTIMATE_POSE, s.pose_in_frame(msg.t, msg.position_ned, msg.attitude), msg.t)
+        self._write_pose(s.TOPIC_ESTIMATE_POSE, msg.t, msg.position_ned, msg.attitude)
+        if self._truth is not None and self._truth.t == msg.t:
+            self._write_error(msg, self._truth)
 
     def _write_truth(self, msg: m.TruthState) -> None:
         self._write_lossless(msg)
         geo = np.array([msg.lat_deg, msg.lon_deg, msg.height_m])
         fix = s.location_fix(msg.t, geo, np.zeros((3, 3)), "truth", "truth", velocity_ned=msg.velocity_ned,
-                             yaw_rad=s.yaw_of(msg.attitude))
+                             yaw_rad=s.yaw_of(msg.attitude), start_ns=self.start_ns)
         self._add_protobuf(s.TOPIC_TRUTH_FIX, fix, msg.t)
-        self._add_protobuf(s.TOPIC_TRUTH_POSE, s.pose_in_frame(msg.t, msg.position_ned, msg.attitude), msg.t)
+        self._write_pose(s.TOPIC_TRUTH_POSE, msg.t, msg.position_ned, msg.attitude)
+        self._truth = msg
+
+    def _write_error(self, est: m.NavEstimate, truth: m.TruthState) -> None:
+        """The error a run is scored on, as a plottable channel (Foxglove's Plot panel cannot
+        subtract two topics)."""
+        d = est.position_ned - truth.position_ned
+        cov = est.covariance[:2, :2]
+        sigma = math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0)) if np.isfinite(cov).all() else math.nan
+        record = {"t": est.t, "horizontal_m": math.hypot(d[0], d[1]), "vertical_m": float(d[2])}
+        if math.isfinite(sigma):
+            record["sigma3_h_m"] = 3.0 * sigma
+        channel = self._channel(s.TOPIC_ERROR, s.ERROR_SCHEMA["title"], SchemaEncoding.JSONSchema,
+                                json.dumps(s.ERROR_SCHEMA).encode(), MessageEncoding.JSON)
+        self._add(channel, s.TOPIC_ERROR, est.t, s.dumps(record, s.TOPIC_ERROR))
+
+    def _write_pose(self, topic: str, t: float, position_ned: np.ndarray, attitude: np.ndarray) -> None:
+        """A PoseInFrame in "ned", after the /tf that places "ned" in "map" (sent once a second of
+        log time, so a viewer that opens the file in the middle still finds one nearby)."""
+        if t >= self._next_tf_t:
+            self._add_protobuf(s.TOPIC_TF, s.map_to_ned(t, self.start_ns), t)
+            self._next_tf_t = math.floor(t) + 1.0
+        self._add_protobuf(topic, s.pose_in_frame(t, position_ned, attitude, self.start_ns), t)
 
     def _write_camera(self, msg: m.CameraFrame) -> None:
         # Pixels go once, into the displayable image; the side record pairs with it by sequence.
         seq = self._image_seq
         self._image_seq += 1
         data = s.encode_image(msg.image, self.image_format)
-        self._add_protobuf(s.TOPIC_CAMERA, s.compressed_image(msg.t, data, self.image_format), msg.t, sequence=seq)
+        self._add_protobuf(s.TOPIC_CAMERA, s.compressed_image(msg.t, data, self.image_format, start_ns=self.start_ns), msg.t,
+                           sequence=seq)
         record = s.to_record(msg)
         record.update(image_sequence=seq, image_format=self.image_format, shape=list(msg.image.shape),
                       valid_png=s.encode_mask(msg.valid))

@@ -13,15 +13,19 @@ Two kinds of channel, for two readers:
   `foxglove.PoseInFrame`, `foxglove.CompressedImage`), for Foxglove and rerun. They are derived
   views and are never read back.
 
-Time: MCAP log time = ``round(t * 1e9)`` ns, with t the message time in seconds since the
-scenario start (no epoch offset, so the file's clock *is* the scenario clock; rerun's
-``mcap convert --timeline-type duration`` shows it as such).
+Time: MCAP log time = ``start_ns + round(t * 1e9)`` ns, with t the message time in seconds since
+the scenario start and ``start_ns`` the scenario's start as Unix time (a fixed, configurable date,
+`record.start_utc`, so runs stay deterministic; Foxglove and rerun show real dates, not 1970).
+The metadata ``orthonav.start_unix_ns`` holds it; the lossless channels carry t itself. A
+``foxglove.FrameTransform`` on ``/tf`` places the ``ned`` frame of the poses in an ENU ``map``
+frame, so PoseInFrame shows in Foxglove's 3D panel.
 """
 
 from __future__ import annotations
 
 import base64
 import dataclasses
+import datetime
 import enum
 import json
 import math
@@ -34,6 +38,7 @@ import cv2
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
@@ -76,6 +81,16 @@ TOPIC_CAMERA = "/camera/image"
 TOPIC_OVERLAY = "/matcher/overlay"
 TOPIC_REJECTIONS, TOPIC_STATUS, TOPIC_EVENTS = "/fix/rejections", "/estimator/status", "/events"
 POSE_FRAME_ID = "ned"  # the scenario's local NED frame (origin in the file metadata)
+MAP_FRAME_ID = "map"  # ENU at the same origin, the parent of "ned" on /tf
+TOPIC_TF = "/tf"
+TOPIC_ERROR = "/estimate/error"  # display only: the estimate against the truth at each recorded epoch
+DISPLAY_PREFIX = "orthonav_display."  # schemas of derived JSON channels (never read back)
+ERROR_SCHEMA = {
+    "title": DISPLAY_PREFIX + "EstimateError", "type": "object",
+    "description": "The estimate's error against the truth (m) and its 3-sigma (largest horizontal axis)",
+    "properties": {"t": {"type": "number"}, "horizontal_m": {"type": "number"}, "vertical_m": {"type": "number"},
+                   "sigma3_h_m": {"type": "number"}},
+}
 
 # RGBA per display topic; rerun's verifier rejects LocationFix without a color.
 COLORS = {
@@ -149,15 +164,30 @@ def record_name(cls: type) -> str:
 
 
 # --------------------------------------------------------------------------- time
-def log_time_ns(t: float, what: str = "t") -> int:
-    """MCAP log time of a message at scenario time `t` (s): round(t * 1e9) ns; t must be >= 0."""
+DEFAULT_START_UTC = "2026-06-21T09:00:00Z"  # what t = 0 is when a run does not say
+
+
+def utc_ns(text: str, what: str = "start_utc") -> int:
+    """Unix time (ns) of an ISO 8601 date-time with a time zone ("2026-06-21T09:00:00Z")."""
+    try:
+        when = datetime.datetime.fromisoformat(str(text).replace("Z", "+00:00"))
+    except ValueError:
+        raise LogError(f"{what}: expected an ISO 8601 date-time like {DEFAULT_START_UTC!r}, got {text!r}") from None
+    if when.tzinfo is None:
+        raise LogError(f"{what}: {text!r} has no time zone; add Z (UTC) or an offset such as +02:00")
+    delta = when - datetime.datetime(1970, 1, 1, tzinfo=datetime.UTC)
+    return (delta.days * 86400 + delta.seconds) * 1_000_000_000 + delta.microseconds * 1000
+
+
+def log_time_ns(t: float, what: str = "t", start_ns: int = 0) -> int:
+    """MCAP log time of a message at scenario time `t` (s): start_ns + round(t * 1e9); t must be >= 0."""
     if not math.isfinite(t) or t < 0:
         raise LogError(f"{what}: log time must be a finite time >= 0 s since the scenario start, got {t}")
-    return int(round(t * 1e9))
+    return start_ns + int(round(t * 1e9))
 
 
-def timestamp(t: float) -> Timestamp:
-    ns = int(round(t * 1e9))
+def timestamp(t: float, start_ns: int = 0) -> Timestamp:
+    ns = start_ns + int(round(t * 1e9))
     return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
 
 
@@ -304,11 +334,11 @@ def _color(kind: str) -> Color:
 
 
 def location_fix(t: float, lat_lon_h: np.ndarray, cov_ned: np.ndarray, kind: str, frame_id: str,
-                 velocity_ned: np.ndarray | None = None, yaw_rad: float | None = None) -> LocationFix:
+                 velocity_ned: np.ndarray | None = None, yaw_rad: float | None = None, start_ns: int = 0) -> LocationFix:
     """LocationFix (altitude = height above the WGS84 ellipsoid, no geoid; covariance ENU,
     expressed in the local frame's axes, which differ from the tangent plane at the fix by
     the frame-to-fix angle, < 0.01 deg per km)."""
-    msg = LocationFix(timestamp=timestamp(t), frame_id=frame_id, latitude=float(lat_lon_h[0]),
+    msg = LocationFix(timestamp=timestamp(t, start_ns), frame_id=frame_id, latitude=float(lat_lon_h[0]),
                       longitude=float(lat_lon_h[1]), altitude=float(lat_lon_h[2]),
                       position_covariance=ned_to_enu_cov(cov_ned).ravel().tolist(),
                       position_covariance_type=LocationFix.PositionCovarianceType.KNOWN, color=_color(kind))
@@ -324,16 +354,24 @@ def yaw_of(quat: np.ndarray) -> float:
     return float(euler_from_quat(quat)[2])
 
 
-def pose_in_frame(t: float, position_ned: np.ndarray, attitude: np.ndarray) -> PoseInFrame:
+def pose_in_frame(t: float, position_ned: np.ndarray, attitude: np.ndarray, start_ns: int = 0) -> PoseInFrame:
     """Pose of the body (FRD) in the local NED frame; quaternion body->NED."""
     p, q = np.asarray(position_ned, np.float64), np.asarray(attitude, np.float64)
     pose = Pose(position=Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
                 orientation=Quaternion(x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])))
-    return PoseInFrame(timestamp=timestamp(t), frame_id=POSE_FRAME_ID, pose=pose)
+    return PoseInFrame(timestamp=timestamp(t, start_ns), frame_id=POSE_FRAME_ID, pose=pose)
 
 
-def compressed_image(t: float, data: bytes, fmt: str, frame_id: str = "camera") -> CompressedImage:
-    return CompressedImage(timestamp=timestamp(t), frame_id=frame_id, data=data, format=fmt)
+def map_to_ned(t: float, start_ns: int = 0) -> FrameTransform:
+    """The ``ned`` frame in an ENU ``map`` frame at the same origin (x east, y north, z up: what
+    Foxglove's 3D panel expects): a half turn about the (1, 1, 0) axis."""
+    half = math.sqrt(0.5)
+    return FrameTransform(timestamp=timestamp(t, start_ns), parent_frame_id=MAP_FRAME_ID, child_frame_id=POSE_FRAME_ID,
+                          translation=Vector3(x=0.0, y=0.0, z=0.0), rotation=Quaternion(x=half, y=half, z=0.0, w=0.0))
+
+
+def compressed_image(t: float, data: bytes, fmt: str, frame_id: str = "camera", start_ns: int = 0) -> CompressedImage:
+    return CompressedImage(timestamp=timestamp(t, start_ns), frame_id=frame_id, data=data, format=fmt)
 
 
 def fix_topic(source: str) -> str:

@@ -103,6 +103,7 @@ class _Raw:
     counts: dict[str, int] = field(default_factory=dict)
     skipped: dict[str, int] = field(default_factory=dict)
     notes: dict[str, str] = field(default_factory=dict)
+    unix_minus_boot_s: float | None = None  # Unix time of the autopilot's boot-clock 0, where the log tells
 
     def skip(self, why: str) -> None:
         self.skipped[why] = self.skipped.get(why, 0) + 1
@@ -125,6 +126,7 @@ class ImportedLog:
     notes: dict
     truncated: bool = False
     problem: str | None = None
+    start_unix_ns: int | None = None  # Unix time of t = 0 (tlog receive stamps, ULog GPS UTC); None: unknown
 
     def messages(self) -> list:
         """All messages in time order (ties: IMU first, then GPS, baro, heading)."""
@@ -241,6 +243,7 @@ def _read_tlog(path: Path, data: bytes, instance: int, sigmas: tuple) -> tuple[_
             wanted.append((recv, _boot_time(msg), msg))
     offsets = [recv - boot for recv, boot, _ in wanted if boot is not None]
     offset = float(np.median(offsets)) if offsets else 0.0
+    raw.unix_minus_boot_s = offset if offsets else None
     scaled = _SCALED_IMU_BY_INSTANCE[instance]
     for recv, boot, msg in wanted:
         t = recv - offset if boot is None else boot
@@ -391,6 +394,10 @@ def _ulog_topic(raw: _Raw, name: str, d: dict, sigmas: tuple) -> None:
         gyro = np.stack([d[f"gyro_rad[{i}]"] for i in range(3)], 1).astype(float)
         raw.imu[name] = [(float(ti), a, w) for ti, a, w in zip(t, acc, gyro)]
     elif name in ULOG_GPS:
+        utc = d["time_utc_usec"].astype(np.float64) if "time_utc_usec" in d else np.zeros(len(t))
+        if raw.unix_minus_boot_s is None and (utc > _UNIX_US).any():  # the GPS's UTC against the boot clock
+            ok = utc > _UNIX_US
+            raw.unix_minus_boot_s = float(np.median(utc[ok] - d["timestamp"][ok])) * 1e-6
         new = "latitude_deg" in d  # PX4 >= 1.14 names
         lat = d["latitude_deg"] if new else d["lat"] * 1e-7
         lon = d["longitude_deg"] if new else d["lon"] * 1e-7
@@ -492,8 +499,11 @@ def _build(path: Path, kind: str, raw: _Raw, frame: LocalFrame | None, windows: 
              "imported": {"imu": len(imu_out), "gps": len(gps_out), "baro": len(baro_out), "heading": len(heading_out)}}
     if len(imu_out) > 1:
         stats["imu_rate_hz"] = (len(imu_out) - 1) / (imu_out[-1].t - imu_out[0].t)
+    start = None if raw.unix_minus_boot_s is None else int(round((raw.unix_minus_boot_s + t0) * 1e9))
+    notes["start_utc"] = ("from the log's clock" if start is not None
+                          else "not in the log: the recording starts at logs.schemas.DEFAULT_START_UTC")
     return ImportedLog(path, kind, frame, imu_out, gps_out, baro_out, heading_out, windows, t0, stats, notes,
-                       truncated=problem is not None, problem=problem)
+                       truncated=problem is not None, problem=problem, start_unix_ns=start)
 
 
 # --------------------------------------------------------------------------- to MCAP
@@ -508,7 +518,7 @@ def write_mcap(log: ImportedLog, out: str | Path, metadata: dict | None = None, 
     for a, b in log.gps_denied:
         items += [(max(a, 0.0), 0, -1, ("gps_denied_start", [a, b])), (max(b, 0.0), 0, -1, ("gps_denied_end", [a, b]))]
     items.sort(key=lambda item: item[:3])
-    with Recorder(out, log.frame, meta, **recorder_options) as rec:
+    with Recorder(out, log.frame, meta, **{"start_unix_ns": log.start_unix_ns, **recorder_options}) as rec:
         for t, is_message, _, item in items:
             if is_message:
                 rec.write(item)

@@ -1,4 +1,4 @@
-"""`orthonav export tum`: a recorded flight's tracks as files other tools read (registered in scenarios.cli).
+"""`orthonav export tum` / `foxglove-layout`: files other tools read (registered in scenarios.cli).
 
 A run already leaves estimate.tum and truth.tum at the epochs its metrics.json scores; this
 exports every recorded epoch of a flight.mcap (a whole run, or an imported log) for plotting
@@ -55,3 +55,17 @@ def tum(
         fail(exc)
     except OSError as exc:
         fail(LogError(f"{out}: cannot write the TUM files: {exc}"))
+
+
+@export_app.command("foxglove-layout")
+def foxglove_layout(out: Path = typer.Option(..., "--out", help="where to write the layout (a .json file)")) -> None:
+    """Foxglove layout for orthonav recordings: map, error plot, camera and match overlays, 3D (Layouts -> Import)."""
+    from importlib.resources import files
+
+    layout = files("orthonav.logs").joinpath("foxglove_layout.json").read_text()
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(layout)
+    except OSError as exc:
+        fail(LogError(f"{out}: cannot write the layout: {exc.strerror or exc}"))
+    typer.echo(f"{out}: import it in Foxglove (Layouts -> Import from file), then open a flight.mcap")

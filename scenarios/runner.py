@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from orthonav.logs.recorder import Recorder, file_checksum
-from orthonav.logs.schemas import to_record
+from orthonav.logs.schemas import to_record, utc_ns
 from orthonav.nav.camera import camera_pose
 from orthonav.nav.errors import MapError, SimError
 from orthonav.nav.estimators import Estimator
@@ -457,7 +457,8 @@ class _Loop:
                 "fix_source": self.fix_source.name}
         if s.matcher.name == "litesam" and s.matcher.weights not in (None, "random"):
             meta["weights"] = file_checksum(s.matcher.weights)
-        self.recorder = Recorder(self.out / "flight.mcap", w.nav_map.frame, meta, image_format=s.record.image_format)
+        self.recorder = Recorder(self.out / "flight.mcap", w.nav_map.frame, meta, image_format=s.record.image_format,
+                                 start_unix_ns=utc_ns(s.record.start_utc))
         if s.record.overlays and hasattr(self.fix_source, "make_overlays"):
             self.fix_source.make_overlays = True
 

@@ -20,13 +20,24 @@ import types
 import typing
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, create_model, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    create_model,
+    field_validator,
+    model_validator,
+)
 
 from orthonav import matcher as matcher_registry
+from orthonav.logs.schemas import DEFAULT_START_UTC, utc_ns
 from orthonav.matcher.localizer import LocalizerConfig
 from orthonav.matcher.relocalize import RelocalizerConfig
 from orthonav.nav.camera import PinholeCamera
-from orthonav.nav.errors import OrthonavError
+from orthonav.nav.errors import LogError, OrthonavError
 from orthonav.nav.estimators.base import EstimatorConfig, GateConfig, GpsInit
 from orthonav.nav.estimators.gtsam_estimator import GtsamConfig
 from orthonav.nav.imu_model import IMU_PRESETS, ImuNoise
@@ -587,6 +598,16 @@ class Record(Section):
     image_format: Literal["png", "jpeg"] = "png"
     overlays: bool = True  # match overlays (frame | crop, inliers green) as CompressedImage
     rerun: bool = True
+    start_utc: str = DEFAULT_START_UTC  # t = 0 as MCAP log time (ISO 8601 with a zone); fixed, so runs repeat
+
+    @field_validator("start_utc")
+    @classmethod
+    def _utc(cls, v: str) -> str:
+        try:
+            utc_ns(v)
+        except LogError as exc:
+            raise ValueError(str(exc).removeprefix("start_utc: ")) from None
+        return v
 
 
 class Scenario(Section):

@@ -30,6 +30,9 @@ import math
 import multiprocessing
 import os
 import re
+import secrets
+import shutil
+import tempfile
 import time
 import tomllib
 from collections.abc import Callable, Sequence
@@ -247,9 +250,40 @@ def run_local(specs: Sequence[RunSpec], workers: int, progress: Progress | None 
     return rows
 
 
-def run_ray(specs: Sequence[RunSpec], address: str | None, workers: int, progress: Progress | None = None) -> list[dict]:
-    """The same runs as Ray tasks: on a local Ray bound to loopback (address None) or on the
-    cluster at `address`. Each task runs in a fresh worker process (max_calls=1)."""
+# Ray's unix sockets live under its session folder, and a socket path is at most 107 bytes: a
+# session folder under a longer --out goes to a short folder in the system temp, linked from --out.
+RAY_DIR_MAX_CHARS = 40
+
+
+def ray_session_dir(out: Path) -> Path:
+    """Where a local Ray keeps its session (logs, sockets): `out`/ray, or a short temp folder
+    that `out`/ray links to when `out` is too deep for Ray's socket paths."""
+    target = Path(out).resolve() / "ray"
+    if len(str(target)) <= RAY_DIR_MAX_CHARS:
+        target.mkdir(parents=True, exist_ok=True)
+        return target
+    short = Path(tempfile.mkdtemp(prefix="orthonav-ray-"))
+    if target.is_symlink() or target.exists():
+        target.unlink() if target.is_symlink() else shutil.rmtree(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.symlink_to(short, target_is_directory=True)
+    return short
+
+
+def _session_token(session_dir: Path) -> Path:
+    """A fresh token for the local Ray's authentication, readable by this user only."""
+    path = session_dir / "auth_token"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(secrets.token_hex(32))
+    return path
+
+
+def run_ray(specs: Sequence[RunSpec], address: str | None, workers: int, progress: Progress | None = None,
+            session_dir: Path | None = None) -> list[dict]:
+    """The same runs as Ray tasks: on a local Ray bound to loopback (address None), its session
+    files in `session_dir` (see `ray_session_dir`), or on the cluster at `address`. Each task
+    runs in a fresh worker process (max_calls=1)."""
     os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # bind a local Ray to 127.0.0.1 only
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     try:
@@ -257,13 +291,18 @@ def run_ray(specs: Sequence[RunSpec], address: str | None, workers: int, progres
     except ImportError as exc:
         raise ConfigError("--ray: ray is not installed (pip install 'orthonav[ray]')") from exc
     # Workers import orthonav from the same environment (a cluster needs it installed on every node).
-    if address is None:
-        ray.init(address="local", num_cpus=workers, include_dashboard=False, object_store_memory=512 * 2**20,
-                 log_to_driver=False)
-    else:
-        ray.init(address=address, log_to_driver=False)
+    token_env = False
     rows: list[dict] = []
     try:
+        if address is None:
+            where = {"_temp_dir": str(session_dir)} if session_dir is not None else {}
+            if session_dir is not None and not {"RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH"} & set(os.environ):
+                os.environ["RAY_AUTH_TOKEN_PATH"] = str(_session_token(session_dir))  # not ~/.ray/auth_token
+                token_env = True
+            ray.init(address="local", num_cpus=workers, include_dashboard=False, object_store_memory=512 * 2**20,
+                     log_to_driver=False, **where)
+        else:
+            ray.init(address=address, log_to_driver=False)
         task = ray.remote(num_cpus=1, max_calls=1)(run_one)
         pending = {task.remote(s): s for s in specs}
         while pending:
@@ -282,6 +321,8 @@ def run_ray(specs: Sequence[RunSpec], address: str | None, workers: int, progres
         raise SweepInterrupted(rows) from None
     finally:
         ray.shutdown()
+        if token_env:
+            os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
 
 
 # -- results ---------------------------------------------------------------------------------------
@@ -409,7 +450,12 @@ def run_sweep(path: str | Path, out_dir: str | Path, *, ray: bool = False, addre
     n = workers or max(1, min(len(todo) or 1, os.cpu_count() or 1))
     interrupted = False
     try:
-        rows = (run_ray(todo, address, n, progress) if ray else run_local(todo, n, progress)) if todo else []
+        if not todo:
+            rows = []
+        elif ray:
+            rows = run_ray(todo, address, n, progress, ray_session_dir(out) if address is None else None)
+        else:
+            rows = run_local(todo, n, progress)
     except SweepInterrupted as stop:
         rows, interrupted = stop.rows, True
     done = {(r["config"], r["seed"]) for r in rows}

@@ -47,6 +47,14 @@ def test_an_imported_ulog_replays_with_gps_denied(imported, tmp_path):
     assert f"| horizontal RMSE (m) | {m['rmse_h_m']:.2f} |" in report and (tmp_path / "error.png").stat().st_size > 1000
 
 
+def test_the_imported_recording_is_stamped_with_the_logs_own_utc(imported):
+    from mcap.reader import make_reader
+
+    with open(imported, "rb") as f:
+        first = min(message.log_time for _, _, message in make_reader(f).iter_messages())
+    assert first // 10**9 == 1618986658  # 2021-04-21 06:30:58 UTC: the GPS's time at the log's first sample
+
+
 def test_the_replay_repeats_and_a_setting_changes_it(imported):
     flight = read_flight(imported)
     assert is_imported(flight)

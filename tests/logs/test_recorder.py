@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
+from scipy.spatial.transform import Rotation
 
 from orthonav.logs import schemas
 from orthonav.logs.reader import read_flight
@@ -79,7 +80,7 @@ def _decoded(path: Path) -> dict[str, list]:
     out: dict[str, list] = {}
     with open(path, "rb") as f:
         for _, channel, message, decoded in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
-                topics=["/gps/fix", "/fix/matcher", "/estimate/fix", "/estimate/pose", "/truth/fix", "/camera/image"]):
+                topics=["/gps/fix", "/fix/matcher", "/estimate/fix", "/estimate/pose", "/truth/fix", "/camera/image", "/tf"]):
             out.setdefault(channel.topic, []).append((message, decoded))
     return out
 
@@ -106,13 +107,14 @@ def test_foxglove_channels_carry_geodetic_fixes_poses_and_images(tmp_path, frame
     q = pose.pose.orientation
     assert pose.frame_id == "ned" and [q.w, q.x, q.y, q.z] == est.attitude.tolist()
     assert [pose.pose.position.x, pose.pose.position.y, pose.pose.position.z] == est.position_ned.tolist()
-    assert pose.timestamp.seconds + pose.timestamp.nanos * 1e-9 == pytest.approx(est.t, abs=1e-9)
+    start = schemas.utc_ns(schemas.DEFAULT_START_UTC)  # log times are Unix time: t = 0 at the scenario's start date
+    assert pose.timestamp.seconds * 10**9 + pose.timestamp.nanos == start + round(est.t * 1e9)
 
     # A map fix is logged when it arrives, stamped with its capture time.
     afix = next(x for x in msgs if isinstance(x, m.AbsoluteFix))
     message, loc = topics["/fix/matcher"][0]
-    assert message.log_time == round(afix.t_arrival * 1e9)
-    assert loc.timestamp.seconds * 10**9 + loc.timestamp.nanos == round(afix.t * 1e9)
+    assert message.log_time == start + round(afix.t_arrival * 1e9)
+    assert loc.timestamp.seconds * 10**9 + loc.timestamp.nanos == start + round(afix.t * 1e9)
 
     truth = next(x for x in msgs if isinstance(x, m.TruthState))
     _, tfix = topics["/truth/fix"][0]
@@ -120,6 +122,33 @@ def test_foxglove_channels_carry_geodetic_fixes_poses_and_images(tmp_path, frame
 
     _, img = topics["/camera/image"][0]
     assert img.format == "png" and img.data[:4] == b"\x89PNG"
+
+
+def test_log_times_are_unix_time_from_the_start_date_and_tf_places_ned_in_map(tmp_path, frame, make_run):
+    msgs = make_run(seconds=2.5)
+    path = tmp_path / "epoch.mcap"
+    start = schemas.utc_ns("2024-03-01T12:00:00+01:00")
+    assert start == 1709290800 * 10**9
+    with Recorder(path, frame, {"scenario": "t"}, start_unix_ns=start) as rec:
+        for msg in msgs:
+            rec.write(msg)
+    topics = _decoded(path)
+    assert min(message.log_time for items in topics.values() for message, _ in items) >= start
+    tfs = topics["/tf"]
+    assert len(tfs) == 3  # once per second of log time: 0, 1, 2 s
+    _, tf = tfs[0]
+    assert (tf.parent_frame_id, tf.child_frame_id) == ("map", "ned")
+    q = tf.rotation  # the map (ENU) coordinates of a NED vector: east, north, up
+    rot = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    assert np.allclose(rot @ [1.0, 2.0, 3.0], [2.0, 1.0, -3.0])
+    assert read_flight(path).metadata["orthonav"]["start_unix_ns"] == str(start)
+    assert read_flight(path).imu[0].t == next(x for x in msgs if isinstance(x, m.ImuSample)).t  # t itself round-trips
+
+
+@pytest.mark.parametrize("text", ["2024-03-01", "yesterday", "2024-03-01T12:00:00"])
+def test_a_bad_start_date_is_named(text):
+    with pytest.raises(LogError, match="start_utc"):
+        schemas.utc_ns(text)
 
 
 def test_jpeg_frames_are_flagged_lossy(tmp_path, frame, make_run):

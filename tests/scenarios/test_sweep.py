@@ -3,13 +3,14 @@ pool and on a local Ray, failed runs as rows with their error."""
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import polars as pl
 import pytest
 
 from orthonav.scenarios.loader import ScenarioError
-from orthonav.scenarios.sweep import RunSpec, check_runs, load_sweep, run_one, run_sweep
+from orthonav.scenarios.sweep import RAY_DIR_MAX_CHARS, RunSpec, check_runs, load_sweep, ray_session_dir, run_one, run_sweep
 from tests.scenarios.small_scenarios import BASE
 
 SCENARIO = "\n".join([
@@ -64,6 +65,15 @@ def test_a_run_that_cannot_start_is_a_row_with_its_error(tmp_path):
     assert row["status"] == "error" and "MapError" in row["error"] and "not_a_raster.tif" in row["error"]
 
 
+def test_ray_session_folder_is_under_out_or_linked_from_it(tmp_path):
+    deep = tmp_path / ("x" * 60)
+    linked = ray_session_dir(deep)
+    assert len(str(linked)) <= RAY_DIR_MAX_CHARS and (deep / "ray").is_symlink()
+    assert (deep / "ray").resolve() == linked.resolve()
+    short = Path(tempfile.mkdtemp(prefix="s", dir="/tmp"))
+    assert ray_session_dir(short) == short.resolve() / "ray" and (short / "ray").is_dir()
+
+
 def test_local_pool_and_ray_give_the_same_per_run_metrics(sweep_file, tmp_path):
     pytest.importorskip("ray")
     local, summary, _ = run_sweep(sweep_file, tmp_path / "local", workers=2)
@@ -76,6 +86,8 @@ def test_local_pool_and_ray_give_the_same_per_run_metrics(sweep_file, tmp_path):
         return [{k: v for k, v in r.items() if k not in TIMING and not k.startswith("stage_share")} for r in rows]
 
     assert same(local) == same(on_ray)
+    sessions = list((tmp_path / "ray" / "ray").resolve().glob("session_*"))  # Ray's files under --out
+    assert sessions and (tmp_path / "ray" / "ray" / "session_latest").exists()
     assert local[0]["rmse_h_m"] != local[1]["rmse_h_m"]  # the seeds differ
     table = pl.read_parquet(tmp_path / "local" / "results.parquet")
     assert table.height == 4 and table["status"].to_list() == [r["status"] for r in local]
