@@ -368,6 +368,43 @@ def fusion_page(results: Results) -> str:
     return "\n".join(out)
 
 
+# -- log replay ------------------------------------------------------------------------------------
+def log_replay_figures(results: Results) -> dict:
+    rec = results.load("log_replay.json")
+    rows = rec.items("rows")
+    if not rows:
+        raise rec.fail("rows", "no replays")
+    return {"rec": rec, "rows": rows}
+
+
+def _window(r: Rec) -> str:
+    return ", ".join(f"{round(a, 1):g}–{round(b, 1):g} s" for a, b in r["gps_denied"])
+
+
+def log_replay_page(results: Results) -> str:
+    f = log_replay_figures(results)
+    rec, rows = f["rec"], f["rows"]
+    out = header("Replay of real autopilot logs", f"{RESULTS}/log_replay.json")
+    out += ["`orthonav import-log` then `orthonav replay` on the real logs in `tests/logs/data/` (their sources: "
+            "`tests/logs/data/SOURCE.md`): the estimator runs on the autopilot's own IMU, baro and heading with the GPS "
+            "withheld in the window, and is scored against the withheld fixes. There is no camera in a log, so inside the "
+            "window this is IMU + baro + heading alone: how far the estimate drifts on that autopilot's sensors, and whether "
+            "its covariance says so (NEES against the GPS, whose covariance is added; 3 is consistent). The IMU noise "
+            "assumed is the `consumer-mems` preset.", "",
+            "```bash",
+            "orthonav import-log tests/logs/data/sitl_copter.bin --out runs/sitl --gps-denied 30:70",
+            "orthonav replay runs/sitl/flight.mcap --out runs/sitl/replay        # --estimator ekf, --set estimator.*",
+            "evo_ape tum runs/sitl/replay/truth.tum runs/sitl/replay/estimate.tum --project_to_plane xy",
+            "```", ""]
+    out += table(["log", "IMU", "estimator", "GPS denied", "GPS epochs scored", "RMSE_h m", "max m", "drift m/s",
+                  "NEES", "× real time", "status"],
+                 [[code(r["log"]), f"{r['imu_source']} {num(r.num('imu_rate_hz'), 0)} Hz", r["estimator"], _window(r),
+                   str(r["n_epochs"]), num(r.num("rmse_h_m")), num(r.num("max_err_h_m")), num(r.get("drift_rate_mps")),
+                   num(r.get("nees_pos_mean")), num(r.num("realtime_factor"), 1), r["status"]] for r in rows])
+    out += run_section(results, rec, command("log_replay", [], rec.file))
+    return "\n".join(out)
+
+
 # -- closed loop -----------------------------------------------------------------------------------
 def _closed_loop_cases(root: Path = ROOT) -> dict[str, list[str]]:
     """bench_closed_loop.CASES, read from the script's source (importing it would start the simulator's imports)."""
@@ -1250,6 +1287,17 @@ def headline(results: Results, link_prefix: str = "docs/benchmarks/") -> str:
         f"(aliked-lightglue {mf['aliked_ms']:.0f} ms)", f"≤ {TARGETS['matcher_ms_max']:g} ms bf16, faster than aliked-lightglue",
         status(mf["opt_ms"] <= TARGETS["matcher_ms_max"] and mf["opt_precision"] == "bf16" and mf["opt_ms"] < mf["aliked_ms"]),
         "matcher.md")
+    lr = log_replay_figures(results)
+    by_log: dict[str, dict[str, Rec]] = {}
+    for r in lr["rows"]:
+        by_log.setdefault(r["log"], {})[r["estimator"]] = r
+    parts = []
+    for log, ests in by_log.items():
+        first = next(iter(ests.values()))
+        span = sum(b - a for a, b in first["gps_denied"])
+        parts.append(f"{log} ({round(span, 1):g} s): " + " / ".join(f"{num(e.num('rmse_h_m'))}" for e in ests.values()) + " m")
+    add("real logs replayed, GPS cut: RMSE_h " + " / ".join(next(iter(by_log.values()))), "; ".join(parts), DASH, DASH,
+        "log_replay.md")
     return "\n".join(table(["figure", "measured", "target", "status", "details"], rows))
 
 
@@ -1288,6 +1336,8 @@ PAGES = (
     Page("effects_ablation.md", "AVL effects ablation", "which appearance effect breaks the search", ablation_page),
     Page("rotation.md", "Rotation and scale", "AUC against heading error (0-180 deg) and scale error, every matcher", rotation_page),
     Page("appearance.md", "Cross-epoch appearance", "the epoch effect model fitted to real two-date pairs", appearance_page),
+    Page("log_replay.md", "Real autopilot logs", "the estimators replayed on real PX4 and ArduPilot logs, GPS cut in a window",
+         log_replay_page),
 )
 
 

@@ -311,10 +311,12 @@ def _read_dataflash(path: Path, instance: int, sigmas: tuple) -> tuple[_Raw, str
             raise LogError(f"{path}: DataFlash log does not parse: {type(exc).__name__}: {exc}") from exc
         try:
             records = list(iter(lambda: reader.recv_match(type=_BIN_WANTED), None))
-            problem = _dataflash_tail_problem(reader, reader.data_len)
+            tail = _dataflash_cut_tail(reader, reader.data_len)
         finally:
             reader.close()
     raw = _Raw()
+    if tail is not None:
+        raw.notes["dataflash_tail"] = tail
     if chatter.getvalue().strip():
         raw.notes["dataflash_reader"] = " | ".join(chatter.getvalue().strip().splitlines()[:5])
     accuracy = {}
@@ -345,19 +347,22 @@ def _read_dataflash(path: Path, instance: int, sigmas: tuple) -> tuple[_Raw, str
             raw.baro.setdefault(name, []).append((t, float(pressure_altitude(msg.Press))))
         elif name == "ATT":
             raw.heading.setdefault(name, []).append((t, float(wrap_angle(math.radians(msg.Yaw)))))
-    return raw, problem
+    return raw, None  # a cut last record is how DataFlash logs end (see _dataflash_cut_tail)
 
 
-def _dataflash_tail_problem(reader, size: int) -> str | None:
-    """A last record cut short (the log ends inside it) is a truncation; other trailing bytes
-    (block logs are padded) are not."""
+def _dataflash_cut_tail(reader, size: int) -> str | None:
+    """What ends a DataFlash log inside its last record, if one does. ArduPilot itself ends its
+    logs so (it writes 512-byte blocks and drops the rest of its buffer on closing), and a log cut
+    by a power loss looks the same: either way the records before it are the log, so this is a
+    note, not a truncation. Other trailing bytes (block logs are padded) say nothing."""
     starts = [offsets[-1] for offsets in reader.offsets if offsets]
     if not starts:
         return None
     last = max(starts)
     fmt = reader.formats.get(reader.data_map[last + 2]) if last + 2 < size else None
     if fmt is not None and last + fmt.len > size:
-        return f"truncated at byte {last}: the last {fmt.name} record needs {fmt.len} bytes, the file has {size - last}"
+        return (f"the last record ({fmt.name} at byte {last}) is cut short, {size - last} of {fmt.len} bytes, as "
+                "ArduPilot ends its logs: ignored")
     return None
 
 

@@ -138,23 +138,16 @@ def import_log(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace another import's or run's outputs in --out"),
 ) -> None:
     """Import an autopilot log as a replayable recording (every GPS fix kept; the windows apply at replay)."""
-    from orthonav.logs.tlog_import import import_log as read_log
-    from orthonav.logs.tlog_import import write_mcap
-    from orthonav.scenarios.log_replay import SETTINGS_KEY, LogReplaySettings, ready_windows
+    from orthonav.scenarios.log_replay import import_for_replay
     from orthonav.scenarios.outputs import prepare_output_folder
 
     try:
         windows = [parse_window(w) for w in gps_denied]
-        settings = LogReplaySettings.model_validate({"gps_denied": windows, **({"imu": {"preset": imu}} if imu else {})})
         prepare_output_folder(out, overwrite)
-        imported = read_log(log, imu_instance=imu_instance, recover=recover)
-        meta = {SETTINGS_KEY: {**settings.model_dump(mode="json", exclude={"gps_denied"}),
-                               "gps_denied": ready_windows(settings.gps_denied, imported.messages())}}
-        write_mcap(imported, out / "flight.mcap", metadata=meta)
+        imported = import_for_replay(log, out / "flight.mcap", windows, imu_preset=imu, imu_instance=imu_instance,
+                                     recover=recover)
     except OrthonavError as exc:
         fail(exc)
-    except ValueError as exc:  # a settings value pydantic refused
-        fail(ConfigError(f"import-log: {exc}"))
     st = imported.stats
     typer.echo(f"{log}: {imported.kind}, {st['imported']['imu']} IMU ({st.get('imu_rate_hz', 0):.0f} Hz), "
                f"{st['imported']['gps']} GPS, {st['imported']['baro']} baro, {st['imported']['heading']} heading")

@@ -27,6 +27,7 @@ import numpy as np
 from pydantic import field_validator
 
 from orthonav.logs.reader import Flight
+from orthonav.logs.tlog_import import ImportedLog, import_log, write_mcap
 from orthonav.logs.tum import TumTrajectory, write_tum
 from orthonav.nav.errors import LogError, OrthonavError
 from orthonav.nav.estimators import GpsInit, earth_rate_ned, make_estimator
@@ -71,6 +72,20 @@ def ready_windows(windows: list, messages: list) -> list[list[float]]:
     the log's last message."""
     end = max((x.t for x in messages), default=0.0) + 1.0
     return [[float(a), float(min(b, end))] for a, b in windows]
+
+
+def import_for_replay(log: str | Path, out: str | Path, gps_denied=(), *, imu_preset: str | None = None,
+                      imu_instance: int = 0, recover: bool = False) -> ImportedLog:
+    """What `orthonav import-log` does: read an autopilot log (every GPS fix kept) and record it
+    at `out` with the replay settings (the windows, as START/END pairs in s; the IMU preset)."""
+    settings = validate_tables(LogReplaySettings, {"gps_denied": [list(w) for w in gps_denied],
+                                                   **({"imu": {"preset": imu_preset}} if imu_preset else {})},
+                               source="import-log settings")
+    imported = import_log(log, imu_instance=imu_instance, recover=recover)
+    meta = {SETTINGS_KEY: {**settings.model_dump(mode="json", exclude={"gps_denied"}),
+                           "gps_denied": ready_windows(settings.gps_denied, imported.messages())}}
+    write_mcap(imported, out, metadata=meta)
+    return imported
 
 
 def is_imported(flight: Flight) -> bool:

@@ -90,3 +90,20 @@ def test_a_bad_window_is_named(tmp_path, window):
 def test_the_mavlink_streamer_refuses_an_imported_log(imported):
     res = _cli("mavlink", "--replay", str(imported), "--out", "udpout:127.0.0.1:14599")
     assert res.exit_code == 2 and "an imported autopilot log" in res.output
+
+
+@pytest.mark.parametrize("name, window, imu", [("sitl_copter.tlog", "70:110", "HIGHRES_IMU 50 Hz"),
+                                               ("sitl_copter.bin", "30:70", "IMU 100 Hz")])
+def test_a_real_ardupilot_flight_replays_through_a_gps_outage(tmp_path, name, window, imu):
+    """ArduPilot SITL's own telemetry and DataFlash logs of one copter flight (data/SOURCE.md)."""
+    res = _cli("import-log", str(DATA / name), "--out", str(tmp_path), "--gps-denied", window)
+    assert res.exit_code == 0, res.output
+    assert imu.split()[0] in res.output and f"({imu.split()[1]} Hz)" in res.output
+    res = _cli("replay", str(tmp_path / "flight.mcap"), "--out", str(tmp_path / "replay"))
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "replay" / "metrics.json").read_text())
+    assert m["status"] == "completed" and m["n_epochs"] == 200  # 40 s of 5 Hz GPS withheld
+    # 40 s of IMU + baro + heading alone through a square pattern: metres to tens of metres, not
+    # the hundreds a wrong unit or axis gives, nor the decimetres of a replay that kept the GPS.
+    assert 3.0 < m["rmse_h_m"] < 60.0 and m["drift_rate_mps"] > 0.1
+    assert m["nees_pos_mean"] < 30.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import struct
 from pathlib import Path
 
@@ -250,9 +251,9 @@ def test_malformed_dataflash_raises(tmp_path):
     data = good.read_bytes()
     cut = tmp_path / "cut.bin"
     cut.write_bytes(data[:-7])
-    with pytest.raises(LogError, match=r"cut.bin: truncated at byte \d+: the last \w+ record needs"):
-        import_log(cut)
-    assert import_log(cut, recover=True).truncated
+    log = import_log(cut)  # ArduPilot ends its own logs inside a record: the records before it are the log
+    assert not log.truncated and re.match(r"the last record \(\w+ at byte \d+\) is cut short", log.notes["dataflash_tail"])
+    assert len(import_log(good).imu) - 1 <= len(log.imu) <= len(import_log(good).imu)
     noise = tmp_path / "noise.bin"
     noise.write_bytes(np.random.default_rng(1).integers(0, 256, 3000, dtype=np.uint8).tobytes())
     with pytest.raises(LogError, match="noise.bin: not an ArduPilot DataFlash log"):

@@ -1,0 +1,552 @@
+"""Fly ArduPilot's own SITL copter and keep the logs it makes, so the log import is tested on
+real autopilot output (real EKF3, real DataFlash writer, real MAVLink streams) and not only on
+logs we generate ourselves.
+
+The binaries are test fixtures of the project's machines, not part of orthonav: ArduPilot is
+GPLv3, so we never copy, vendor or ship them. `find_sitl` looks for them (``$ORTHONAV_SITL_DIR``,
+else ``shared/sitl`` next to the repository) and returns None when absent, so a test can skip.
+
+`fly` starts ``arducopter --model quad`` in an empty working folder (SITL writes eeprom.bin and
+logs/*.BIN there), records every MAVLink message it receives as a .tlog (per packet an 8-byte
+big-endian UNIX-µs receive stamp, then the packet, as MAVProxy and QGC write them), waits for a
+GPS fix and an EKF3 position, flies a small GUIDED pattern, lands, and stops SITL in a `finally`.
+Timeouts count the autopilot's boot clock (simulated seconds), so they hold at any speedup; a
+wall-clock cap and a stall check (`STALL_WALL_S` without MAVLink) catch a SITL that hangs.
+
+With ``speedup > 1`` the tlog's receive stamps advance `speedup` times slower than the autopilot
+clock. The importer times most messages by boot time, which is right either way, but places
+those stamped in UNIX time (GPS_RAW_INT) by receive time: fly fixtures at speedup 1.
+
+Command line (the committed fixtures were made so): ``python -m orthonav.logs.sitl WORKDIR``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import math
+import os
+import random
+import re
+import socket
+import struct
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")  # before mavutil: SITL talks MAVLink 2 and so do we
+from pymavlink import mavutil
+
+from orthonav.nav.errors import ConfigError, SimError
+from orthonav.nav.geo import LocalFrame
+
+mavutil.set_dialect("ardupilotmega")  # re-reads MAVLINK20 in case mavutil was imported before us
+M = mavutil.mavlink
+
+SITL_DIR_ENV = "ORTHONAV_SITL_DIR"
+DEFAULT_SITL_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "sitl"
+BASE_PORT = 5760          # SERIAL0 of instance 0; instance I serves on BASE_PORT + 10 * I
+STALL_WALL_S = 15.0       # no MAVLink for this long (wall clock) means SITL hung or died
+HEARTBEAT_WALL_S = 30.0
+LOG_PERSIST_S = 15.0      # AP_Logger goes on logging this long after disarm (seen on this build)
+
+# ArduCopter LOG_BITMASK bits (ArduCopter/defines.h). BARO is written under the IMU bit and GPA
+# with GPS; ATTITUDE_MED gives ATT at 10 Hz; IMU alone is 25 Hz, IMU_FAST the 400 Hz loop rate
+# (then capped by LOG_FILE_RATEMAX). Nothing else: PID, RCIN/RCOUT, CTUN, NTUN... add megabytes.
+LOG_ATTITUDE_MED = 1 << 1
+LOG_GPS = 1 << 2
+LOG_IMU = 1 << 7
+LOG_IMU_FAST = 1 << 18
+
+DEFAULT_PARAMS: dict[str, float] = {
+    "LOG_BITMASK": LOG_ATTITUDE_MED | LOG_GPS | LOG_IMU | LOG_IMU_FAST,
+    "LOG_DISARMED": 0,        # the .bin holds the flight only (opened at arming)
+    "LOG_FILE_DSRMROT": 1,    # one .bin per flight, closed after disarm
+    "EK3_LOG_LEVEL": 3,       # no XKF* streaming records: most of a default log, not imported
+    "LOG_FILE_RATEMAX": 100,  # Hz cap on streaming records: IMU (both IMUs) and SITL's SIM2 truth, 400 Hz else
+    "SIM_ESC_TELEM": 0,       # SITL's simulated ESC telemetry would add ESC/ESCX records per motor
+}
+# Parameters read only at boot go in a defaults file after ArduPilot's own (a PARAM_SET would
+# need a reboot); the flight checks their PARAM_VALUE. None by default. (SIM_IMU_COUNT 1 would
+# halve the IMU records, but then this build refuses to arm: "3D Accel calibration needed".)
+DEFAULT_BOOT_PARAMS: dict[str, float] = {}
+
+# Telemetry the tlog must hold, in simulated Hz. GPS_RAW_INT at the receiver's own 5 Hz
+# (GPS1_RATE_MS 200): ArduPilot streams at the requested rate and repeats the last fix when
+# asked for more. GLOBAL_POSITION_INT and EKF_STATUS_REPORT also drive the flight; SYSTEM_TIME
+# ties UNIX time to boot time.
+DEFAULT_RATES_HZ: dict[str, float] = {
+    "HIGHRES_IMU": 50.0, "RAW_IMU": 50.0, "SCALED_PRESSURE": 20.0, "ATTITUDE": 25.0,
+    "GPS_RAW_INT": 5.0, "GLOBAL_POSITION_INT": 10.0, "EKF_STATUS_REPORT": 2.0, "SYS_STATUS": 1.0,
+    "SYSTEM_TIME": 1.0,
+}
+_FLIGHT_STREAMS = ("GLOBAL_POSITION_INT", "GPS_RAW_INT", "EKF_STATUS_REPORT")  # the flight itself watches these
+
+_EKF_READY = M.EKF_ATTITUDE | M.EKF_VELOCITY_HORIZ | M.EKF_POS_HORIZ_ABS | M.EKF_POS_VERT_ABS | M.EKF_PRED_POS_HORIZ_ABS
+_EKF_BAD = M.EKF_CONST_POS_MODE | M.EKF_UNINITIALIZED | M.EKF_GPS_GLITCHING
+_POSITION_ONLY = (M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+                  | M.POSITION_TARGET_TYPEMASK_AX_IGNORE | M.POSITION_TARGET_TYPEMASK_AY_IGNORE | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+                  | M.POSITION_TARGET_TYPEMASK_YAW_IGNORE | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+
+
+class SitlError(SimError):
+    """ArduPilot SITL did not start, did not answer, or refused or failed a step of the flight."""
+
+
+@dataclass(frozen=True)
+class SitlInstall:
+    """Where a usable SITL build is: the binary, ArduPilot's default parameters for its model,
+    and the upstream commit it was built from (read from the folder's README, None if unstated)."""
+
+    directory: Path
+    binary: Path
+    defaults: Path
+    commit: str | None
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """What to fly: take off to `altitude_m`, visit `waypoints_ne` (metres north/east of the
+    take-off point) in GUIDED, then `end` ("LAND" or "RTL") until the autopilot disarms.
+    The default is a closed 80 m square at 30 m, about 100 s from arming to disarm."""
+
+    altitude_m: float = 30.0
+    waypoints_ne: tuple[tuple[float, float], ...] = ((80.0, 0.0), (80.0, 80.0), (0.0, 80.0), (0.0, 0.0))
+    arrive_radius_m: float = 3.0
+    end: str = "LAND"
+
+    def __post_init__(self) -> None:
+        if self.end not in ("LAND", "RTL"):
+            raise ConfigError(f"FlightPlan.end: expected 'LAND' or 'RTL', got {self.end!r}")
+        if not 2.0 <= self.altitude_m <= 120.0:
+            raise ConfigError(f"FlightPlan.altitude_m: expected 2..120 m, got {self.altitude_m}")
+        if self.arrive_radius_m <= 0.0:
+            raise ConfigError(f"FlightPlan.arrive_radius_m: expected > 0 m, got {self.arrive_radius_m}")
+
+
+@dataclass
+class SitlFlight:
+    """The logs of one SITL flight and what was flown (for SOURCE notes and test messages)."""
+
+    tlog: Path
+    bins: list[Path]
+    workdir: Path
+    binary: Path
+    sitl_commit: str | None             # from the SITL folder's README
+    firmware: str                       # from the autopilot's AUTOPILOT_VERSION, e.g. "4.7.0-dev git 0bf03fb2"
+    model: str
+    speedup: float
+    instance: int
+    sysid: int
+    plan: FlightPlan
+    params: dict[str, float]            # as the autopilot echoed them in PARAM_VALUE
+    rates_hz: dict[str, float]
+    home: tuple[float, float, float]    # lat, lon (deg), altitude MSL (m) at take-off
+    waypoints: list[tuple[float, float]]  # lat, lon (deg) of each target
+    armed_boot_s: float                 # autopilot boot clock at arming / disarm (simulated s)
+    disarmed_boot_s: float
+    wall_s: float
+    started_utc: str
+    statustexts: list[str] = field(default_factory=list)
+
+    @property
+    def duration_s(self) -> float:
+        """Simulated seconds from arming to disarm."""
+        return self.disarmed_boot_s - self.armed_boot_s
+
+
+# --------------------------------------------------------------------------- finding SITL
+def sitl_search_dirs() -> list[Path]:
+    """The folders `find_sitl` looks in, first match wins (also for skip messages)."""
+    env = os.environ.get(SITL_DIR_ENV)
+    return ([Path(env).expanduser()] if env else []) + [DEFAULT_SITL_DIR]
+
+
+def find_sitl(vehicle: str = "arducopter", defaults: str = "copter.parm") -> SitlInstall | None:
+    """The first folder of `sitl_search_dirs` holding an executable `vehicle` and its `defaults`
+    parameter file, or None. Nothing is copied: SITL runs from where it is."""
+    for directory in sitl_search_dirs():
+        binary, parm = directory / vehicle, directory / defaults
+        if binary.is_file() and os.access(binary, os.X_OK) and parm.is_file():
+            return SitlInstall(directory.resolve(), binary.resolve(), parm.resolve(), _readme_commit(directory))
+    return None
+
+
+def _readme_commit(directory: Path) -> str | None:
+    readme = directory / "README.md"
+    if not readme.is_file():
+        return None
+    found = re.search(r"commit\s+([0-9a-f]{40})", readme.read_text(errors="replace"))
+    return found.group(1) if found else None
+
+
+def _port_in_use(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _pick_instance(instance: int | None) -> int:
+    """A SITL instance whose SERIAL0 port nobody serves yet: a SITL already on that port (another
+    test, another engineer's run) would take our commands."""
+    for i in [instance] if instance is not None else range(10):
+        if not _port_in_use(BASE_PORT + 10 * i):
+            return i
+    if instance is not None:
+        raise SitlError(f"TCP port {BASE_PORT + 10 * instance} (SITL instance {instance}) is already served by another process")
+    raise SitlError(f"TCP ports {BASE_PORT}..{BASE_PORT + 90} (SITL instances 0-9) are all in use")
+
+
+# --------------------------------------------------------------------------- the link
+class _Link:
+    """One MAVLink connection to SITL. Every received message goes through `pump`, which writes it
+    to the tlog and keeps what the waits look at: the last message per type, the boot clock and
+    the last STATUSTEXTs (for error messages)."""
+
+    def __init__(self, conn, tlog, proc: subprocess.Popen, output: Path, speedup: float) -> None:
+        self.conn, self.tlog, self.proc, self.output, self.speedup = conn, tlog, proc, output, speedup
+        self.last: dict[str, object] = {}
+        self.texts: collections.deque[str] = collections.deque(maxlen=12)
+        self.all_texts: list[str] = []
+        self.boot_s = 0.0
+        self.target = (1, 1)
+        self.firmware = ""
+        self._heard = time.monotonic()
+        self._beat = 0.0
+
+    def pump(self, wall_timeout: float = 0.05):
+        """Receive at most one message (None if none came within `wall_timeout`)."""
+        now = time.monotonic()
+        if now - self._beat >= 1.0:  # we are a GCS: send its heartbeat like any ground station
+            self._beat = now
+            self.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        msg = self.conn.recv_match(blocking=True, timeout=wall_timeout)
+        if msg is None or msg.get_type() == "BAD_DATA":
+            if self.proc.poll() is not None:
+                self.fail(f"SITL exited with status {self.proc.returncode}")
+            if time.monotonic() - self._heard > STALL_WALL_S:
+                self.fail(f"SITL sent no MAVLink for {STALL_WALL_S:.0f} s (wall clock)")
+            return None
+        self._heard = time.monotonic()
+        self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(msg.get_msgbuf()))
+        name = msg.get_type()
+        self.last[name] = msg
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if boot_ms is not None:
+            self.boot_s = max(self.boot_s, boot_ms * 1e-3)
+        if name == "STATUSTEXT":
+            text = f"[{self.boot_s:7.1f} s] {msg.text.rstrip(chr(0))}"
+            self.texts.append(text)
+            self.all_texts.append(text)
+        return msg
+
+    def wait(self, what: str, sim_timeout_s: float, done, required: bool = True):
+        """Pump until `done(msg)` returns something truthy (msg may be None) and return it. After
+        `sim_timeout_s` of the autopilot's clock, or a wall-clock cap (the boot clock is unknown
+        until a stream carries time_boot_ms), fail naming `what`, or return None if not `required`."""
+        deadline = self.boot_s + sim_timeout_s
+        wall_deadline = time.monotonic() + 30.0 + 3.0 * sim_timeout_s / self.speedup
+        while True:
+            result = done(self.pump())
+            if result:
+                return result
+            if self.boot_s > deadline or time.monotonic() > wall_deadline:
+                if not required:
+                    return None
+                self.fail(f"{what}: not done within {sim_timeout_s:.0f} s (simulated)")
+
+    def fail(self, what: str):
+        texts = "; ".join(self.texts) or "none"
+        tail = ""
+        if self.output.is_file():
+            tail = " | ".join(self.output.read_text(errors="replace").strip().splitlines()[-5:])
+        raise SitlError(f"ArduPilot SITL: {what}. Last STATUSTEXTs: {texts}. SITL output ({self.output}): {tail or 'empty'}")
+
+    def armed(self) -> bool:
+        hb = self.last.get("HEARTBEAT")
+        return bool(hb is not None and hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    def mode_number(self, name: str) -> int:
+        mapping = mavutil.mode_mapping_byname(self.last["HEARTBEAT"].type) or {}
+        if name not in mapping:
+            self.fail(f"flight mode {name} unknown for vehicle type {self.last['HEARTBEAT'].type}")
+        return mapping[name]
+
+    def position(self) -> tuple[float, float, float, float]:
+        """lat, lon (deg), altitude MSL and above home (m) from the last GLOBAL_POSITION_INT."""
+        p = self.last.get("GLOBAL_POSITION_INT")
+        if p is None:
+            self.fail("no GLOBAL_POSITION_INT received")
+        return p.lat * 1e-7, p.lon * 1e-7, p.alt * 1e-3, p.relative_alt * 1e-3
+
+    # -- requests, each checked against the autopilot's answer
+    def command(self, what: str, command: int, *params: float, sim_timeout_s: float = 5.0) -> int:
+        """COMMAND_LONG, then the result of its COMMAND_ACK (fails if none comes)."""
+        self.conn.mav.command_long_send(*self.target, command, 0, *(list(params) + [0.0] * 7)[:7])
+        ack = self.wait(f"{what} (no COMMAND_ACK)", sim_timeout_s,
+                        lambda m: m if m is not None and m.get_type() == "COMMAND_ACK" and m.command == command else None)
+        return ack.result
+
+    def set_mode(self, name: str) -> None:
+        mode = self.mode_number(name)
+        result = self.command(f"set mode {name}", M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
+        if result != M.MAV_RESULT_ACCEPTED:
+            self.fail(f"mode {name} refused (MAV_RESULT {result})")
+        self.wait(f"mode {name} in HEARTBEAT", 10.0, lambda m: m is not None and m.get_type() == "HEARTBEAT" and m.custom_mode == mode)
+
+    def param(self, name: str, sim_timeout_s: float = 6.0):
+        """The PARAM_VALUE of `name`; fails naming it when the firmware has no such parameter."""
+        for _ in range(3):
+            self.conn.mav.param_request_read_send(*self.target, name.encode(), -1)
+            value = self.wait(f"PARAM_VALUE {name}", sim_timeout_s / 3, required=False,
+                              done=lambda m: m if m is not None and m.get_type() == "PARAM_VALUE" and m.param_id == name else None)
+            if value is not None:
+                return value
+        self.fail(f"parameter {name}: no PARAM_VALUE (does this firmware have it?)")
+
+    def set_param(self, name: str, value: float) -> float:
+        """PARAM_SET, then check that the autopilot's PARAM_VALUE echo holds `value`."""
+        current = self.param(name)
+        for _ in range(3):
+            self.conn.mav.param_set_send(*self.target, name.encode(), float(value), current.param_type)
+            echo = self.wait(f"PARAM_SET {name}={value:g} (no PARAM_VALUE)", 5.0,
+                             lambda m: m if m is not None and m.get_type() == "PARAM_VALUE" and m.param_id == name else None)
+            if math.isclose(echo.param_value, value, rel_tol=1e-6, abs_tol=1e-6):
+                return echo.param_value
+        self.fail(f"PARAM_SET {name}={value:g}: the autopilot kept {echo.param_value:g}")
+
+    def request_rate(self, name: str, hz: float) -> None:
+        msg_id = getattr(M, f"MAVLINK_MSG_ID_{name}", None)
+        if msg_id is None:
+            self.fail(f"message {name} is not in the ardupilotmega dialect")
+        result = self.command(f"SET_MESSAGE_INTERVAL {name}", M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+        if result != M.MAV_RESULT_ACCEPTED:
+            self.fail(f"SET_MESSAGE_INTERVAL {name} at {hz:g} Hz refused (MAV_RESULT {result})")
+
+
+# --------------------------------------------------------------------------- the steps
+def _connect(port: int, sysid: int, proc: subprocess.Popen, output: Path, tlog, speedup: float) -> _Link:
+    """Connect once SITL listens, then wait for the autopilot's heartbeat (wall clock: before it
+    there is no boot clock to count). A heartbeat from another system id means another SITL won
+    the port between our check and our start: fail rather than fly someone else's vehicle."""
+    url = f"tcp:127.0.0.1:{port}"
+    deadline = time.monotonic() + HEARTBEAT_WALL_S
+    conn = None
+    while conn is None:
+        if proc.poll() is not None:
+            _Link(None, tlog, proc, output, speedup).fail(f"SITL exited with status {proc.returncode} before serving MAVLink on {url}")
+        try:
+            conn = mavutil.mavlink_connection(url, source_system=255, source_component=M.MAV_COMP_ID_MISSIONPLANNER, retries=0)
+        except OSError:
+            if time.monotonic() > deadline:
+                _Link(None, tlog, proc, output, speedup).fail(f"nothing listens on {url} after {HEARTBEAT_WALL_S:.0f} s")
+            time.sleep(0.2)
+    link = _Link(conn, tlog, proc, output, speedup)
+    while True:
+        msg = link.pump(0.2)
+        if msg is not None and msg.get_type() == "HEARTBEAT" and msg.autopilot != M.MAV_AUTOPILOT_INVALID:
+            if msg.get_srcSystem() != sysid:
+                link.fail(f"{url} is served by system {msg.get_srcSystem()}, not our SITL (--sysid {sysid})")
+            link.target = (msg.get_srcSystem(), msg.get_srcComponent())
+            return link
+        if time.monotonic() > deadline:
+            link.fail(f"no autopilot HEARTBEAT on {url} within {HEARTBEAT_WALL_S:.0f} s")
+
+
+def _configure(link: _Link, rates_hz: dict[str, float], params: dict[str, float], boot_params: dict[str, float]) -> dict[str, float]:
+    """Note the firmware version, start the tlog's streams, check the boot parameters, set the
+    runtime ones; returns every parameter as the autopilot echoed it."""
+    link.command("request AUTOPILOT_VERSION", M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    v = link.wait("AUTOPILOT_VERSION", 5.0, lambda m: m if m is not None and m.get_type() == "AUTOPILOT_VERSION" else None)
+    kind = {0: "-dev", 64: "-alpha", 128: "-beta", 192: "-rc", 255: ""}.get(v.flight_sw_version & 0xFF, "")
+    git = bytes(v.flight_custom_version).rstrip(b"\0").decode("ascii", "replace")
+    link.firmware = f"{v.flight_sw_version >> 24}.{v.flight_sw_version >> 16 & 0xFF}.{v.flight_sw_version >> 8 & 0xFF}{kind} git {git}"
+    for name, hz in rates_hz.items():
+        link.request_rate(name, hz)
+    echoed = {}
+    for name, value in boot_params.items():
+        echoed[name] = link.param(name).param_value
+        if not math.isclose(echoed[name], value, rel_tol=1e-6, abs_tol=1e-6):
+            link.fail(f"boot parameter {name}={value:g} did not take: the autopilot has {echoed[name]:g}")
+    return echoed | {name: link.set_param(name, value) for name, value in params.items()}
+
+
+def _ready(link: _Link) -> bool:
+    gps, ekf = link.last.get("GPS_RAW_INT"), link.last.get("EKF_STATUS_REPORT")
+    return bool(gps is not None and gps.fix_type >= 3 and ekf is not None
+                and ekf.flags & _EKF_READY == _EKF_READY and not ekf.flags & _EKF_BAD)
+
+
+def _arm(link: _Link, sim_timeout_s: float = 60.0) -> None:
+    """Arm, retrying while pre-arm checks still fail; the refusals' STATUSTEXTs end up in the error."""
+    deadline = link.boot_s + sim_timeout_s
+    while link.boot_s < deadline:
+        if link.command("arm", M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED:
+            link.wait("armed flag in HEARTBEAT", 5.0, lambda m: link.armed())
+            return
+        retry = link.boot_s + 2.0
+        link.wait("retry pause", 10.0, lambda m, until=retry: link.boot_s >= until)
+    link.fail(f"arming refused for {sim_timeout_s:.0f} s (simulated)")
+
+
+@dataclass
+class _Flown:
+    home: tuple[float, float, float]
+    targets: list[tuple[float, float]]
+    armed_s: float
+    disarmed_s: float
+
+
+def _fly_plan(link: _Link, plan: FlightPlan) -> _Flown:
+    """GUIDED, arm, take off, visit each waypoint, then LAND/RTL until disarmed."""
+    link.set_mode("GUIDED")
+    guided = link.mode_number("GUIDED")
+    _arm(link)
+    armed_s = link.boot_s
+    lat0, lon0, alt0, _ = link.position()
+    frame = LocalFrame(lat0, lon0, alt0)  # MSL height as frame height: only horizontal offsets are used
+
+    def in_guided() -> None:
+        if not link.armed():
+            link.fail("disarmed in flight")
+        if link.last["HEARTBEAT"].custom_mode != guided:
+            link.fail(f"left GUIDED (now custom mode {link.last['HEARTBEAT'].custom_mode})")
+
+    if link.command("takeoff", M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, plan.altitude_m) != M.MAV_RESULT_ACCEPTED:
+        link.fail("NAV_TAKEOFF refused")
+    link.wait(f"climb to {plan.altitude_m:g} m", plan.altitude_m + 30.0,
+              lambda m: in_guided() or link.position()[3] >= plan.altitude_m - 1.0)
+    targets, prev = [], (0.0, 0.0)
+    for north, east in plan.waypoints_ne:
+        lat, lon, _ = (float(x) for x in frame.ned_to_geodetic([north, east, 0.0]))
+        targets.append((lat, lon))
+        link.conn.mav.set_position_target_global_int_send(
+            0, *link.target, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, _POSITION_ONLY, round(lat * 1e7), round(lon * 1e7),
+            plan.altitude_m, 0, 0, 0, 0, 0, 0, 0, 0)
+
+        def arrived(m, target=(north, east)) -> bool:
+            in_guided()
+            n, e, _ = frame.geodetic_to_ned(*link.position()[:3])
+            return math.hypot(n - target[0], e - target[1]) <= plan.arrive_radius_m
+
+        leg = math.hypot(north - prev[0], east - prev[1])
+        link.wait(f"reach waypoint {north:g} m N, {east:g} m E", leg / 2.0 + 30.0, arrived)
+        prev = (north, east)
+    link.set_mode(plan.end)
+    link.wait(f"{plan.end} until disarmed", plan.altitude_m / 0.5 + 90.0, lambda m: not link.armed())
+    return _Flown((lat0, lon0, alt0), targets, armed_s, link.boot_s)
+
+
+def _closed_bins(link: _Link, workdir: Path, quiet_s: float = 3.0) -> list[Path]:
+    """The .BIN files once ArduPilot has closed them. It goes on logging for `LOG_PERSIST_S`
+    after disarm; stopping SITL before would lose more of the log's end. While logging, the
+    writer grows the file at least every 2 s, so `quiet_s` (simulated) without growth means closed.
+    (Even then the file ends inside its last record: ArduPilot writes 512-byte aligned blocks and
+    drops the rest of its buffer when it closes a log.)"""
+    state = {"sizes": None, "since": link.boot_s, "checked": -1.0}
+
+    def closed(m) -> bool:
+        if link.boot_s - state["checked"] < 0.25:
+            return False
+        state["checked"] = link.boot_s
+        sizes = [(b, b.stat().st_size) for b in sorted((workdir / "logs").glob("*.BIN"))]
+        if sizes != state["sizes"]:
+            state["sizes"], state["since"] = sizes, link.boot_s
+        return bool(sizes) and link.boot_s - state["since"] >= quiet_s
+
+    link.wait(f"DataFlash log in {workdir / 'logs'} closed after disarm", LOG_PERSIST_S + 20.0, closed)
+    bins = [b for b, n in state["sizes"] if n > 0]
+    if not bins:
+        link.fail(f"only empty DataFlash logs in {workdir / 'logs'} after the flight")
+    return bins
+
+
+def _stop(proc: subprocess.Popen, wall_s: float = 10.0) -> None:
+    """SIGTERM, then SIGKILL if SITL has not exited within `wall_s`."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=wall_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=wall_s)
+
+
+# --------------------------------------------------------------------------- the flight
+def fly(workdir: str | Path, plan: FlightPlan = FlightPlan(), *, install: SitlInstall | None = None, speedup: float = 1.0,
+        instance: int | None = None, params: dict[str, float] | None = None, boot_params: dict[str, float] | None = None,
+        rates_hz: dict[str, float] | None = None, home: tuple[float, float, float, float] | None = None,
+        sysid: int | None = None, ready_timeout_s: float = 120.0) -> SitlFlight:
+    """Fly `plan` in ArduCopter SITL run in the empty folder `workdir` and return its logs.
+
+    `params` are set at runtime with PARAM_SET (default `DEFAULT_PARAMS`: a small .bin),
+    `boot_params` go in a defaults file (default `DEFAULT_BOOT_PARAMS`), `rates_hz` are the
+    tlog's streams (default `DEFAULT_RATES_HZ`), `home` is SITL's ``--home lat,lon,alt,yaw``
+    (default its own: CMAC, Canberra), `instance` None takes the first free SITL instance,
+    `sysid` (MAV_SYSID, default random in 2..250) tells our SITL from one started beside it.
+    Raises SitlError naming the failed step and the last STATUSTEXTs; SITL is stopped always."""
+    install = install or find_sitl()
+    if install is None:
+        raise SitlError(f"ArduPilot SITL not found: set {SITL_DIR_ENV} to a folder with arducopter and copter.parm "
+                        f"(looked in {', '.join(map(str, sitl_search_dirs()))})")
+    if not speedup > 0:
+        raise ConfigError(f"fly.speedup: expected > 0, got {speedup}")
+    workdir = Path(workdir).resolve()
+    workdir.mkdir(parents=True, exist_ok=True)
+    if any(workdir.iterdir()):
+        raise SitlError(f"{workdir}: SITL needs an empty working folder (it writes eeprom.bin and logs/ there)")
+    params = dict(DEFAULT_PARAMS if params is None else params)
+    boot_params = dict(DEFAULT_BOOT_PARAMS if boot_params is None else boot_params)
+    rates_hz = dict(DEFAULT_RATES_HZ if rates_hz is None else rates_hz)
+    for name in _FLIGHT_STREAMS:
+        rates_hz.setdefault(name, DEFAULT_RATES_HZ[name])
+    instance = _pick_instance(instance)
+    sysid = random.randint(2, 250) if sysid is None else sysid
+    defaults = [str(install.defaults)]
+    if boot_params:
+        extra = workdir / "orthonav-boot.parm"
+        extra.write_text("".join(f"{name} {value:g}\n" for name, value in boot_params.items()))
+        defaults.append(str(extra))
+    cmd = [str(install.binary), "--model", "quad", "--speedup", f"{speedup:g}", "--defaults", ",".join(defaults),
+           f"-I{instance}", "--sysid", str(sysid), "-w"]
+    if home is not None:
+        cmd += ["--home", ",".join(f"{x:.10g}" for x in home)]
+    output, tlog_path = workdir / "arducopter.out", workdir / "flight.tlog"
+    started_utc, wall0 = datetime.now(UTC).isoformat(timespec="seconds"), time.monotonic()
+    link = None
+    with open(output, "wb") as out, open(tlog_path, "wb") as tlog:
+        proc = subprocess.Popen(cmd, cwd=workdir, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
+        try:
+            link = _connect(BASE_PORT + 10 * instance, sysid, proc, output, tlog, speedup)
+            echoed = _configure(link, rates_hz, params, boot_params)
+            link.wait("GPS 3D fix and EKF3 position", ready_timeout_s, lambda m: _ready(link))
+            flown = _fly_plan(link, plan)
+            bins = _closed_bins(link, workdir)
+        finally:
+            if link is not None and link.conn is not None:
+                link.conn.close()
+            _stop(proc)
+    return SitlFlight(tlog_path, bins, workdir, install.binary, install.commit, link.firmware, "quad", speedup, instance, sysid, plan,
+                      echoed, rates_hz, flown.home, flown.targets, flown.armed_s, flown.disarmed_s, time.monotonic() - wall0,
+                      started_utc, link.all_texts)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m orthonav.logs.sitl WORKDIR``: fly the default plan and print what was made."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("workdir", type=Path, help="empty folder for SITL (eeprom.bin, logs/*.BIN, flight.tlog)")
+    ap.add_argument("--speedup", type=float, default=1.0)
+    ap.add_argument("--instance", type=int, default=None)
+    ap.add_argument("--sysid", type=int, default=None)
+    args = ap.parse_args(argv)
+    flight = fly(args.workdir, speedup=args.speedup, instance=args.instance, sysid=args.sysid)
+    summary = asdict(flight) | {"duration_s": flight.duration_s}
+    summary["sizes"] = {str(p): p.stat().st_size for p in [flight.tlog, *flight.bins]}
+    for key, value in summary.items():
+        print(f"{key}: {value}")
+
+
+if __name__ == "__main__":
+    main()
