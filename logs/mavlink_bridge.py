@@ -3,9 +3,9 @@
 Two paths, both sent by default:
 
 * ``GPS_INPUT`` - ArduPilot's external-GPS input (GPS_TYPE = 14, MAV). The estimate is
-  presented as a 3D GNSS fix: lat/lon from the scenario's local frame; ``alt`` is the height
-  above the WGS84 ellipsoid minus `geoid_undulation_m` (0 by default: orthonav has no geoid
-  model, so set it where the autopilot expects MSL). Accuracies are 1-sigma from the
+  presented as a 3D GNSS fix: lat/lon from the scenario's local frame; ``alt`` is MSL, as
+  MAVLink defines it: the ellipsoid height minus the geoid undulation, EGM2008 at the fix
+  (nav.geoid) unless `geoid_undulation_m` fixes one (a site's own figure). Accuracies are 1-sigma from the
   covariance: ``horiz_accuracy`` = sqrt of the largest eigenvalue of the north/east block
   (the worst horizontal direction), ``vert_accuracy`` = sqrt(P_dd), ``speed_accuracy`` = sqrt
   of the largest eigenvalue of the velocity block. HDOP/VDOP have no meaning for a map fix;
@@ -48,6 +48,8 @@ from pymavlink import mavutil
 from orthonav.nav import messages as m
 from orthonav.nav.errors import ConfigError, MeasurementError
 from orthonav.nav.geo import LocalFrame
+from orthonav.nav.geoid import GEOID_MODEL
+from orthonav.nav.geoid import geoid_undulation_m as geoid_undulation
 from orthonav.nav.rotation import euler_from_quat, quat_to_dcm
 from orthonav.nav.validate import finite, non_negative, positive
 
@@ -139,10 +141,11 @@ def _sqrt_max_eig(cov: np.ndarray) -> float:
 
 
 def gps_input_fields(est: m.NavEstimate, frame: LocalFrame, *, gps_id: int = 0, satellites_visible: int = 12,
-                     dop_reference_m: float = 1.0, geoid_undulation_m: float = 0.0,
+                     dop_reference_m: float = 1.0, geoid_undulation_m: float | None = None,
                      gps_time_at_t0_s: float | None = None, send_yaw: bool = True) -> dict:
     """The GPS_INPUT fields for one estimate (see the module doc for each choice)."""
     lat, lon, h = frame.ned_to_geodetic(est.position_ned)
+    n = geoid_undulation_m if geoid_undulation_m is not None else geoid_undulation(float(lat), float(lon))
     cov = est.covariance
     h_acc, v_acc = horizontal_accuracy(cov[:3, :3]), float(math.sqrt(max(0.0, cov[2, 2])))
     yaw_cdeg = int(round(math.degrees(float(euler_from_quat(est.attitude)[2])) * 100.0)) % 36000
@@ -155,7 +158,7 @@ def gps_input_fields(est: m.NavEstimate, frame: LocalFrame, *, gps_id: int = 0, 
         "time_week_ms": week_ms, "time_week": week,
         "fix_type": 1 if est.status == m.EstimatorStatus.FAILED else 3,
         "lat": int(round(float(lat) * 1e7)), "lon": int(round(float(lon) * 1e7)),
-        "alt": float(h) - geoid_undulation_m,
+        "alt": float(h) - n,
         "hdop": min(h_acc / dop_reference_m, 99.0), "vdop": min(v_acc / dop_reference_m, 99.0),
         "vn": float(est.velocity_ned[0]), "ve": float(est.velocity_ned[1]), "vd": float(est.velocity_ned[2]),
         "speed_accuracy": _sqrt_max_eig(cov[3:6, 3:6]), "horiz_accuracy": h_acc, "vert_accuracy": v_acc,
@@ -249,7 +252,7 @@ class MavlinkBridge:
     def __init__(self, frame: LocalFrame, url: str = "udpout:127.0.0.1:14550", rate_hz: float = 10.0, *,
                  messages: tuple[str, ...] = MESSAGES, allow_remote: bool = False, source_system: int = 1,
                  source_component: int = MAV.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, heartbeat_hz: float = 1.0,
-                 satellites_visible: int = 12, dop_reference_m: float = 1.0, geoid_undulation_m: float = 0.0,
+                 satellites_visible: int = 12, dop_reference_m: float = 1.0, geoid_undulation_m: float | None = None,
                  gps_time_at_t0_s: float | None = None, peer_timeout_s: float = PEER_TIMEOUT_S, send_yaw: bool = True):
         if not isinstance(frame, LocalFrame):
             raise ConfigError(f"MavlinkBridge.frame: expected a nav.geo.LocalFrame, got {type(frame).__name__}")
@@ -265,10 +268,13 @@ class MavlinkBridge:
                 raise ConfigError(f"MavlinkBridge.{name}: expected an integer in 0..255, got {value!r}")
         self.frame = frame
         self.messages = tuple(messages)
+        # MSL for the fields MAVLink defines so: EGM2008 at each fix, or the caller's fixed figure
+        self.geoid = GEOID_MODEL if geoid_undulation_m is None else f"fixed undulation {geoid_undulation_m:g} m"
         self._gps_options = {
             "satellites_visible": satellites_visible,
             "dop_reference_m": positive(dop_reference_m, "MavlinkBridge.dop_reference_m", ConfigError),
-            "geoid_undulation_m": finite(geoid_undulation_m, "MavlinkBridge.geoid_undulation_m", ConfigError),
+            "geoid_undulation_m": None if geoid_undulation_m is None else finite(
+                geoid_undulation_m, "MavlinkBridge.geoid_undulation_m", ConfigError),
             "gps_time_at_t0_s": None if gps_time_at_t0_s is None else non_negative(
                 gps_time_at_t0_s, "MavlinkBridge.gps_time_at_t0_s", ConfigError),
             "send_yaw": bool(send_yaw),
@@ -323,11 +329,12 @@ class MavlinkBridge:
         return tuple(heard[0] or ())
 
     def send_origin(self, t: float = 0.0) -> None:
-        """SET_GPS_GLOBAL_ORIGIN at the local frame origin (ellipsoid height, mm)."""
+        """SET_GPS_GLOBAL_ORIGIN at the local frame origin (MSL height, mm, as GPS_INPUT's)."""
         f = self.frame
+        n = self._gps_options["geoid_undulation_m"]
+        n = geoid_undulation(f.lat0_deg, f.lon0_deg) if n is None else n
         self._conn.mav.set_gps_global_origin_send(0, int(round(f.lat0_deg * 1e7)), int(round(f.lon0_deg * 1e7)),
-                                                  int(round((f.h0_m - self._gps_options["geoid_undulation_m"]) * 1000)),
-                                                  _usec(t))
+                                                  int(round((f.h0_m - n) * 1000)), _usec(t))
 
     def close(self) -> None:
         self._conn.close()

@@ -212,8 +212,8 @@ def mavlink(
                                                             "week and ms (default: now; ArduPilot needs week > 0)"),
     yaw: bool = typer.Option(True, "--yaw/--no-yaw", help="GPS_INPUT carries our heading (ArduPilot then may use it "
                                                          "as its yaw source; --no-yaw leaves it to the compass)"),
-    geoid: float = typer.Option(0.0, "--geoid-undulation-m", help="geoid height above the ellipsoid, subtracted "
-                                                                  "for GPS_INPUT's MSL alt (orthonav has no geoid model)"),
+    geoid: float = typer.Option(None, "--geoid-undulation-m", help="geoid height above the ellipsoid subtracted for "
+                                                                   "GPS_INPUT's MSL alt (default: EGM2008 at each fix)"),
 ) -> None:
     """Stream the estimate of a replay or a run as MAVLink GPS_INPUT and ODOMETRY.
 
@@ -263,7 +263,8 @@ def mavlink(
     except OrthonavError as exc:
         fail(exc)
     typer.echo(f"{result.status}: sent {bridge.sent['GPS_INPUT']} GPS_INPUT, {bridge.sent['ODOMETRY']} ODOMETRY, "
-               f"{bridge.sent['HEARTBEAT']} HEARTBEAT to {bridge.url} over {result.t_end:.1f} s")
+               f"{bridge.sent['HEARTBEAT']} HEARTBEAT to {bridge.url} over {result.t_end:.1f} s; MSL heights from "
+               f"{bridge.geoid}")
 
 
 def _replay_with(flight, overrides, hook):

@@ -20,6 +20,7 @@ from orthonav.logs.mavlink_bridge import (
 )
 from orthonav.nav import messages as m
 from orthonav.nav.errors import ConfigError, MeasurementError
+from orthonav.nav.geoid import geoid_undulation_m
 from orthonav.nav.rotation import euler_from_quat, quat_from_euler, quat_multiply, quat_to_dcm, rotvec_to_quat
 
 
@@ -80,7 +81,7 @@ def test_peer_decodes_gps_input_and_odometry(frame):
         lat, lon, h = frame.ned_to_geodetic(est.position_ned)
         assert gps.time_usec == odo.time_usec == round(est.t * 1e6)
         assert (gps.lat, gps.lon) == (round(lat * 1e7), round(lon * 1e7))
-        assert gps.alt == pytest.approx(h, abs=1e-4)
+        assert gps.alt == pytest.approx(h - geoid_undulation_m(lat, lon), abs=1e-4)  # MSL: EGM2008 by default
         assert gps.fix_type == 3 and gps.satellites_visible == 12
         assert gps.horiz_accuracy == pytest.approx(math.sqrt(_lambda_max_2x2(P[:2, :2])), rel=1e-6)
         assert gps.horiz_accuracy > math.sqrt(max(P[0, 0], P[1, 1])) - 1e-6
@@ -172,7 +173,9 @@ def test_tcp_peer(frame):
         server.close()
     assert got["GPS_INPUT"][0].time_usec == 0 and got["GPS_INPUT"][0].fix_type == 3
     origin = got["SET_GPS_GLOBAL_ORIGIN"][0]
-    assert (origin.latitude, origin.longitude, origin.altitude) == (440521000, -1230868000, 130000)
+    msl_mm = round((130.0 - geoid_undulation_m(44.0521, -123.0868)) * 1000)  # 130 m above the ellipsoid, EGM2008 MSL
+    assert (origin.latitude, origin.longitude, origin.altitude) == (440521000, -1230868000, msl_mm)
+    assert abs(msl_mm - 152589) <= 1  # ~22.6 m of geoid below the ellipsoid at Autzen
 
 
 @pytest.mark.parametrize("url, message", [
