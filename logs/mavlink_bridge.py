@@ -25,6 +25,11 @@ Two paths, both sent by default:
   ``quality`` 100/50/-1 for healthy/degraded/failed; ``reset_counter`` counts estimate-time
   jumps backwards (a new replay).
 
+Autopilots (`AUTOPILOTS`, `autopilot=`): "ardupilot" sends GPS_INPUT by default, and ODOMETRY
+(ExternalNav) only in the one frame pair ArduPilot reads, LOCAL_FRD / BODY_FRD, without angular
+rates; "px4" sends ODOMETRY (EKF2 external vision) in LOCAL_NED / BODY_FRD; "generic" both
+messages as above. `messages=` overrides which are sent, never their frames.
+
 Rate: at most `rate_hz` per message in *estimate time* (sim time), plus a HEARTBEAT at
 `heartbeat_hz`; pacing against the wall clock is the caller's business (a replay may run
 faster than real time). Addresses: only loopback unless `allow_remote=True`. With ``udpin:``
@@ -58,6 +63,31 @@ MAV = mavutil.mavlink
 
 SCHEMES = ("udpout", "udpin", "tcp")
 MESSAGES = ("GPS_INPUT", "ODOMETRY")
+
+
+@dataclass(frozen=True)
+class AutopilotProfile:
+    """What one autopilot reads, and in which frames: the messages sent unless told otherwise,
+    ODOMETRY's pose frame (its velocity is always BODY_FRD), and whether ODOMETRY may carry
+    angular rates (ArduPilot takes an ODOMETRY with finite rates for a body-velocity message
+    without pose)."""
+
+    name: str
+    messages: tuple[str, ...]
+    odometry_frame: int
+    angular_rates: bool
+    setup: str
+
+
+AUTOPILOTS = {
+    "generic": AutopilotProfile("generic", MESSAGES, MAV.MAV_FRAME_LOCAL_NED, True,
+                                "GPS_INPUT and ODOMETRY (pose in LOCAL_NED): for a peer that is not an autopilot"),
+    "ardupilot": AutopilotProfile("ardupilot", ("GPS_INPUT",), MAV.MAV_FRAME_LOCAL_FRD, False,
+                                  "GPS_INPUT (GPS1_TYPE 14); ODOMETRY for ExternalNav (EK3_SRC1_POSXY 6) only as "
+                                  "LOCAL_FRD / BODY_FRD without rates, the one pair ArduPilot reads"),
+    "px4": AutopilotProfile("px4", ("ODOMETRY",), MAV.MAV_FRAME_LOCAL_NED, True,
+                            "ODOMETRY for EKF2 external vision (EKF2_EV_CTRL): pose LOCAL_NED, velocity BODY_FRD"),
+}
 GPS_WEEK_S = 604800.0
 PEER_TIMEOUT_S = 30.0  # how long a udpin bridge waits for its peer to speak first
 
@@ -219,12 +249,16 @@ def upper_triangle(matrix: np.ndarray) -> list[float]:
 
 
 def odometry_fields(est: m.NavEstimate, angular_rate: np.ndarray | None = None,
-                    angular_rate_cov: np.ndarray | None = None, reset_counter: int = 0) -> dict:
-    """The ODOMETRY fields for one estimate (see the module doc)."""
+                    angular_rate_cov: np.ndarray | None = None, reset_counter: int = 0,
+                    frame_id: int = MAV.MAV_FRAME_LOCAL_NED) -> dict:
+    """The ODOMETRY fields for one estimate (see the module doc); `frame_id` names the pose frame
+    (LOCAL_NED, or LOCAL_FRD for ArduPilot: the same axes here, north-aligned)."""
+    if frame_id not in (MAV.MAV_FRAME_LOCAL_NED, MAV.MAV_FRAME_LOCAL_FRD):
+        raise ConfigError(f"odometry_fields.frame_id: expected MAV_FRAME_LOCAL_NED or MAV_FRAME_LOCAL_FRD, got {frame_id!r}")
     v_body = quat_to_dcm(est.attitude).T @ est.velocity_ned
     rate = np.full(3, np.nan) if angular_rate is None else np.asarray(angular_rate, np.float64)
     return {
-        "time_usec": _usec(est.t), "frame_id": MAV.MAV_FRAME_LOCAL_NED, "child_frame_id": MAV.MAV_FRAME_BODY_FRD,
+        "time_usec": _usec(est.t), "frame_id": frame_id, "child_frame_id": MAV.MAV_FRAME_BODY_FRD,
         "x": float(est.position_ned[0]), "y": float(est.position_ned[1]), "z": float(est.position_ned[2]),
         "q": [float(x) for x in est.attitude],
         "vx": float(v_body[0]), "vy": float(v_body[1]), "vz": float(v_body[2]),
@@ -250,7 +284,8 @@ class MavlinkBridge:
     come sooner than 1/rate_hz after the last one sent and returns whether it sent)."""
 
     def __init__(self, frame: LocalFrame, url: str = "udpout:127.0.0.1:14550", rate_hz: float = 10.0, *,
-                 messages: tuple[str, ...] = MESSAGES, allow_remote: bool = False, source_system: int = 1,
+                 messages: tuple[str, ...] | None = None, autopilot: str = "generic", allow_remote: bool = False,
+                 source_system: int = 1,
                  source_component: int = MAV.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, heartbeat_hz: float = 1.0,
                  satellites_visible: int = 12, dop_reference_m: float = 1.0, geoid_undulation_m: float | None = None,
                  gps_time_at_t0_s: float | None = None, peer_timeout_s: float = PEER_TIMEOUT_S, send_yaw: bool = True):
@@ -259,6 +294,10 @@ class MavlinkBridge:
         self.url = parse_url(url, allow_remote)
         self.period = 1.0 / positive(rate_hz, "MavlinkBridge.rate_hz", ConfigError)
         self.heartbeat_period = 1.0 / positive(heartbeat_hz, "MavlinkBridge.heartbeat_hz", ConfigError)
+        if autopilot not in AUTOPILOTS:
+            raise ConfigError(f"MavlinkBridge.autopilot: expected one of {sorted(AUTOPILOTS)}, got {autopilot!r}")
+        self.autopilot = AUTOPILOTS[autopilot]
+        messages = self.autopilot.messages if messages is None else messages
         unknown = set(messages) - set(MESSAGES)
         if unknown or not messages:
             raise ConfigError(f"MavlinkBridge.messages: expected a non-empty subset of {MESSAGES}, got {messages!r}")
@@ -312,7 +351,11 @@ class MavlinkBridge:
             self._conn.mav.gps_input_send(**gps_input_fields(est, self.frame, **self._gps_options))
             self.sent["GPS_INPUT"] += 1
         if "ODOMETRY" in self.messages:
-            self._conn.mav.odometry_send(**odometry_fields(est, angular_rate, angular_rate_cov, self.reset_counter))
+            if angular_rate is not None and not self.autopilot.angular_rates:
+                raise MeasurementError(f"MavlinkBridge.send: {self.autopilot.name} reads an ODOMETRY with angular rates as a "
+                                       "body-velocity message without pose; send it without angular_rate")
+            self._conn.mav.odometry_send(**odometry_fields(est, angular_rate, angular_rate_cov, self.reset_counter,
+                                                           self.autopilot.odometry_frame))
             self.sent["ODOMETRY"] += 1
         self._last_sent = t
         return True

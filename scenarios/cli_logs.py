@@ -205,7 +205,9 @@ def mavlink(
     set_: list[str] = typer.Option([], "--set", help="override (estimator.* for a replay; any key for a scenario)"),
     run_out: Path = typer.Option(None, "--run-out", help="with --scenario: folder for the run's outputs"),
     allow_remote: bool = typer.Option(False, "--allow-remote", help="allow a non-loopback address"),
-    messages: str = typer.Option("GPS_INPUT,ODOMETRY", "--messages", help="which to send (comma-separated)"),
+    autopilot: str = typer.Option("generic", "--autopilot", help="ardupilot (GPS_INPUT; ODOMETRY as LOCAL_FRD), px4 "
+                                                                 "(ODOMETRY, LOCAL_NED) or generic (both)"),
+    messages: str = typer.Option(None, "--messages", help="which to send (comma-separated; default: the autopilot's)"),
     sysid: int = typer.Option(1, "--sysid", help="MAVLink system id (the vehicle's, for a companion computer)"),
     compid: int = typer.Option(197, "--compid", help="MAVLink component id (197: visual-inertial odometry)"),
     gps_start: str = typer.Option(None, "--gps-start", help="UTC of estimate time 0 (ISO 8601) for GPS_INPUT's "
@@ -245,11 +247,12 @@ def mavlink(
             if rate_hz > 1.05 * recorded_hz:
                 typer.secho(f"warning: --rate-hz {rate_hz:g} exceeds the recording's estimate rate ({recorded_hz:.3g} Hz): "
                             "at most that many are sent", fg=typer.colors.YELLOW, err=True)
-        names = tuple(n.strip() for n in messages.split(",") if n.strip())
+        names = tuple(n.strip() for n in messages.split(",") if n.strip()) if messages is not None else None
         if out.startswith("udpin:"):
             typer.echo(f"listening on {out}: waiting up to {PEER_TIMEOUT_S:g} s for the autopilot or GCS to send first",
                        err=True)
-        with MavlinkBridge(frame, out, rate_hz, allow_remote=allow_remote, messages=names, source_system=sysid,
+        with MavlinkBridge(frame, out, rate_hz, allow_remote=allow_remote, messages=names, autopilot=autopilot,
+                           source_system=sysid,
                            source_component=compid, geoid_undulation_m=geoid, gps_time_at_t0_s=gps_t0,
                            send_yaw=yaw) as bridge:
             bridge.send_origin()
@@ -262,7 +265,8 @@ def mavlink(
             result = source(hook)
     except OrthonavError as exc:
         fail(exc)
-    typer.echo(f"{result.status}: sent {bridge.sent['GPS_INPUT']} GPS_INPUT, {bridge.sent['ODOMETRY']} ODOMETRY, "
+    typer.echo(f"{result.status} ({bridge.autopilot.name}: {bridge.autopilot.setup}): sent {bridge.sent['GPS_INPUT']} "
+               f"GPS_INPUT, {bridge.sent['ODOMETRY']} ODOMETRY, "
                f"{bridge.sent['HEARTBEAT']} HEARTBEAT to {bridge.url} over {result.t_end:.1f} s; MSL heights from "
                f"{bridge.geoid}")
 

@@ -241,3 +241,51 @@ def test_udpin_waits_for_a_peer_then_streams_to_it(frame):
     lonely = _free_port()
     with pytest.raises(ConfigError, match=f"udpin:127.0.0.1:{lonely}: no peer sent anything within 0.3 s"):
         MavlinkBridge(frame, f"udpin:127.0.0.1:{lonely}", peer_timeout_s=0.3)
+
+
+@pytest.mark.parametrize("autopilot, messages, frame_id", [
+    ("ardupilot", {"GPS_INPUT"}, None),
+    ("px4", {"ODOMETRY"}, mavutil.mavlink.MAV_FRAME_LOCAL_NED),
+    ("generic", {"GPS_INPUT", "ODOMETRY"}, mavutil.mavlink.MAV_FRAME_LOCAL_NED),
+])
+def test_each_autopilot_gets_its_messages_and_frames(frame, autopilot, messages, frame_id):
+    port = _free_port()
+    rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+    ests = _estimates(np.random.default_rng(7), 10, rate=5.0)
+    try:
+        with MavlinkBridge(frame, f"udpout:127.0.0.1:{port}", rate_hz=5.0, autopilot=autopilot) as bridge:
+            for e in ests:
+                bridge.send(e)
+            got = _receive(rx, 10)
+    finally:
+        rx.close()
+    assert {k for k, v in bridge.sent.items() if v and k != "HEARTBEAT"} == messages
+    assert {k for k, v in got.items() if v} == messages
+    for odo in got["ODOMETRY"]:
+        assert (odo.frame_id, odo.child_frame_id) == (frame_id, mavutil.mavlink.MAV_FRAME_BODY_FRD)
+        assert all(math.isfinite(c) for c in odo.pose_covariance)  # the 6x6 pose block the EKFs read
+        linear = [odo.velocity_covariance[i] for i in (0, 1, 2, 6, 7, 11)]  # the 3x3 velocity block (rates unknown: NaN)
+        assert all(math.isfinite(c) for c in linear)
+
+
+def test_ardupilot_odometry_is_local_frd_without_rates(frame):
+    port = _free_port()
+    rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+    est = _estimates(np.random.default_rng(8), 1)[0]
+    try:
+        with MavlinkBridge(frame, f"udpout:127.0.0.1:{port}", autopilot="ardupilot", messages=("ODOMETRY",)) as bridge:
+            with pytest.raises(MeasurementError, match="body-velocity message without pose"):
+                bridge.send(est, angular_rate=np.array([0.1, 0.0, 0.0]))
+            bridge.send(est)
+            odo = _receive(rx, 1, ("ODOMETRY",))["ODOMETRY"][0]
+    finally:
+        rx.close()
+    # ArduPilot reads ODOMETRY only as LOCAL_FRD / BODY_FRD, and one with finite rates as a twist without pose
+    assert (odo.frame_id, odo.child_frame_id) == (mavutil.mavlink.MAV_FRAME_LOCAL_FRD, mavutil.mavlink.MAV_FRAME_BODY_FRD)
+    assert all(math.isnan(r) for r in (odo.rollspeed, odo.pitchspeed, odo.yawspeed))
+    assert (odo.x, odo.y, odo.z) == pytest.approx(tuple(est.position_ned), abs=1e-3)
+
+
+def test_an_unknown_autopilot_is_named(frame):
+    with pytest.raises(ConfigError, match="MavlinkBridge.autopilot: expected one of"):
+        MavlinkBridge(frame, "udpout:127.0.0.1:14599", autopilot="inav")
