@@ -6,10 +6,14 @@ The binaries are test fixtures of the project's machines, not part of orthonav: 
 GPLv3, so we never copy, vendor or ship them. `find_sitl` looks for them (``$ORTHONAV_SITL_DIR``,
 else ``shared/sitl`` next to the repository) and returns None when absent, so a test can skip.
 
-`fly` starts ``arducopter --model quad`` in an empty working folder (SITL writes eeprom.bin and
-logs/*.BIN there), records every MAVLink message it receives as a .tlog (per packet an 8-byte
-big-endian UNIX-µs receive stamp, then the packet, as MAVProxy and QGC write them), waits for a
-GPS fix and an EKF3 position, flies a small GUIDED pattern, lands, and stops SITL in a `finally`.
+`sitl_session` is a context manager that starts ``arducopter --model quad`` in an empty working
+folder (SITL writes eeprom.bin and logs/*.BIN there), connects to its SERIAL0 as a ground station,
+records every MAVLink message it receives as a .tlog (per packet an 8-byte big-endian UNIX-µs
+receive stamp, then the packet, as MAVProxy and QGC write them), sets the parameters and streams,
+yields a `SitlSession` (waits, commands, modes, arm, take-off, land, the last message per type,
+the STATUSTEXTs, the TCP port of SERIAL1 for a second MAVLink client) and stops SITL when the
+block ends, however it ends. `fly` is one use of it: wait for a GPS fix and an EKF3 position, fly a
+small GUIDED pattern, land, wait for the DataFlash log to close.
 Timeouts count the autopilot's boot clock (simulated seconds), so they hold at any speedup; a
 wall-clock cap and a stall check (`STALL_WALL_S` without MAVLink) catch a SITL that hangs.
 
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import math
 import os
 import random
@@ -32,9 +37,11 @@ import socket
 import struct
 import subprocess
 import time
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import NoReturn
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil: SITL talks MAVLink 2 and so do we
 from pymavlink import mavutil
@@ -48,6 +55,7 @@ M = mavutil.mavlink
 SITL_DIR_ENV = "ORTHONAV_SITL_DIR"
 DEFAULT_SITL_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "sitl"
 BASE_PORT = 5760          # SERIAL0 of instance 0; instance I serves on BASE_PORT + 10 * I
+SERIAL_PORT_OFFSETS = {0: 0, 1: 2, 2: 3}  # SITL's TCP ports: SERIAL0 5760, SERIAL1 5762, SERIAL2 5763 (+ 10 * I)
 STALL_WALL_S = 15.0       # no MAVLink for this long (wall clock) means SITL hung or died
 HEARTBEAT_WALL_S = 30.0
 LOG_PERSIST_S = 15.0      # AP_Logger goes on logging this long after disarm (seen on this build)
@@ -82,7 +90,9 @@ DEFAULT_RATES_HZ: dict[str, float] = {
     "GPS_RAW_INT": 5.0, "GLOBAL_POSITION_INT": 10.0, "EKF_STATUS_REPORT": 2.0, "SYS_STATUS": 1.0,
     "SYSTEM_TIME": 1.0,
 }
-_FLIGHT_STREAMS = ("GLOBAL_POSITION_INT", "GPS_RAW_INT", "EKF_STATUS_REPORT")  # the flight itself watches these
+_FLIGHT_STREAMS = ("GLOBAL_POSITION_INT", "GPS_RAW_INT", "EKF_STATUS_REPORT")  # the session's waits watch these
+# A session's streams unless the caller names its own (with _FLIGHT_STREAMS always added at DEFAULT_RATES_HZ).
+SESSION_RATES_HZ: dict[str, float] = {"ATTITUDE": 10.0, "SYS_STATUS": 1.0, "SYSTEM_TIME": 1.0}
 
 _EKF_READY = M.EKF_ATTITUDE | M.EKF_VELOCITY_HORIZ | M.EKF_POS_HORIZ_ABS | M.EKF_POS_VERT_ABS | M.EKF_PRED_POS_HORIZ_ABS
 _EKF_BAD = M.EKF_CONST_POS_MODE | M.EKF_UNINITIALIZED | M.EKF_GPS_GLITCHING
@@ -203,13 +213,14 @@ def _pick_instance(instance: int | None) -> int:
 class _Link:
     """One MAVLink connection to SITL. Every received message goes through `pump`, which writes it
     to the tlog and keeps what the waits look at: the last message per type, the boot clock and
-    the last STATUSTEXTs (for error messages)."""
+    the last STATUSTEXTs (for error messages); then it hands the message to each listener."""
 
     def __init__(self, conn, tlog, proc: subprocess.Popen, output: Path, speedup: float) -> None:
         self.conn, self.tlog, self.proc, self.output, self.speedup = conn, tlog, proc, output, speedup
         self.last: dict[str, object] = {}
         self.texts: collections.deque[str] = collections.deque(maxlen=12)
         self.all_texts: list[str] = []
+        self.listeners: list[Callable[[object], None]] = []
         self.boot_s = 0.0
         self.target = (1, 1)
         self.firmware = ""
@@ -240,6 +251,8 @@ class _Link:
             text = f"[{self.boot_s:7.1f} s] {msg.text.rstrip(chr(0))}"
             self.texts.append(text)
             self.all_texts.append(text)
+        for listener in self.listeners:
+            listener(msg)
         return msg
 
     def wait(self, what: str, sim_timeout_s: float, done, required: bool = True):
@@ -257,7 +270,7 @@ class _Link:
                     return None
                 self.fail(f"{what}: not done within {sim_timeout_s:.0f} s (simulated)")
 
-    def fail(self, what: str):
+    def fail(self, what: str) -> NoReturn:
         texts = "; ".join(self.texts) or "none"
         tail = ""
         if self.output.is_file():
@@ -373,96 +386,6 @@ def _configure(link: _Link, rates_hz: dict[str, float], params: dict[str, float]
     return echoed | {name: link.set_param(name, value) for name, value in params.items()}
 
 
-def _ready(link: _Link) -> bool:
-    gps, ekf = link.last.get("GPS_RAW_INT"), link.last.get("EKF_STATUS_REPORT")
-    return bool(gps is not None and gps.fix_type >= 3 and ekf is not None
-                and ekf.flags & _EKF_READY == _EKF_READY and not ekf.flags & _EKF_BAD)
-
-
-def _arm(link: _Link, sim_timeout_s: float = 60.0) -> None:
-    """Arm, retrying while pre-arm checks still fail; the refusals' STATUSTEXTs end up in the error."""
-    deadline = link.boot_s + sim_timeout_s
-    while link.boot_s < deadline:
-        if link.command("arm", M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED:
-            link.wait("armed flag in HEARTBEAT", 5.0, lambda m: link.armed())
-            return
-        retry = link.boot_s + 2.0
-        link.wait("retry pause", 10.0, lambda m, until=retry: link.boot_s >= until)
-    link.fail(f"arming refused for {sim_timeout_s:.0f} s (simulated)")
-
-
-@dataclass
-class _Flown:
-    home: tuple[float, float, float]
-    targets: list[tuple[float, float]]
-    armed_s: float
-    disarmed_s: float
-
-
-def _fly_plan(link: _Link, plan: FlightPlan) -> _Flown:
-    """GUIDED, arm, take off, visit each waypoint, then LAND/RTL until disarmed."""
-    link.set_mode("GUIDED")
-    guided = link.mode_number("GUIDED")
-    _arm(link)
-    armed_s = link.boot_s
-    lat0, lon0, alt0, _ = link.position()
-    frame = LocalFrame(lat0, lon0, alt0)  # MSL height as frame height: only horizontal offsets are used
-
-    def in_guided() -> None:
-        if not link.armed():
-            link.fail("disarmed in flight")
-        if link.last["HEARTBEAT"].custom_mode != guided:
-            link.fail(f"left GUIDED (now custom mode {link.last['HEARTBEAT'].custom_mode})")
-
-    if link.command("takeoff", M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, plan.altitude_m) != M.MAV_RESULT_ACCEPTED:
-        link.fail("NAV_TAKEOFF refused")
-    link.wait(f"climb to {plan.altitude_m:g} m", plan.altitude_m + 30.0,
-              lambda m: in_guided() or link.position()[3] >= plan.altitude_m - 1.0)
-    targets, prev = [], (0.0, 0.0)
-    for north, east in plan.waypoints_ne:
-        lat, lon, _ = (float(x) for x in frame.ned_to_geodetic([north, east, 0.0]))
-        targets.append((lat, lon))
-        link.conn.mav.set_position_target_global_int_send(
-            0, *link.target, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, _POSITION_ONLY, round(lat * 1e7), round(lon * 1e7),
-            plan.altitude_m, 0, 0, 0, 0, 0, 0, 0, 0)
-
-        def arrived(m, target=(north, east)) -> bool:
-            in_guided()
-            n, e, _ = frame.geodetic_to_ned(*link.position()[:3])
-            return math.hypot(n - target[0], e - target[1]) <= plan.arrive_radius_m
-
-        leg = math.hypot(north - prev[0], east - prev[1])
-        link.wait(f"reach waypoint {north:g} m N, {east:g} m E", leg / 2.0 + 30.0, arrived)
-        prev = (north, east)
-    link.set_mode(plan.end)
-    link.wait(f"{plan.end} until disarmed", plan.altitude_m / 0.5 + 90.0, lambda m: not link.armed())
-    return _Flown((lat0, lon0, alt0), targets, armed_s, link.boot_s)
-
-
-def _closed_bins(link: _Link, workdir: Path, quiet_s: float = 3.0) -> list[Path]:
-    """The .BIN files once ArduPilot has closed them. It goes on logging for `LOG_PERSIST_S`
-    after disarm; stopping SITL before would lose more of the log's end. While logging, the
-    writer grows the file at least every 2 s, so `quiet_s` (simulated) without growth means closed.
-    (Even then the file ends inside its last record: ArduPilot writes 512-byte aligned blocks and
-    drops the rest of its buffer when it closes a log.)"""
-    state = {"sizes": None, "since": link.boot_s, "checked": -1.0}
-
-    def closed(m) -> bool:
-        if link.boot_s - state["checked"] < 0.25:
-            return False
-        state["checked"] = link.boot_s
-        sizes = [(b, b.stat().st_size) for b in sorted((workdir / "logs").glob("*.BIN"))]
-        if sizes != state["sizes"]:
-            state["sizes"], state["since"] = sizes, link.boot_s
-        return bool(sizes) and link.boot_s - state["since"] >= quiet_s
-
-    link.wait(f"DataFlash log in {workdir / 'logs'} closed after disarm", LOG_PERSIST_S + 20.0, closed)
-    bins = [b for b, n in state["sizes"] if n > 0]
-    if not bins:
-        link.fail(f"only empty DataFlash logs in {workdir / 'logs'} after the flight")
-    return bins
-
-
 def _stop(proc: subprocess.Popen, wall_s: float = 10.0) -> None:
     """SIGTERM, then SIGKILL if SITL has not exited within `wall_s`."""
     if proc.poll() is None:
@@ -474,7 +397,292 @@ def _stop(proc: subprocess.Popen, wall_s: float = 10.0) -> None:
             proc.wait(timeout=wall_s)
 
 
+# --------------------------------------------------------------------------- the session
+class SitlSession:
+    """A running ArduPilot SITL and our ground-station link to it (its SERIAL0), as `sitl_session`
+    yields it. Waits count the autopilot's boot clock (`boot_s`, simulated seconds, from the
+    time_boot_ms of the streams); every step that the autopilot can refuse fails with a SitlError
+    naming the step, the last STATUSTEXTs and the tail of SITL's output.
+
+    A second MAVLink client (a companion computer, our MAVLink bridge) connects to
+    ``tcp:127.0.0.1:<serial_port(1)>``: SITL serves SERIAL0 on TCP 5760 + 10*I, SERIAL1 on
+    5762 + 10*I and SERIAL2 on 5763 + 10*I (I the instance); both SERIAL1 and SERIAL2 speak MAVLink."""
+
+    def __init__(self, link: _Link, *, install: SitlInstall, workdir: Path, model: str, speedup: float, instance: int,
+                 sysid: int, rates_hz: dict[str, float], started_utc: str, tlog: Path | None, output: Path) -> None:
+        self._link = link
+        self.install, self.workdir, self.model, self.speedup = install, workdir, model, speedup
+        self.instance, self.sysid, self.rates_hz, self.started_utc = instance, sysid, rates_hz, started_utc
+        self.tlog, self.output = tlog, output
+        self.params: dict[str, float] = {}  # boot and runtime parameters as the autopilot echoed them
+
+    # -- state
+    @property
+    def proc(self) -> subprocess.Popen:
+        """The SITL process (``proc.poll()`` is not None once the session has ended)."""
+        return self._link.proc
+
+    @property
+    def firmware(self) -> str:
+        """From AUTOPILOT_VERSION, e.g. "4.7.0-dev git 90700977"."""
+        return self._link.firmware
+
+    @property
+    def boot_s(self) -> float:
+        """The autopilot's boot clock (simulated s) as of the last message with time_boot_ms."""
+        return self._link.boot_s
+
+    @property
+    def statustexts(self) -> list[str]:
+        """Every STATUSTEXT so far, each prefixed with the boot time it came at."""
+        return list(self._link.all_texts)
+
+    @property
+    def armed(self) -> bool:
+        return self._link.armed()
+
+    def last(self, name: str):
+        """The last message of type `name` received (a pymavlink message), or None."""
+        return self._link.last.get(name)
+
+    def position(self) -> tuple[float, float, float, float]:
+        """lat, lon (deg), altitude MSL and above home (m) from the last GLOBAL_POSITION_INT."""
+        return self._link.position()
+
+    def position_ready(self) -> bool:
+        """GPS_RAW_INT has a 3D fix and EKF3 reports attitude, horizontal velocity and absolute
+        horizontal and vertical position, without constant-position mode or a GPS glitch."""
+        gps, ekf = self.last("GPS_RAW_INT"), self.last("EKF_STATUS_REPORT")
+        return bool(gps is not None and gps.fix_type >= 3 and ekf is not None
+                    and ekf.flags & _EKF_READY == _EKF_READY and not ekf.flags & _EKF_BAD)
+
+    def serial_port(self, serial: int = 1) -> int:
+        """The TCP port SITL serves its SERIALn on (n in 0..2; SERIAL3/4 are its simulated GPSes)."""
+        if serial not in SERIAL_PORT_OFFSETS:
+            raise ConfigError(f"SitlSession.serial_port: SITL serves SERIAL0..2 on TCP, not SERIAL{serial}")
+        return BASE_PORT + SERIAL_PORT_OFFSETS[serial] + 10 * self.instance
+
+    @property
+    def serial1_port(self) -> int:
+        return self.serial_port(1)
+
+    # -- the link
+    def on_message(self, listener: Callable[[object], None]) -> Callable[[object], None]:
+        """Call `listener(msg)` with every message received from now on, also inside the waits
+        (so a caller can feed the autopilot while it waits for an arm or a climb)."""
+        self._link.listeners.append(listener)
+        return listener
+
+    def pump(self, wall_timeout_s: float = 0.05):
+        """Receive at most one message (None if none came within `wall_timeout_s`)."""
+        return self._link.pump(wall_timeout_s)
+
+    def wait(self, what: str, sim_timeout_s: float, done: Callable[[object], object], required: bool = True):
+        """Pump until `done(msg)` (msg may be None) returns something truthy and return that;
+        after `sim_timeout_s` on the boot clock fail naming `what` (or return None if not `required`)."""
+        return self._link.wait(what, sim_timeout_s, done, required)
+
+    def wait_s(self, seconds: float, what: str = "pause") -> None:
+        """Pump for `seconds` of the boot clock."""
+        until = self.boot_s + seconds
+        self.wait(what, seconds + 10.0, lambda m: self.boot_s >= until)
+
+    def fail(self, what: str) -> NoReturn:
+        """Raise a SitlError naming `what`, the last STATUSTEXTs and the tail of SITL's output."""
+        self._link.fail(what)
+
+    # -- requests
+    def command(self, command: int, *params: float, what: str | None = None, sim_timeout_s: float = 5.0) -> int:
+        """COMMAND_LONG to the autopilot; the MAV_RESULT of its COMMAND_ACK."""
+        return self._link.command(what or f"command {command}", command, *params, sim_timeout_s=sim_timeout_s)
+
+    def param(self, name: str) -> float:
+        """The autopilot's value of parameter `name` (fails if the firmware has no such parameter)."""
+        return float(self._link.param(name).param_value)
+
+    def set_param(self, name: str, value: float) -> float:
+        """Set `name` at runtime and return the value the autopilot echoed (fails if it kept another)."""
+        return float(self._link.set_param(name, value))
+
+    def request_rate(self, name: str, hz: float) -> None:
+        """SET_MESSAGE_INTERVAL for message `name` on this link, in simulated Hz."""
+        self._link.request_rate(name, hz)
+
+    def mode_number(self, name: str) -> int:
+        return self._link.mode_number(name)
+
+    def set_mode(self, name: str) -> None:
+        """Switch flight mode and wait for the HEARTBEAT to show it."""
+        self._link.set_mode(name)
+
+    def expect_flying(self, mode: str) -> None:
+        """Fail unless the vehicle is armed and in flight mode `mode`."""
+        hb = self.last("HEARTBEAT")
+        if not self.armed:
+            self.fail("disarmed in flight")
+        if hb.custom_mode != self.mode_number(mode):
+            self.fail(f"left {mode} (now custom mode {hb.custom_mode})")
+
+    def arm(self, sim_timeout_s: float = 60.0) -> None:
+        """Arm, retrying every 2 s while pre-arm checks still fail; their STATUSTEXTs end up in the error."""
+        deadline = self.boot_s + sim_timeout_s
+        while self.boot_s < deadline:
+            if self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arm") == M.MAV_RESULT_ACCEPTED:
+                self.wait("armed flag in HEARTBEAT", 5.0, lambda m: self.armed)
+                return
+            self.wait_s(2.0, "retry pause")
+        self.fail(f"arming refused for {sim_timeout_s:.0f} s (simulated)")
+
+    def takeoff(self, altitude_m: float, sim_timeout_s: float | None = None, mode: str = "GUIDED") -> None:
+        """NAV_TAKEOFF to `altitude_m` above home (armed, in `mode`), then wait until the relative
+        altitude is within 1 m of it."""
+        if self.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_m, what="takeoff") != M.MAV_RESULT_ACCEPTED:
+            self.fail("NAV_TAKEOFF refused")
+        timeout = altitude_m + 30.0 if sim_timeout_s is None else sim_timeout_s
+        self.wait(f"climb to {altitude_m:g} m", timeout, lambda m: self.expect_flying(mode) or self.position()[3] >= altitude_m - 1.0)
+
+    def goto(self, lat_deg: float, lon_deg: float, relative_alt_m: float) -> None:
+        """SET_POSITION_TARGET_GLOBAL_INT (position only, altitude above home): a GUIDED target.
+        Nothing acknowledges it; wait on `position()` for the arrival."""
+        self._link.conn.mav.set_position_target_global_int_send(
+            0, *self._link.target, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, _POSITION_ONLY, round(lat_deg * 1e7), round(lon_deg * 1e7),
+            relative_alt_m, 0, 0, 0, 0, 0, 0, 0, 0)
+
+    def land(self, mode: str = "LAND", sim_timeout_s: float | None = None) -> None:
+        """Switch to `mode` (LAND, RTL) and wait until the autopilot disarms."""
+        self.set_mode(mode)
+        timeout = max(self.position()[3], 0.0) / 0.5 + 90.0 if sim_timeout_s is None else sim_timeout_s
+        self.wait(f"{mode} until disarmed", timeout, lambda m: not self.armed)
+
+
+@contextlib.contextmanager
+def sitl_session(workdir: str | Path, *, install: SitlInstall | None = None, model: str = "quad", speedup: float = 1.0,
+                 instance: int | None = None, params: dict[str, float] | None = None, boot_params: dict[str, float] | None = None,
+                 extra_defaults: Sequence[str | Path] = (), rates_hz: dict[str, float] | None = None,
+                 home: tuple[float, float, float, float] | None = None, sysid: int | None = None,
+                 tlog: bool = True) -> Iterator[SitlSession]:
+    """Start ArduPilot SITL in the empty folder `workdir`, connect, configure, and yield the
+    `SitlSession`; SITL is stopped when the block ends, however it ends (also on an exception or
+    KeyboardInterrupt).
+
+    The defaults files are ArduPilot's own for the model, then `extra_defaults` (e.g. a file with
+    ``GPS1_TYPE 14``), then `boot_params` written to one more file (checked by a PARAM read);
+    `params` are set at runtime (PARAM_SET, checked against the echo). `rates_hz` are the streams
+    on our link (default `SESSION_RATES_HZ`; GLOBAL_POSITION_INT, GPS_RAW_INT and
+    EKF_STATUS_REPORT are always requested, the waits watch them). `home` is SITL's
+    ``--home lat,lon,alt,yaw`` (default its own: CMAC, Canberra), `instance` None takes the first
+    free SITL instance, `sysid` (MAV_SYSID, default random in 2..250) tells our SITL from one
+    started beside it. With `tlog` every message received is kept in ``workdir/flight.tlog``."""
+    install = install or find_sitl()
+    if install is None:
+        raise SitlError(f"ArduPilot SITL not found: set {SITL_DIR_ENV} to a folder with arducopter and copter.parm "
+                        f"(looked in {', '.join(map(str, sitl_search_dirs()))})")
+    if not speedup > 0:
+        raise ConfigError(f"sitl_session.speedup: expected > 0, got {speedup}")
+    workdir = Path(workdir).resolve()
+    workdir.mkdir(parents=True, exist_ok=True)
+    if any(workdir.iterdir()):
+        raise SitlError(f"{workdir}: SITL needs an empty working folder (it writes eeprom.bin and logs/ there)")
+    defaults = [str(install.defaults)]
+    for extra in extra_defaults:
+        if not Path(extra).is_file():
+            raise ConfigError(f"sitl_session.extra_defaults: {extra} is not a file")
+        defaults.append(str(Path(extra).resolve()))
+    params = dict(params or {})
+    boot_params = dict(boot_params or {})
+    rates_hz = dict(SESSION_RATES_HZ if rates_hz is None else rates_hz)
+    for name in _FLIGHT_STREAMS:
+        rates_hz.setdefault(name, DEFAULT_RATES_HZ[name])
+    instance = _pick_instance(instance)
+    sysid = random.randint(2, 250) if sysid is None else sysid
+    if boot_params:
+        extra = workdir / "orthonav-boot.parm"
+        extra.write_text("".join(f"{name} {value:g}\n" for name, value in boot_params.items()))
+        defaults.append(str(extra))
+    cmd = [str(install.binary), "--model", model, "--speedup", f"{speedup:g}", "--defaults", ",".join(defaults),
+           f"-I{instance}", "--sysid", str(sysid), "-w"]
+    if home is not None:
+        cmd += ["--home", ",".join(f"{x:.10g}" for x in home)]
+    output = workdir / f"{install.binary.name}.out"
+    tlog_path = workdir / "flight.tlog" if tlog else None
+    started_utc = datetime.now(UTC).isoformat(timespec="seconds")
+    link = None
+    with contextlib.ExitStack() as files:
+        out = files.enter_context(open(output, "wb"))
+        tlog_file = files.enter_context(open(tlog_path or os.devnull, "wb"))
+        proc = subprocess.Popen(cmd, cwd=workdir, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
+        try:
+            link = _connect(BASE_PORT + 10 * instance, sysid, proc, output, tlog_file, speedup)
+            session = SitlSession(link, install=install, workdir=workdir, model=model, speedup=speedup, instance=instance,
+                                  sysid=sysid, rates_hz=rates_hz, started_utc=started_utc, tlog=tlog_path, output=output)
+            session.params = _configure(link, rates_hz, params, boot_params)
+            yield session
+        finally:
+            if link is not None and link.conn is not None:
+                link.conn.close()
+            _stop(proc)
+
+
 # --------------------------------------------------------------------------- the flight
+@dataclass
+class _Flown:
+    home: tuple[float, float, float]
+    targets: list[tuple[float, float]]
+    armed_s: float
+    disarmed_s: float
+
+
+def _fly_plan(s: SitlSession, plan: FlightPlan) -> _Flown:
+    """GUIDED, arm, take off, visit each waypoint, then LAND/RTL until disarmed."""
+    s.set_mode("GUIDED")
+    s.arm()
+    armed_s = s.boot_s
+    lat0, lon0, alt0, _ = s.position()
+    frame = LocalFrame(lat0, lon0, alt0)  # MSL height as frame height: only horizontal offsets are used
+    s.takeoff(plan.altitude_m)
+    targets, prev = [], (0.0, 0.0)
+    for north, east in plan.waypoints_ne:
+        lat, lon, _ = (float(x) for x in frame.ned_to_geodetic([north, east, 0.0]))
+        targets.append((lat, lon))
+        s.goto(lat, lon, plan.altitude_m)
+
+        def arrived(m, target=(north, east)) -> bool:
+            s.expect_flying("GUIDED")
+            n, e, _ = frame.geodetic_to_ned(*s.position()[:3])
+            return math.hypot(n - target[0], e - target[1]) <= plan.arrive_radius_m
+
+        leg = math.hypot(north - prev[0], east - prev[1])
+        s.wait(f"reach waypoint {north:g} m N, {east:g} m E", leg / 2.0 + 30.0, arrived)
+        prev = (north, east)
+    s.land(plan.end, plan.altitude_m / 0.5 + 90.0)
+    return _Flown((lat0, lon0, alt0), targets, armed_s, s.boot_s)
+
+
+def _closed_bins(s: SitlSession, quiet_s: float = 3.0) -> list[Path]:
+    """The .BIN files once ArduPilot has closed them. It goes on logging for `LOG_PERSIST_S`
+    after disarm; stopping SITL before would lose more of the log's end. While logging, the
+    writer grows the file at least every 2 s, so `quiet_s` (simulated) without growth means closed.
+    (Even then the file ends inside its last record: ArduPilot writes 512-byte aligned blocks and
+    drops the rest of its buffer when it closes a log.)"""
+    logs = s.workdir / "logs"
+    state = {"sizes": None, "since": s.boot_s, "checked": -1.0}
+
+    def closed(m) -> bool:
+        if s.boot_s - state["checked"] < 0.25:
+            return False
+        state["checked"] = s.boot_s
+        sizes = [(b, b.stat().st_size) for b in sorted(logs.glob("*.BIN"))]
+        if sizes != state["sizes"]:
+            state["sizes"], state["since"] = sizes, s.boot_s
+        return bool(sizes) and s.boot_s - state["since"] >= quiet_s
+
+    s.wait(f"DataFlash log in {logs} closed after disarm", LOG_PERSIST_S + 20.0, closed)
+    bins = [b for b, n in state["sizes"] if n > 0]
+    if not bins:
+        s.fail(f"only empty DataFlash logs in {logs} after the flight")
+    return bins
+
+
 def fly(workdir: str | Path, plan: FlightPlan = FlightPlan(), *, install: SitlInstall | None = None, speedup: float = 1.0,
         instance: int | None = None, params: dict[str, float] | None = None, boot_params: dict[str, float] | None = None,
         rates_hz: dict[str, float] | None = None, home: tuple[float, float, float, float] | None = None,
@@ -483,54 +691,21 @@ def fly(workdir: str | Path, plan: FlightPlan = FlightPlan(), *, install: SitlIn
 
     `params` are set at runtime with PARAM_SET (default `DEFAULT_PARAMS`: a small .bin),
     `boot_params` go in a defaults file (default `DEFAULT_BOOT_PARAMS`), `rates_hz` are the
-    tlog's streams (default `DEFAULT_RATES_HZ`), `home` is SITL's ``--home lat,lon,alt,yaw``
-    (default its own: CMAC, Canberra), `instance` None takes the first free SITL instance,
-    `sysid` (MAV_SYSID, default random in 2..250) tells our SITL from one started beside it.
-    Raises SitlError naming the failed step and the last STATUSTEXTs; SITL is stopped always."""
-    install = install or find_sitl()
-    if install is None:
-        raise SitlError(f"ArduPilot SITL not found: set {SITL_DIR_ENV} to a folder with arducopter and copter.parm "
-                        f"(looked in {', '.join(map(str, sitl_search_dirs()))})")
-    if not speedup > 0:
-        raise ConfigError(f"fly.speedup: expected > 0, got {speedup}")
-    workdir = Path(workdir).resolve()
-    workdir.mkdir(parents=True, exist_ok=True)
-    if any(workdir.iterdir()):
-        raise SitlError(f"{workdir}: SITL needs an empty working folder (it writes eeprom.bin and logs/ there)")
+    tlog's streams (default `DEFAULT_RATES_HZ`); `home`, `instance` and `sysid` as for
+    `sitl_session`. Raises SitlError naming the failed step and the last STATUSTEXTs; SITL is
+    stopped always."""
     params = dict(DEFAULT_PARAMS if params is None else params)
     boot_params = dict(DEFAULT_BOOT_PARAMS if boot_params is None else boot_params)
     rates_hz = dict(DEFAULT_RATES_HZ if rates_hz is None else rates_hz)
-    for name in _FLIGHT_STREAMS:
-        rates_hz.setdefault(name, DEFAULT_RATES_HZ[name])
-    instance = _pick_instance(instance)
-    sysid = random.randint(2, 250) if sysid is None else sysid
-    defaults = [str(install.defaults)]
-    if boot_params:
-        extra = workdir / "orthonav-boot.parm"
-        extra.write_text("".join(f"{name} {value:g}\n" for name, value in boot_params.items()))
-        defaults.append(str(extra))
-    cmd = [str(install.binary), "--model", "quad", "--speedup", f"{speedup:g}", "--defaults", ",".join(defaults),
-           f"-I{instance}", "--sysid", str(sysid), "-w"]
-    if home is not None:
-        cmd += ["--home", ",".join(f"{x:.10g}" for x in home)]
-    output, tlog_path = workdir / "arducopter.out", workdir / "flight.tlog"
-    started_utc, wall0 = datetime.now(UTC).isoformat(timespec="seconds"), time.monotonic()
-    link = None
-    with open(output, "wb") as out, open(tlog_path, "wb") as tlog:
-        proc = subprocess.Popen(cmd, cwd=workdir, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
-        try:
-            link = _connect(BASE_PORT + 10 * instance, sysid, proc, output, tlog, speedup)
-            echoed = _configure(link, rates_hz, params, boot_params)
-            link.wait("GPS 3D fix and EKF3 position", ready_timeout_s, lambda m: _ready(link))
-            flown = _fly_plan(link, plan)
-            bins = _closed_bins(link, workdir)
-        finally:
-            if link is not None and link.conn is not None:
-                link.conn.close()
-            _stop(proc)
-    return SitlFlight(tlog_path, bins, workdir, install.binary, install.commit, link.firmware, "quad", speedup, instance, sysid, plan,
-                      echoed, rates_hz, flown.home, flown.targets, flown.armed_s, flown.disarmed_s, time.monotonic() - wall0,
-                      started_utc, link.all_texts)
+    wall0 = time.monotonic()
+    with sitl_session(workdir, install=install, model="quad", speedup=speedup, instance=instance, params=params,
+                      boot_params=boot_params, rates_hz=rates_hz, home=home, sysid=sysid) as s:
+        s.wait("GPS 3D fix and EKF3 position", ready_timeout_s, lambda m: s.position_ready())
+        flown = _fly_plan(s, plan)
+        bins = _closed_bins(s)
+    return SitlFlight(s.tlog, bins, s.workdir, s.install.binary, s.install.commit, s.firmware, s.model, speedup, s.instance, s.sysid,
+                      plan, s.params, s.rates_hz, flown.home, flown.targets, flown.armed_s, flown.disarmed_s, time.monotonic() - wall0,
+                      s.started_utc, s.statustexts)
 
 
 def main(argv: list[str] | None = None) -> None:

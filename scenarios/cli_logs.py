@@ -265,10 +265,9 @@ def mavlink(
             result = source(hook)
     except OrthonavError as exc:
         fail(exc)
-    typer.echo(f"{result.status} ({bridge.autopilot.name}: {bridge.autopilot.setup}): sent {bridge.sent['GPS_INPUT']} "
-               f"GPS_INPUT, {bridge.sent['ODOMETRY']} ODOMETRY, "
-               f"{bridge.sent['HEARTBEAT']} HEARTBEAT to {bridge.url} over {result.t_end:.1f} s; MSL heights from "
-               f"{bridge.geoid}")
+    typer.echo(f"{result.status}: sent {bridge.sent['GPS_INPUT']} GPS_INPUT, {bridge.sent['ODOMETRY']} ODOMETRY, "
+               f"{bridge.sent['HEARTBEAT']} HEARTBEAT to {bridge.url} over {result.t_end:.1f} s")
+    typer.echo(f"  for {bridge.autopilot.name}: {bridge.autopilot.setup}; MSL heights from {bridge.geoid}")
 
 
 def _replay_with(flight, overrides, hook):
