@@ -373,11 +373,16 @@ class Relief:
         return _smoothstep((energy - lo) / max(float(hi - lo), 1e-3)).astype(np.float32)
 
     def __call__(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return self.apply(img, rng)[0]
+
+    def apply(self, img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """The leaned image and how far each pixel's content moved (px, HxW float32)."""
         h, w = img.shape[:2]
         dx, dy = self.field((h, w), rng)
         m = self.mask(img)
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        return cv2.remap(img, xx + dx * m, yy + dy * m, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        out = cv2.remap(img, xx + dx * m, yy + dy * m, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        return out, np.hypot(dx * m, dy * m)
 
 
 @dataclass(frozen=True)
@@ -402,8 +407,13 @@ class Transients:
         return self.vehicles_per_mpx > 0 or self.change_fraction > 0
 
     def __call__(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return self.apply(img, rng)[0]
+
+    def apply(self, img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """The image and the share of each pixel that is new content (HxW float32 in [0, 1])."""
         h, w = img.shape[:2]
         out = img.copy()
+        changed = np.zeros((h, w), np.float32)
         n_patch = int(math.ceil(self.change_fraction * h * w / self.patch_px**2)) if self.change_fraction > 0 else 0
         for _ in range(n_patch):
             ph, pw = (int(np.clip(self.patch_px * f, 4, min(h, w))) for f in rng.uniform(0.6, 1.4, 2))
@@ -420,6 +430,8 @@ class Transients:
             a = (ry[:, None] * rx[None, :]).astype(np.float32)
             a = a[..., None] if img.ndim == 3 else a
             out[y0:y0 + ph, x0:x0 + pw] = out[y0:y0 + ph, x0:x0 + pw] * (1 - a) + src * a
+            region = changed[y0:y0 + ph, x0:x0 + pw]
+            np.maximum(region, a[..., 0] if a.ndim == 3 else a, out=region)
         n_veh = int(rng.poisson(self.vehicles_per_mpx * h * w / 1e6)) if self.vehicles_per_mpx > 0 else 0
         if n_veh:
             mask = np.zeros((h, w), np.float32)
@@ -443,9 +455,10 @@ class Transients:
                 mask[y0:y1, x0:x1][where] = 1.0
                 tone[y0:y1, x0:x1][where] = value if img.ndim == 3 else value[0]
             a = _blur(mask, 0.6)
+            np.maximum(changed, a, out=changed)
             a = a[..., None] if img.ndim == 3 else a
             out = out * (1 - a) + tone * a
-        return out
+        return out, changed
 
 
 @dataclass(frozen=True)
@@ -675,6 +688,17 @@ class EffectsConfig:
 
     def apply(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """The image with every active effect applied (uint8 in, uint8 out, same shape)."""
+        return self._run(image, rng, None)[0]
+
+    def apply_with_change(self, image: np.ndarray, rng: np.random.Generator,
+                          moved_px: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+        """`apply` (the same image for the same rng) and where the scene is no longer the one the
+        geometry says (HxW bool): new content (Transients: patches of change, vehicles, where at
+        least half new) and content the relief moved by more than `moved_px`. A matcher cannot be
+        asked to match there, so training supervises nothing there."""
+        return self._run(image, rng, float(moved_px))
+
+    def _run(self, image: np.ndarray, rng: np.random.Generator, moved_px: float | None) -> tuple[np.ndarray, np.ndarray | None]:
         img = np.asarray(image)
         if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
             raise ConfigError(f"effects.apply: expected an HxW or HxWx3 uint8 image, got {img.dtype} {img.shape}")
@@ -688,15 +712,24 @@ class EffectsConfig:
             (self.color, None), (self.photometric, None), (self.radiometry, None), (self.clouds, "clouds"),
             (self.haze, None), (self.optics, None), (self.blur, None), (self.noise, "noise"),
         ]  # fmt: skip
+        changed = None if moved_px is None else np.zeros(img.shape[:2], bool)
         if any(stage.active for stage, _ in float_stages):
             x = img.astype(np.float32)
             for stage, key in float_stages:
-                if stage.active:
+                if not stage.active:
+                    continue
+                if changed is not None and stage is self.relief:
+                    x, moved = stage.apply(x, rngs[key]())
+                    changed |= moved > moved_px
+                elif changed is not None and stage is self.transients:
+                    x, new = stage.apply(x, rngs[key]())
+                    changed |= new >= 0.5
+                else:
                     x = stage(x, rngs[key]()) if key else stage(x)
             img = _to_u8(x)
         if self.jpeg.active:
             img = self.jpeg(img)
-        return img
+        return img, changed
 
 
 _TYPES = {"color": ColorShift, "photometric": Photometric, "clouds": Clouds, "haze": Haze,

@@ -35,7 +35,9 @@ SUPPORT_PX = 4.0  # resampling support of a pyramid level, in its pixels (pyrDow
 
 @dataclass(frozen=True)
 class Pair:
-    """One training/evaluation pair (uint8 gray images, bool validity masks, H: 0 -> 1)."""
+    """One training/evaluation pair (uint8 gray images, bool validity masks, H: 0 -> 1). A mask is
+    where the image shows the scene H describes: inside the view, and not changed by a preset
+    (new content, moved relief), so supervision and scoring leave the rest out."""
 
     image0: np.ndarray
     image1: np.ndarray
@@ -161,16 +163,18 @@ def preset_draw(name: str, rng: np.random.Generator, difficulty: float = 1.0) ->
 
 
 def _appearance(rgb: np.ndarray, valid: np.ndarray, ranges: EffectRanges, rng: np.random.Generator,
-                preset: EffectsConfig | None = None) -> np.ndarray:
-    """`preset`, then random sim effects on an RGB image, then gray (what the matcher sees);
-    invalid pixels stay 0."""
+                preset: EffectsConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """`preset`, then random sim effects on an RGB image, then gray (what the matcher sees;
+    invalid pixels stay 0), and where the preset changed the scene itself (new content, moved
+    relief: `EffectsConfig.apply_with_change`), which supervision must leave out."""
+    changed = np.zeros(valid.shape, bool)
     if preset is not None and preset.active:
-        rgb = preset.apply(rgb, rng)
+        rgb, changed = preset.apply_with_change(rgb, rng)
     fx = random_effects(rng, ranges)
     out = fx.apply(rgb, rng) if fx.active else rgb
     gray = cv2.cvtColor(out, cv2.COLOR_RGB2GRAY)
     gray[~valid] = 0
-    return gray
+    return gray, changed
 
 
 class PairSampler:
@@ -275,9 +279,10 @@ class PairSampler:
         valid0 = crop.valid
         if _overlap(h01, valid0, valid1, size) < cfg.min_overlap:
             return "too little overlap"
-        img0 = _appearance(crop.image, valid0, ranges0, fx0)
+        img0, _ = _appearance(crop.image, valid0, ranges0, fx0)
         preset = preset_draw(cfg.effects1_preset, fx1, d) if cfg.effects1_preset else None
-        img1 = _appearance(rgb1, valid1, ranges1, fx1, preset)
+        img1, changed1 = _appearance(rgb1, valid1, ranges1, fx1, preset)
+        valid1 = valid1 & ~changed1  # the pixels exist, but no longer show what the geometry says: not supervised
         swapped = bool(geo.random() < cfg.swap_prob)
         foot = np.vstack([foot0, foot1])
         if swapped:

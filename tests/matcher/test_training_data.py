@@ -170,3 +170,21 @@ def test_curriculum_config_is_validated():
         config_from_dict({"data": {"curriculum_start": 1.5}})
     with pytest.raises(ConfigError, match="curriculum_steps"):
         config_from_dict({"data": {"curriculum_steps": -3}})
+
+
+def test_a_preset_s_changed_scene_is_left_out_of_the_supervision():
+    """Through the epoch preset, image 1's patches of new content and moved relief leave its
+    validity mask (so no ground-truth match lands there); the images and the geometry stay."""
+    from orthonav.matcher.training.data import PairSampler, load_maps
+
+    maps = load_maps([])
+    plain = PairSampler(maps, DataConfig(size=128), "holdout")
+    epoch = PairSampler(maps, DataConfig(size=128, effects1_preset="epoch:1"), "holdout")
+    fewer = 0
+    for k in range(6):
+        a, b = plain.sample(np.random.default_rng(k)), epoch.sample(np.random.default_rng(k))
+        assert np.array_equal(a.H, b.H) and a.swapped == b.swapped
+        va, vb = (a.valid0, b.valid0) if a.swapped else (a.valid1, b.valid1)  # the UAV side
+        assert not (vb & ~va).any()  # never more valid than the view itself
+        fewer += int(vb.sum() < va.sum())
+    assert fewer >= 3  # strengths are drawn in [0, 1]: most pairs lose part of their view

@@ -243,3 +243,21 @@ def test_relief_leans_what_stands_up_and_keeps_smooth_ground(gray):
     standing, ground = m > 0.8, m < 0.05
     assert standing.mean() > 0.1 and ground.mean() > 0.1
     assert change[standing].mean() > 4 * change[ground].mean()
+
+
+def test_the_change_mask_marks_new_content_and_moved_relief_and_nothing_else(gray):
+    for config in (EffectsConfig(**STAGES), epoch_effects(1.0), EffectsConfig()):
+        image, changed = config.apply_with_change(gray, rng(5))
+        assert np.array_equal(image, config.apply(gray, rng(5)))  # the same image for the same rng
+        assert changed.shape == gray.shape and changed.dtype == bool
+    assert not EffectsConfig().apply_with_change(gray, rng(5))[1].any()
+    assert not EffectsConfig(radiometry=STAGES["radiometry"], optics=STAGES["optics"]).apply_with_change(gray, rng(5))[1].any()
+    # patches of change: about the asked share, and the pixels that differ most lie inside the mask
+    image, changed = EffectsConfig(transients=Transients(change_fraction=0.2)).apply_with_change(gray, rng(4))
+    assert 0.08 < changed.mean() < 0.3
+    big = np.abs(image.astype(int) - gray) > 40
+    assert big[changed].mean() > 5 * big[~changed].mean()
+    # relief: only where the lean moved content by more than the tolerance, i.e. where things stand up
+    _, moved = EffectsConfig(relief=Relief(6.0)).apply_with_change(gray, rng(6), moved_px=2.0)
+    stands = Relief.mask(gray.astype(np.float32)) > 0.5
+    assert 0.02 < moved.mean() < 0.6 and moved[stands].mean() > 3 * moved[~stands].mean()
