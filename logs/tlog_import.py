@@ -41,12 +41,15 @@ from __future__ import annotations
 import contextlib
 import io
 import math
+import os
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pymavlink import DFReader
+
+os.environ.setdefault("MAVLINK20", "1")  # before mavutil: telemetry logs are MAVLink 2
+from pymavlink import DFReader, mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from orthonav.logs.recorder import Recorder, file_checksum
@@ -190,14 +193,15 @@ def import_log(path: str | Path, *, frame: LocalFrame | None = None, gps_denied=
 
 
 # --------------------------------------------------------------------------- .tlog
-def _tlog_packets(path: Path, data: bytes) -> tuple[list[tuple[float, object]], str | None]:
-    """(receive time s, decoded message) per record: [8-byte big-endian UNIX µs][MAVLink packet]."""
-    mav = mavlink2.MAVLink(None)
-    out: list[tuple[float, object]] = []
+def _tlog_records(path: Path, data: bytes) -> tuple[list[int], str | None]:
+    """The thin framing check a .tlog gets before pymavlink reads it: the byte offset of each
+    complete record ([8-byte big-endian UNIX µs][MAVLink packet]) and, where the readable part
+    ends early, why (truncated, or no record starts there), so an error can name the byte."""
+    offsets: list[int] = []
     off, n = 0, len(data)
     while off < n:
         if n - off < 8 + 8:
-            return out, f"truncated at byte {off}: a {n - off}-byte tail is too short for a record"
+            return offsets, f"truncated at byte {off}: a {n - off}-byte tail is too short for a record"
         (stamp_us,) = struct.unpack_from(">Q", data, off)
         magic = data[off + 8]
         if magic == mavlink2.PROTOCOL_MARKER_V2:
@@ -207,21 +211,40 @@ def _tlog_packets(path: Path, data: bytes) -> tuple[list[tuple[float, object]], 
         else:
             length = 0
         if length == 0 or not 1e15 < stamp_us < 4.2e15:
-            if not out:
+            if not offsets:
                 raise LogError(f"{path}: not a MAVLink telemetry log: a .tlog record is an 8-byte big-endian UNIX "
                                f"time in µs and a MAVLink packet starting 0xFD/0xFE; byte 0 has neither")
-            return out, f"corrupt at byte {off}: no tlog record starts there (stamp {stamp_us}, byte 0x{magic:02x})"
+            return offsets, f"corrupt at byte {off}: no tlog record starts there (stamp {stamp_us}, byte 0x{magic:02x})"
         if off + 8 + length > n:
-            return out, f"truncated at byte {off}: the record needs {8 + length} bytes, the file has {n - off} left"
-        try:
-            msg = mav.decode(bytearray(data[off + 8: off + 8 + length]))
-        except mavlink2.MAVError as exc:
-            if not out:
-                raise LogError(f"{path}: not a MAVLink telemetry log: first packet does not decode ({exc})") from None
-            return out, f"corrupt MAVLink packet at byte {off}: {exc}"
-        out.append((stamp_us * 1e-6, msg))
+            return offsets, f"truncated at byte {off}: the record needs {8 + length} bytes, the file has {n - off} left"
+        offsets.append(off)
         off += 8 + length
-    return out, None
+    return offsets, None
+
+
+def _tlog_packets(path: Path, data: bytes) -> tuple[list[tuple[float, object]], str | None]:
+    """(receive time s, decoded message) per record, read by pymavlink's tlog reader (mavlogfile)
+    over the records the framing check found complete; a packet it cannot decode (BAD_DATA: a
+    bad CRC, an unknown message) ends the readable part, named by its byte offset."""
+    offsets, problem = _tlog_records(path, data)
+    if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # mavutil was imported before MAVLINK20 was set
+        mavutil.set_dialect("ardupilotmega")
+    reader = mavutil.mavlogfile(str(path), robust_parsing=True)
+    out: list[tuple[float, object]] = []
+    try:
+        for at in offsets:
+            msg = reader.recv_msg()
+            if msg is None:
+                return out, f"unreadable from byte {at}: pymavlink's tlog reader ended there"
+            if msg.get_type() == "BAD_DATA":
+                reason = str(getattr(msg, "reason", "bad data"))
+                if not out:
+                    raise LogError(f"{path}: not a MAVLink telemetry log: first packet does not decode ({reason})")
+                return out, f"corrupt MAVLink packet at byte {at}: {reason}"
+            out.append((float(msg._timestamp), msg))
+    finally:
+        reader.close()
+    return out, problem
 
 
 def _boot_time(msg) -> float | None:
