@@ -1306,13 +1306,30 @@ def readme_block(results: Results) -> str:
     return headline(results) + "\n"
 
 
-def replace_block(text: str, block: str) -> str | None:
-    """`text` with the lines between the figures markers replaced by `block`; None without both markers."""
-    start = text.find(BEGIN)
-    end = text.find(END, start + len(BEGIN)) if start >= 0 else -1
+def replace_block(text: str, block: str, begin: str = BEGIN, end_marker: str = END, inline: bool = False) -> str | None:
+    """`text` with what lies between two markers replaced by `block` (on lines of its own, or
+    `inline` within a sentence); None without both markers."""
+    start = text.find(begin)
+    end = text.find(end_marker, start + len(begin)) if start >= 0 else -1
     if start < 0 or end < 0:
         return None
-    return text[: start + len(BEGIN)] + "\n" + block + text[end:]
+    return text[: start + len(begin)] + ("" if inline else "\n") + block + text[end:]
+
+
+RELIABILITY = Path("tests/reliability")
+CASES_BEGIN, CASES_END = "<!-- cases:begin -->", "<!-- cases:end -->"
+
+
+def reliability_cases(root: Path = ROOT) -> int:
+    """How many bad inputs and faults `tests/reliability/` checks: each `Case(...)` of the bad-input
+    table, and each other test function there (signals, a full disk), read from the source."""
+    n = 0
+    for path in sorted((root / RELIABILITY).glob("test_*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        cases = sum(isinstance(node, ast.Call) and getattr(node.func, "id", None) == "Case" for node in ast.walk(tree))
+        tests = [node for node in tree.body if isinstance(node, ast.FunctionDef) and node.name.startswith("test_")]
+        n += cases if cases else len(tests)
+    return n
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1645,6 +1662,7 @@ def outputs(root: Path = ROOT) -> dict[Path, str]:
     if readme.is_file():
         new = replace_block(readme.read_text(encoding="utf-8"), readme_block(results))
         if new is not None:
+            new = replace_block(new, str(reliability_cases(root)), CASES_BEGIN, CASES_END, inline=True) or new
             out[Path("README.md")] = new
     return out
 

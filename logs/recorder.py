@@ -11,6 +11,7 @@ open chunk; `logs.reader.read_flight(path, recover=True)` reads every finished o
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -90,6 +91,10 @@ class Recorder:
             raise LogError(f"{self.path}: cannot create the recording: {exc.strerror}") from exc
         try:
             self._start(frame, metadata or {}, chunk_size, compression)
+        except OSError as exc:
+            self._file.close()
+            raise LogError(f"{self.path}: cannot start the recording ({exc.strerror or exc}): the disk is full or a "
+                           "file-size limit was reached") from None
         except BaseException:
             self._file.close()
             raise
@@ -104,6 +109,7 @@ class Recorder:
         self._last_t = 0.0
         self._image_seq = 0
         self._closed = False
+        self.write_error: LogError | None = None  # set by the first write the OS refused
         self.counts: dict[str, int] = {}
         self._dispatch = {
             m.ImuSample: self._write_lossless, m.BaroSample: self._write_lossless,
@@ -172,26 +178,44 @@ class Recorder:
         self._writer.flush()
 
     def close(self) -> None:
-        """Write the summary and footer (an unclosed file still reads with recover=True)."""
+        """Write the summary and footer (an unclosed file still reads with recover=True). After a
+        failed write there is nothing more to write: the file is closed as it is."""
         if self._closed:
             return
         self._closed = True
+        if self.write_error is not None:
+            with contextlib.suppress(OSError):
+                self._file.close()
+            return
         try:
             self._writer.finish()
+        except OSError as exc:
+            raise self._failed(exc) from None
         finally:
-            self._file.close()
+            with contextlib.suppress(OSError):
+                self._file.close()
+
+    def _failed(self, exc: OSError) -> LogError:
+        """A write the OS refused (a full disk, a file-size limit): recording stops here, and what
+        was written before it reads as a truncated recording."""
+        self.write_error = LogError(f"{self.path}: cannot write the recording ({exc.strerror or exc}): the disk is full "
+                                    "or a file-size limit was reached; what was recorded before reads as a truncated "
+                                    "recording (orthonav replay scores it 'truncated')")
+        return self.write_error
 
     def __enter__(self) -> Recorder:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc is not None and not self._closed:
+        if exc is not None and not self._closed and self.write_error is None:
             # A failed run keeps everything so far and says how it ended.
             self.write_event(self._last_t, "run_failed", {"error": f"{exc_type.__name__}: {exc}"})
         self.close()
 
     # ------------------------------------------------------------------ channels
     def _check_open(self) -> None:
+        if self.write_error is not None:
+            raise self.write_error
         if self._closed:
             raise LogError(f"{self.path}: the recording is closed")
 
@@ -213,12 +237,15 @@ class Recorder:
 
     def _add(self, channel: int, topic: str, t: float, data: bytes, sequence: int = 0) -> None:
         ns = s.log_time_ns(t, f"{topic} message time", self.start_ns)
-        self._writer.add_message(channel_id=channel, log_time=ns, data=data, publish_time=ns, sequence=sequence)
+        try:
+            self._writer.add_message(channel_id=channel, log_time=ns, data=data, publish_time=ns, sequence=sequence)
+            if self._flush_ns is not None and ns - self._last_flush_ns >= self._flush_ns:
+                self._writer.flush()
+                self._last_flush_ns = ns
+        except OSError as exc:
+            raise self._failed(exc) from None
         self.counts[topic] = self.counts.get(topic, 0) + 1
         self._last_t = max(self._last_t, t)
-        if self._flush_ns is not None and ns - self._last_flush_ns >= self._flush_ns:
-            self._writer.flush()
-            self._last_flush_ns = ns
 
     def _add_json(self, topic: str, cls: type, record: dict, t: float, extra_schema: dict | None = None) -> None:
         name = s.SCHEMA_PREFIX + s.record_name(cls)

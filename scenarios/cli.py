@@ -11,6 +11,7 @@ from orthonav.nav.errors import OrthonavError
 from orthonav.scenarios import cli_avl, cli_export, cli_logs, cli_matcher
 from orthonav.scenarios.cli_common import (
     EXIT_ENDED_EARLY,
+    EXIT_ERROR,
     EXIT_SIGINT,
     exit_code,
     fail,
@@ -57,8 +58,13 @@ def _run_scenario(scenario, out: Path, source: str | None = None, overwrite: boo
             fail(OrthonavError(f"{source}: {text}") if source and not text.startswith(source) else exc)
     if result.traceback:
         typer.secho(result.traceback, fg=typer.colors.RED, err=True)
-    with second_interrupt_aborts() if result.status == "interrupted" else contextlib.nullcontext():
-        metrics = write_outputs(result, out)
+    try:
+        with second_interrupt_aborts() if result.status == "interrupted" else contextlib.nullcontext():
+            metrics = write_outputs(result, out)
+    except OSError as exc:  # a full disk: the flight is flown, its report cannot be kept
+        typer.secho(f"error: {out}: cannot write the run's outputs ({exc.strerror or exc}): the disk is full or a "
+                    f"file-size limit was reached; the run ended {result.status}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(code=EXIT_ERROR) from None
     print_summary(metrics, out)
     return metrics
 

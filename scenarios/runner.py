@@ -16,7 +16,8 @@ state, the latest gyro reading minus the estimated bias, and the pitot's true ai
 The truth is used only to render frames, to feed an oracle fix source, and for scoring and
 ending the run: leaving the map (`off_map`), falling below `termination.min_height_agl_m`
 (`crashed`), drifting beyond `termination.lost_error_m` (`lost`), a failed estimator
-(`solver_failed`), a simulator failure (`sim_error`) or an unexpected exception (`error`)
+(`solver_failed`), a simulator failure (`sim_error`), a recording the OS refused to write (a full
+disk, a file-size limit: `recording_failed`) or an unexpected exception (`error`)
 end it early; everything recorded so far is kept. The wall time of every stage is measured.
 """
 
@@ -51,7 +52,7 @@ from orthonav.sim.autopilot import NavInput
 from orthonav.sim.sensors import SampleClock, SensorSuite
 
 STAGES = ("sim", "sensors", "render", "matcher", "estimator", "dead_reckoning", "recording")
-STATUSES = ("completed", "off_map", "crashed", "lost", "solver_failed", "sim_error", "error")
+STATUSES = ("completed", "off_map", "crashed", "lost", "solver_failed", "sim_error", "recording_failed", "error")
 THUMBNAIL_WIDTH = 160  # camera thumbnails kept for the rerun recording
 
 
@@ -301,7 +302,10 @@ class _Loop:
             by = "SIGTERM" if str(exc) == "SIGTERM" else "Ctrl-C"
             status, reason = "interrupted", f"interrupted by {by} at t={self.sim.t:.1f} s"
         except Exception as exc:
-            status, reason, trace = "error", f"{type(exc).__name__}: {exc}", traceback.format_exc(limit=8)
+            if self.recorder is not None and exc is self.recorder.write_error:  # a full disk, a size limit
+                status, reason = "recording_failed", f"at t={self.sim.t:.1f} s: {exc}"
+            else:
+                status, reason, trace = "error", f"{type(exc).__name__}: {exc}", traceback.format_exc(limit=8)
         finally:
             self._close_recorder(status, reason)
         wall = time.perf_counter() - t_start
@@ -464,6 +468,9 @@ class _Loop:
 
     def _close_recorder(self, status: str, reason: str) -> None:
         if self.recorder is None:
+            return
+        if self.recorder.write_error is not None:  # nothing more can be written: close it as it is
+            self.recorder.close()
             return
         try:
             # pending_fixes: made, but the run ended before they arrived (a replay scores them too)
