@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
+import fcntl
 import math
 import os
 import random
@@ -36,6 +37,7 @@ import re
 import socket
 import struct
 import subprocess
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
@@ -198,6 +200,18 @@ def _port_in_use(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
+@contextlib.contextmanager
+def _instance_lock() -> Iterator[None]:
+    """Held from picking an instance until its SITL serves SERIAL0, so that sessions started at
+    the same moment (pytest-xdist workers, two scripts) do not pick the same instance."""
+    with open(Path(tempfile.gettempdir()) / "orthonav-sitl-instances.lock", "a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def _pick_instance(instance: int | None) -> int:
     """A SITL instance whose SERIAL0 port nobody serves yet: a SITL already on that port (another
     test, another engineer's run) would take our commands."""
@@ -217,7 +231,9 @@ class _Link:
 
     def __init__(self, conn, tlog, proc: subprocess.Popen, output: Path, speedup: float) -> None:
         self.conn, self.tlog, self.proc, self.output, self.speedup = conn, tlog, proc, output, speedup
-        self.last: dict[str, object] = {}
+        self.last: dict[str, object] = {}   # the autopilot's last message per type
+        self.others: dict[tuple[tuple[int, int], str], object] = {}  # other systems' and components', per (source, type)
+        self.autopilot: tuple[int, int] | None = None  # (sysid, compid) once its HEARTBEAT came; before, all count
         self.texts: collections.deque[str] = collections.deque(maxlen=12)
         self.all_texts: list[str] = []
         self.listeners: list[Callable[[object], None]] = []
@@ -228,7 +244,8 @@ class _Link:
         self._beat = 0.0
 
     def pump(self, wall_timeout: float = 0.05):
-        """Receive at most one message (None if none came within `wall_timeout`)."""
+        """Receive at most one message and return it if the autopilot sent it (None if none came
+        within `wall_timeout`, or it came from another client: the listeners get those too)."""
         now = time.monotonic()
         if now - self._beat >= 1.0:  # we are a GCS: send its heartbeat like any ground station
             self._beat = now
@@ -243,6 +260,13 @@ class _Link:
         self._heard = time.monotonic()
         self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(msg.get_msgbuf()))
         name = msg.get_type()
+        if self.autopilot is not None and (msg.get_srcSystem(), msg.get_srcComponent()) != self.autopilot:
+            # routed to us from another client of the autopilot (e.g. a companion's HEARTBEAT and GPS_INPUT):
+            # kept apart, so that the waits only see the autopilot's state and boot clock
+            self.others[(msg.get_srcSystem(), msg.get_srcComponent()), name] = msg
+            for listener in self.listeners:
+                listener(msg)
+            return None
         self.last[name] = msg
         boot_ms = getattr(msg, "time_boot_ms", None)
         if boot_ms is not None:
@@ -362,7 +386,7 @@ def _connect(port: int, sysid: int, proc: subprocess.Popen, output: Path, tlog, 
         if msg is not None and msg.get_type() == "HEARTBEAT" and msg.autopilot != M.MAV_AUTOPILOT_INVALID:
             if msg.get_srcSystem() != sysid:
                 link.fail(f"{url} is served by system {msg.get_srcSystem()}, not our SITL (--sysid {sysid})")
-            link.target = (msg.get_srcSystem(), msg.get_srcComponent())
+            link.target = link.autopilot = (msg.get_srcSystem(), msg.get_srcComponent())
             return link
         if time.monotonic() > deadline:
             link.fail(f"no autopilot HEARTBEAT on {url} within {HEARTBEAT_WALL_S:.0f} s")
@@ -406,7 +430,9 @@ class SitlSession:
 
     A second MAVLink client (a companion computer, our MAVLink bridge) connects to
     ``tcp:127.0.0.1:<serial_port(1)>``: SITL serves SERIAL0 on TCP 5760 + 10*I, SERIAL1 on
-    5762 + 10*I and SERIAL2 on 5763 + 10*I (I the instance); both SERIAL1 and SERIAL2 speak MAVLink."""
+    5762 + 10*I and SERIAL2 on 5763 + 10*I (I the instance); both SERIAL1 and SERIAL2 speak MAVLink.
+    ArduPilot routes that client's messages (its HEARTBEAT, its GPS_INPUT) to our link as well:
+    the waits and `last(name)` see only the autopilot's, `last(name, source)` the others'."""
 
     def __init__(self, link: _Link, *, install: SitlInstall, workdir: Path, model: str, speedup: float, instance: int,
                  sysid: int, rates_hz: dict[str, float], started_utc: str, tlog: Path | None, output: Path) -> None:
@@ -441,9 +467,12 @@ class SitlSession:
     def armed(self) -> bool:
         return self._link.armed()
 
-    def last(self, name: str):
-        """The last message of type `name` received (a pymavlink message), or None."""
-        return self._link.last.get(name)
+    def last(self, name: str, source: tuple[int, int] | None = None):
+        """The last message of type `name` (a pymavlink message) from the autopilot, or from
+        `source` (sysid, compid) when given (another client whose messages SITL routes to us); None if none came."""
+        if source is None or source == self._link.autopilot:
+            return self._link.last.get(name)
+        return self._link.others.get((tuple(source), name))
 
     def position(self) -> tuple[float, float, float, float]:
         """lat, lon (deg), altitude MSL and above home (m) from the last GLOBAL_POSITION_INT."""
@@ -467,14 +496,16 @@ class SitlSession:
         return self.serial_port(1)
 
     # -- the link
-    def on_message(self, listener: Callable[[object], None]) -> Callable[[object], None]:
+    def on_message(self, listener: Callable[[object], None]) -> Callable[[], None]:
         """Call `listener(msg)` with every message received from now on, also inside the waits
-        (so a caller can feed the autopilot while it waits for an arm or a climb)."""
+        (so a caller can feed the autopilot while it waits for an arm or a climb); returns the
+        function that stops it."""
         self._link.listeners.append(listener)
-        return listener
+        return lambda: self._link.listeners.remove(listener) if listener in self._link.listeners else None
 
     def pump(self, wall_timeout_s: float = 0.05):
-        """Receive at most one message (None if none came within `wall_timeout_s`)."""
+        """Receive at most one message; the autopilot's, or None (none came within `wall_timeout_s`,
+        or it was another client's: `on_message` listeners get every message)."""
         return self._link.pump(wall_timeout_s)
 
     def wait(self, what: str, sim_timeout_s: float, done: Callable[[object], object], required: bool = True):
@@ -593,16 +624,11 @@ def sitl_session(workdir: str | Path, *, install: SitlInstall | None = None, mod
     rates_hz = dict(SESSION_RATES_HZ if rates_hz is None else rates_hz)
     for name in _FLIGHT_STREAMS:
         rates_hz.setdefault(name, DEFAULT_RATES_HZ[name])
-    instance = _pick_instance(instance)
     sysid = random.randint(2, 250) if sysid is None else sysid
     if boot_params:
         extra = workdir / "orthonav-boot.parm"
         extra.write_text("".join(f"{name} {value:g}\n" for name, value in boot_params.items()))
         defaults.append(str(extra))
-    cmd = [str(install.binary), "--model", model, "--speedup", f"{speedup:g}", "--defaults", ",".join(defaults),
-           f"-I{instance}", "--sysid", str(sysid), "-w"]
-    if home is not None:
-        cmd += ["--home", ",".join(f"{x:.10g}" for x in home)]
     output = workdir / f"{install.binary.name}.out"
     tlog_path = workdir / "flight.tlog" if tlog else None
     started_utc = datetime.now(UTC).isoformat(timespec="seconds")
@@ -610,9 +636,17 @@ def sitl_session(workdir: str | Path, *, install: SitlInstall | None = None, mod
     with contextlib.ExitStack() as files:
         out = files.enter_context(open(output, "wb"))
         tlog_file = files.enter_context(open(tlog_path or os.devnull, "wb"))
+        picking = files.enter_context(contextlib.ExitStack())
+        picking.enter_context(_instance_lock())
+        instance = _pick_instance(instance)
+        cmd = [str(install.binary), "--model", model, "--speedup", f"{speedup:g}", "--defaults", ",".join(defaults),
+               f"-I{instance}", "--sysid", str(sysid), "-w"]
+        if home is not None:
+            cmd += ["--home", ",".join(f"{x:.10g}" for x in home)]
         proc = subprocess.Popen(cmd, cwd=workdir, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
         try:
             link = _connect(BASE_PORT + 10 * instance, sysid, proc, output, tlog_file, speedup)
+            picking.close()  # our SITL serves its SERIAL0 now: a session starting beside us sees the instance taken
             session = SitlSession(link, install=install, workdir=workdir, model=model, speedup=speedup, instance=instance,
                                   sysid=sysid, rates_hz=rates_hz, started_utc=started_utc, tlog=tlog_path, output=output)
             session.params = _configure(link, rates_hz, params, boot_params)
