@@ -66,6 +66,7 @@ TARGETS = {
     "avl_hit30_min": {"easy": 0.92, "moderate": 0.88, "hard": 0.77},  # litesam (the paper's Table 4, rounded)
     "avl_frame_s_max": 5.0,  # litesam, hard band, median, mean and p95 on 2 cores
     "eval_auc_min": {"auc@3": 0.67, "auc@5": 0.77, "auc@10": 0.86},  # litesam held-out (the paper's HPatches row)
+    "crossdate_auc_min": {"auc@5": 0.40, "auc@10": 0.65},  # litesam on the real two-date pairs (and >= aliked-lightglue)
     "eval_localizer_min": 0.95,  # localizer success within 5 m
     "rotation_scale_range": (0.6, 1.6),  # litesam AUC@5 >= sift's at every rotation and at these scales
 }
@@ -686,8 +687,53 @@ def eval_page(results: Results) -> str:
                  [[n, str(int(r.num("frames"))), pct(r.num("success")), pct(r.num("fix_rate")), num(r.num("median_h_err_m", optional=True)),
                    num(r.num("median_v_err_m", optional=True)), num(r.num("s_per_frame")),
                    counts(r["rejections"])] for n, r in sorted(e["loc"].items(), key=lambda kv: matcher_key(kv[0]))])
+    out += candidate_section(results, e)
     out += run_section(results, rec, command("eval_matcher", args, rec.file))
     return "\n".join(out)
+
+
+def candidate_section(results: Results, e: dict) -> list[str]:
+    """Candidate LiteSAM weights (not shipped) on the same pairs, beside the shipped ones and the
+    strongest baseline across dates, with why each is not shipped."""
+    cands = results.glob("eval_candidate_*.json")
+    if not cands:
+        return []
+    out = ["## Candidate weights (not shipped)", "",
+           "LiteSAM weights from a training run, evaluated on the same pairs by `benchmarks/eval_candidate.py`; a "
+           "candidate is shipped only when it passes every target (held-out AUC as above; across dates AUC@5 / 10 ≥ "
+           f"aliked-lightglue's and ≥ {100 * TARGETS['crossdate_auc_min']['auc@5']:g} / "
+           f"{100 * TARGETS['crossdate_auc_min']['auc@10']:g}).", ""]
+    rows = []
+    ali = e["cross"].get("aliked-lightglue")
+    for rec in cands:
+        c, sets = rec.sub("candidate"), rec.sub("sets")
+        held, cross = sets.items("heldout")[0], (sets.items("crossdate")[0] if "crossdate" in sets else None)
+        ok_held = all(held.num(k) >= v for k, v in TARGETS["eval_auc_min"].items())
+        ok_cross = cross is not None and ali is not None and all(
+            cross.num(k) >= max(ali.num(k), TARGETS["crossdate_auc_min"][k]) for k in ("auc@5", "auc@10"))
+        why = [] if ok_held else ["held-out below target"]
+        why += [] if ok_cross else ["cross-date below target"]
+        rows.append([f"{c['name']} (step {c['step']}, {c['pairs_seen']} pairs, {num(c.get('wall_h'))} h)",
+                     " / ".join(f"{100 * held.num(k):.1f}" for k in ("auc@3", "auc@5", "auc@10")),
+                     " / ".join(f"{100 * cross.num(k):.1f}" for k in ("auc@3", "auc@5", "auc@10")) if cross else DASH,
+                     "shipped" if not why else "not shipped: " + ", ".join(why)])
+    lite = [e["held"]["litesam"], e["cross"].get("litesam")]
+    rows.append(["shipped weights", " / ".join(f"{100 * lite[0].num(k):.1f}" for k in ("auc@3", "auc@5", "auc@10")),
+                 " / ".join(f"{100 * lite[1].num(k):.1f}" for k in ("auc@3", "auc@5", "auc@10")) if lite[1] else DASH, DASH])
+    if ali is not None:
+        rows.append(["aliked-lightglue", " / ".join(f"{100 * e['held']['aliked-lightglue'].num(k):.1f}"
+                                                    for k in ("auc@3", "auc@5", "auc@10")),
+                     " / ".join(f"{100 * ali.num(k):.1f}" for k in ("auc@3", "auc@5", "auc@10")), DASH])
+    out += table(["weights", "held-out AUC@3 / 5 / 10", "cross-date AUC@3 / 5 / 10", "verdict"], rows)
+    for rec in cands:
+        c = rec.sub("candidate")
+        cfg = c.get("training_config") or {}
+        remake = (f"orthonav train-matcher --config matcher/training/configs/{c['name']}.toml; orthonav export-matcher "
+                  f"CHECKPOINT --out W.safetensors; python -m benchmarks.eval_candidate --weights W.safetensors --name "
+                  f"{c['name']} --json {RESULTS / rec.file}")
+        out += [f"- {code(rec.file)}: {c['name']}; data {code(json.dumps(cfg.get('data', {}), sort_keys=True))}; "
+                f"re-made by {code(remake)}; machine: {machine_text(rec)}."]
+    return out + [""]
 
 
 # -- absolute visual localization (AVL) ------------------------------------------------------------

@@ -106,7 +106,8 @@ def test_shipped_sweeps_validate():
 
 
 def test_ctrl_c_keeps_the_finished_runs_and_resume_runs_the_rest(tmp_path):
-    """A real sweep process group gets a Ctrl-C after its first run: exit 130, the finished rows
+    """A real sweep process group gets a Ctrl-C after its first run (runs of 30 s, so a loaded
+    machine still has the others running when it arrives): exit 130, the finished rows
     kept, the rest "interrupted"; --resume then runs only those."""
     import os
     import signal
@@ -116,7 +117,7 @@ def test_ctrl_c_keeps_the_finished_runs_and_resume_runs_the_rest(tmp_path):
 
     (tmp_path / "s.toml").write_text(SCENARIO)
     sweep = tmp_path / "sweep.toml"
-    sweep.write_text(SWEEP.replace('set = ["record.enabled=false"]', 'set = ["record.enabled=false", "duration_s=12"]')
+    sweep.write_text(SWEEP.replace('set = ["record.enabled=false"]', 'set = ["record.enabled=false", "duration_s=30"]')
                      .replace('"estimator.gtsam.factorization" = ["QR", "CHOLESKY"]', '"estimator.name" = ["gtsam", "ekf"]'))
     out = tmp_path / "out"
     cmd = [sys.executable, "-c", "from orthonav.scenarios.cli import app; app()", "sweep", str(sweep), "--out", str(out),
