@@ -539,6 +539,16 @@ class SitlSession:
         """SET_MESSAGE_INTERVAL for message `name` on this link, in simulated Hz."""
         self._link.request_rate(name, hz)
 
+    def rc_override(self, channels: dict[int, int]) -> None:
+        """RC_CHANNELS_OVERRIDE: channel number (1..18) -> PWM µs; the other channels are released
+        (0 for 1..8, 65534 for 9..18, as MAVLink defines). Nothing acknowledges it, and ArduPilot
+        drops an override after RC_OVERRIDE_TIME (default 3 s): send it again at least that often."""
+        bad = [ch for ch in channels if not 1 <= ch <= 18]
+        if bad:
+            raise ConfigError(f"SitlSession.rc_override: channels are 1..18, got {bad}")
+        values = [channels.get(ch, 0 if ch <= 8 else 65534) for ch in range(1, 19)]
+        self._link.conn.mav.rc_channels_override_send(*self._link.target, *values)
+
     def mode_number(self, name: str) -> int:
         return self._link.mode_number(name)
 
