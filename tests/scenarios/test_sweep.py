@@ -122,8 +122,11 @@ def test_ctrl_c_keeps_the_finished_runs_and_resume_runs_the_rest(tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-c", "from orthonav.scenarios.cli import app; app()", "sweep", str(sweep), "--out", str(out),
            "--workers", "1"]
+    # A terminal's process has Ctrl-C at its default; the test runner's worker may not (a child
+    # inherits an ignored SIGINT, and Python then never raises KeyboardInterrupt), so restore it.
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
-                            env={**os.environ, "COLUMNS": "120"})
+                            env={**os.environ, "COLUMNS": "120"},
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 240
     while not list(out.glob("runs/*/seed_*/metrics.json")):
         assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read().decode() if proc.poll() is not None else "slow"
