@@ -406,6 +406,80 @@ def log_replay_page(results: Results) -> str:
     return "\n".join(out)
 
 
+# -- ArduPilot on GPS_INPUT ------------------------------------------------------------------------
+AUTOPILOT_PARAMS = ("GPS1_TYPE", "SERIAL1_PROTOCOL", "EK3_SRC1_POSXY", "EK3_SRC1_VELXY", "EK3_SRC1_VELZ", "EK3_SRC1_POSZ",
+                    "EK3_SRC1_YAW", "GPS1_DELAY_MS")
+_AUTOPILOT_TEXTS = re.compile(r"GPS|EKF3|rming")  # the STATUSTEXTs the page lists: GPS, EKF3, arming and disarming
+
+
+def autopilot_figures(results: Results) -> dict:
+    rec = results.load("sitl_gps_input.json")
+    f = rec.sub("figures")
+    params = f.sub("params")
+    for name in AUTOPILOT_PARAMS:
+        params.num(name)
+    texts = f["statustexts"]
+    if not isinstance(texts, list):
+        raise f.fail("statustexts", f"expected a list, got {type(texts).__name__}")
+    return {"rec": rec, "f": f, "settings": rec.sub("settings"), "params": params,
+            "texts": [str(t) for t in texts if _AUTOPILOT_TEXTS.search(str(t))]}
+
+
+def autopilot_page(results: Results) -> str:
+    a = autopilot_figures(results)
+    rec, f, st, params = a["rec"], a["f"], a["settings"], a["params"]
+    first = f.num("first_input_boot_s")
+    sigma_h, sigma_v, sigma_vel = f["sigmas"]
+    lat, lon, alt = f["home"]
+    commit = rec.get("sitl_commit")
+    out = header("ArduPilot on orthonav's GPS_INPUT", f"{RESULTS}/sitl_gps_input.json")
+    out += [f"The real ArduCopter (ArduPilot's SITL, `--model {st['model']}`, firmware {code(f['firmware'])}, built from ArduPilot "
+            f"commit {code(commit[:8]) if commit else 'not recorded'}) with nothing but what orthonav's MAVLink bridge sends "
+            "(`orthonav.logs.sitl.gps_input_flight`). SITL boots with ArduPilot's own copter defaults plus `GPS1_TYPE 14` (MAV) "
+            f"and runs at speedup {st.num('speedup'):g}. `MavlinkBridge(autopilot=\"ardupilot\")` (what `orthonav mavlink "
+            "--autopilot ardupilot` runs) connects to SERIAL1 with the vehicle's system id and component 197, sends "
+            f"`SET_GPS_GLOBAL_ORIGIN`, then {', '.join(f['bridge_messages'])} at {st.num('gps_hz'):g} Hz of SITL's boot clock, "
+            "with yaw, built from SITL's own truth (SIM_STATE: position, NED velocity, attitude) and a claimed 1σ of "
+            f"{sigma_h:g} m horizontal, {sigma_v:g} m vertical and {sigma_vel:g} m/s. The flight waits for the 3D fix in "
+            "`GPS_RAW_INT` and for EKF3 to use GPS (its STATUSTEXT and absolute horizontal position in `EKF_STATUS_REPORT`), "
+            f"arms in GUIDED, takes off to {st.num('altitude_m'):g} m, hovers {st.num('hover_s'):g} s (simulated), lands until "
+            f"disarmed and stops SITL. Home is SITL's default ({lat:.6f}, {lon:.6f}, {alt:.2f} m). Times are SITL's boot clock "
+            "(simulated s); errors are horizontal distances from SITL's truth at the time of each message.", "",
+            "The hover error is small because the input is SITL's own truth: this shows that ArduPilot accepts, fuses and "
+            "flies on the bridge's messages, not how well a map-matching estimate would hold a hover. "
+            "`tests/logs/test_sitl_gps_input.py` flies the same flight and asserts on its figures. Setup and field meanings: "
+            "[Feeding an autopilot](../autopilots.md).", ""]
+    out += ["## Parameters", "", "As the autopilot read them back after boot:", ""]
+    out += table(["parameter", "value"], [[code(name), f"{params.num(name):g}"] for name in AUTOPILOT_PARAMS])
+    out += ["## Figures", ""]
+    hover_max, hover_med = f.num("hover_err_max_m", optional=True), f.num("hover_err_median_m", optional=True)
+    late = f.num("late_max_s", optional=True)
+    rows = [
+        ["`GPS_RAW_INT` fix type before any `GPS_INPUT`", str(f["fix_type_before"])],
+        ["first `GPS_INPUT` (boot clock)", f"{num(first, 1)} s"],
+        ["3D fix in `GPS_RAW_INT` after it", f"{num(f.num('fix_delay_s'), 1)} s"],
+        ["that fix: from the truth, altitude error", f"{num(f.num('fix_err_m'))} m, {round(f.num('fix_alt_err_m'), 2) + 0.0:+.2f} m"],
+        ["that fix: satellites, eph", f"{f['fix_satellites']}, {f['fix_eph']} cm"],
+        ["EKF3 using GPS (boot clock; after the first `GPS_INPUT`)",
+         f"{num(f.num('using_gps_boot_s'), 1)} s; {num(f.num('using_gps_delay_s'), 1)} s"],
+        ["armed in GUIDED", f"{'yes' if f['armed'] else 'no'}, {num(f.num('armed_boot_s') - first, 1)} s after the first `GPS_INPUT`"],
+        ["hover: `GLOBAL_POSITION_INT` from the truth, max / median",
+         f"{num(hover_max)} / {num(hover_med)} m ({f['hover_samples']} samples)"],
+        ["hover: `GPS_RAW_INT` from the truth, max", f"{num(f.num('hover_fix_err_max_m', optional=True))} m"],
+        ["hover: relative altitude", f"{num(f.num('rel_alt_min_m', optional=True))}{DASH}{num(f.num('rel_alt_max_m', optional=True))} m"],
+        ["landed and disarmed after the first `GPS_INPUT`", f"{num(f.num('landed_delay_s'), 1)} s"],
+        ["`GPS_INPUT` sent, ticks skipped", f"{f['gps_input_sent']}, {f['ticks_skipped']}"],
+        ["latest `GPS_INPUT` after its tick (boot clock)", DASH if late is None else f"{1e3 * late:.0f} ms"],
+        ["SITL stopped after the flight", "yes" if f["sitl_stopped"] else "no"],
+        ["wall time", f"{num(f.num('wall_s'), 0)} s at speedup {st.num('speedup'):g}"],
+    ]
+    out += table(["figure", "value"], rows)
+    out += ["STATUSTEXTs naming GPS, EKF3 or arming, with the boot time they came at:", "", "```", *a["texts"], "```", ""]
+    args = ["--speedup", f"{st.num('speedup'):g}", "--hover-s", f"{st.num('hover_s'):g}", "--altitude-m", f"{st.num('altitude_m'):g}"]
+    out += run_section(results, rec, "ORTHONAV_SITL_DIR=/path/to/sitl " + command("sitl_gps_input", args, rec.file))
+    return "\n".join(out)
+
+
 # -- closed loop -----------------------------------------------------------------------------------
 def _closed_loop_cases(root: Path = ROOT) -> dict[str, list[str]]:
     """bench_closed_loop.CASES, read from the script's source (importing it would start the simulator's imports)."""
@@ -1401,6 +1475,8 @@ PAGES = (
     Page("appearance.md", "Cross-epoch appearance", "the epoch effect model fitted to real two-date pairs", appearance_page),
     Page("log_replay.md", "Real autopilot logs", "the estimators replayed on real PX4 and ArduPilot logs, GPS cut in a window",
          log_replay_page),
+    Page("autopilot.md", "ArduPilot on orthonav's GPS_INPUT",
+         "the real ArduCopter (SITL) on the bridge's GPS_INPUT: fix and EKF3 timings, hover error from the truth", autopilot_page),
 )
 
 

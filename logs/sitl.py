@@ -13,7 +13,9 @@ receive stamp, then the packet, as MAVProxy and QGC write them), sets the parame
 yields a `SitlSession` (waits, commands, modes, arm, take-off, land, the last message per type,
 the STATUSTEXTs, the TCP port of SERIAL1 for a second MAVLink client) and stops SITL when the
 block ends, however it ends. `fly` is one use of it: wait for a GPS fix and an EKF3 position, fly a
-small GUIDED pattern, land, wait for the DataFlash log to close.
+small GUIDED pattern, land, wait for the DataFlash log to close. `gps_input_flight` is another:
+the copter's only GPS is our `MavlinkBridge`'s GPS_INPUT, fed with SITL's own truth; it takes
+off, hovers and lands on it, and returns what it measured (benchmarks/sitl_gps_input.py).
 Timeouts count the autopilot's boot clock (simulated seconds), so they hold at any speedup; a
 wall-clock cap and a stall check (`STALL_WALL_S` without MAVLink) catch a SITL that hangs.
 
@@ -35,6 +37,7 @@ import os
 import random
 import re
 import socket
+import statistics
 import struct
 import subprocess
 import tempfile
@@ -45,11 +48,17 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import NoReturn
 
+import numpy as np
+
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil: SITL talks MAVLink 2 and so do we
 from pymavlink import mavutil
 
+from orthonav.logs.mavlink_bridge import MavlinkBridge, gps_seconds
 from orthonav.nav.errors import ConfigError, SimError
 from orthonav.nav.geo import LocalFrame
+from orthonav.nav.geoid import geoid_undulation_m
+from orthonav.nav.messages import EstimatorStatus, NavEstimate
+from orthonav.nav.rotation import quat_from_euler
 
 mavutil.set_dialect("ardupilotmega")  # re-reads MAVLINK20 in case mavutil was imported before us
 M = mavutil.mavlink
@@ -750,6 +759,208 @@ def fly(workdir: str | Path, plan: FlightPlan = FlightPlan(), *, install: SitlIn
     return SitlFlight(s.tlog, bins, s.workdir, s.install.binary, s.install.commit, s.firmware, s.model, speedup, s.instance, s.sysid,
                       plan, s.params, s.rates_hz, flown.home, flown.targets, flown.armed_s, flown.disarmed_s, time.monotonic() - wall0,
                       s.started_utc, s.statustexts)
+
+
+# --------------------------------------------------------------------------- flying on our GPS_INPUT
+GPS_INPUT_HZ = 10.0        # GPS_INPUT rate on SITL's boot clock (ArduPilot wants the mean interval < 215 ms)
+GPS_INPUT_COMPID = 197     # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, the bridge's default; sysid: the vehicle's
+GPS_INPUT_SIGMAS = (0.5, 1.0, 0.2)  # 1-sigma the estimate claims: horizontal m, vertical m, velocity m/s (-> hdop 0.5)
+GPS_INPUT_RATES_HZ: dict[str, float] = {"ATTITUDE": 50.0, "SIM_STATE": 50.0, "GLOBAL_POSITION_INT": 10.0, "GPS_RAW_INT": 5.0,
+                                        "EKF_STATUS_REPORT": 5.0, "SYS_STATUS": 1.0, "SYSTEM_TIME": 1.0}
+# read back after boot: what the autopilot took the GPS and EKF3 sources from
+GPS_INPUT_PARAMS = ("GPS1_TYPE", "SERIAL1_PROTOCOL", "EK3_SRC1_POSXY", "EK3_SRC1_VELXY", "EK3_SRC1_VELZ", "EK3_SRC1_POSZ",
+                    "EK3_SRC1_YAW", "GPS1_DELAY_MS")
+
+
+@dataclass
+class GpsInputFlight:
+    """What `gps_input_flight` measured. Times are the autopilot's boot clock (simulated s);
+    errors are horizontal distances from SITL's truth (SIM_STATE) at the time of the message."""
+
+    firmware: str                       # from AUTOPILOT_VERSION
+    sitl_commit: str | None             # from the SITL folder's README
+    speedup: float
+    gps_hz: float
+    altitude_m: float
+    hover_s: float
+    sigmas: tuple[float, float, float]  # claimed 1-sigma: horizontal m, vertical m, velocity m/s
+    home: tuple[float, float, float]    # SITL's truth at the start: lat, lon (deg), altitude (m, SITL's, which it treats as MSL)
+    params: dict[str, float]            # `GPS_INPUT_PARAMS` as the autopilot read them back
+    bridge_messages: tuple[str, ...]    # what the bridge sends with autopilot="ardupilot"
+    fix_type_before: int                # GPS_RAW_INT fix_type before any GPS_INPUT (< 3: no fix of its own)
+    first_input_boot_s: float           # the first GPS_INPUT's tick
+    fix_boot_s: float                   # GPS_RAW_INT first shows a 3D fix
+    fix_err_m: float                    # that GPS_RAW_INT's distance from the truth, its altitude error (m)
+    fix_alt_err_m: float
+    fix_satellites: int                 # that GPS_RAW_INT's satellites_visible and eph (cm): our fields
+    fix_eph: int
+    using_gps_boot_s: float             # "EKF3 ... is using GPS" said and EKF_STATUS_REPORT has absolute horizontal position
+    armed: bool                         # armed in GUIDED (the flight fails otherwise)
+    armed_boot_s: float
+    hover_fix_err_max_m: float | None   # GPS_RAW_INT in the hover
+    hover_err_max_m: float | None       # GLOBAL_POSITION_INT (EKF3's solution) in the hover
+    hover_err_median_m: float | None
+    hover_samples: int
+    rel_alt_min_m: float | None         # GLOBAL_POSITION_INT relative altitude in the hover
+    rel_alt_max_m: float | None
+    landed_boot_s: float                # LAND until disarmed
+    gps_input_sent: int
+    ticks_skipped: int                  # ticks passed over when the feed fell behind (the latest due one is sent)
+    late_max_s: float | None            # boot time of sending minus its tick, worst GPS_INPUT
+    sitl_stopped: bool
+    wall_s: float
+    statustexts: list[str] = field(default_factory=list)
+
+    @property
+    def fix_delay_s(self) -> float:
+        return self.fix_boot_s - self.first_input_boot_s
+
+    @property
+    def using_gps_delay_s(self) -> float:
+        return self.using_gps_boot_s - self.first_input_boot_s
+
+    @property
+    def landed_delay_s(self) -> float:
+        return self.landed_boot_s - self.first_input_boot_s
+
+
+class _TruthFeed:
+    """GPS_INPUT built from SITL's truth (SIM_STATE), sent at ticks k / gps_hz of the boot clock.
+
+    SIM_STATE carries lat/lon (lat_int/lon_int, 1e-7 deg), ``alt`` (SITL's own altitude, which
+    it treats as MSL: home 584.09 m at CMAC), NED velocity and Euler angles. The bridge subtracts
+    the EGM2008 undulation to make MSL, so the estimate carries the ellipsoid height alt + N and
+    ArduPilot is sent SITL's own altitude back."""
+
+    def __init__(self, session: SitlSession, frame: LocalFrame, bridge, gps_hz: float, covariance: np.ndarray) -> None:
+        self.s, self.frame, self.bridge, self.gps_hz, self.covariance = session, frame, bridge, gps_hz, covariance
+        self.truth = session.last("SIM_STATE")
+        self.k = math.floor(session.boot_s * gps_hz) + 1
+        self.first_s: float | None = None
+        self.lateness: list[float] = []   # boot time of sending minus the tick (simulated s)
+        self.skipped = 0
+
+    def __call__(self, msg) -> None:
+        if msg.get_type() == "SIM_STATE":
+            self.truth = msg
+        tick = self.k / self.gps_hz
+        if self.truth is None or self.s.boot_s < tick:
+            return
+        if self.bridge.send(self.estimate(tick, self.truth)):
+            self.first_s = tick if self.first_s is None else self.first_s
+            self.lateness.append(self.s.boot_s - tick)
+        following = max(self.k + 1, math.floor(self.s.boot_s * self.gps_hz))  # fell behind: the latest due tick, not a burst
+        self.skipped += following - (self.k + 1)
+        self.k = following
+
+    def estimate(self, t: float, st) -> NavEstimate:
+        lat, lon = st.lat_int * 1e-7, st.lon_int * 1e-7
+        ned = self.frame.geodetic_to_ned(lat, lon, st.alt + geoid_undulation_m(lat, lon))
+        return NavEstimate(t, ned, np.array([st.vn, st.ve, st.vd], np.float64), quat_from_euler(st.roll, st.pitch, st.yaw),
+                           np.zeros(3), np.zeros(3), self.covariance, EstimatorStatus.HEALTHY)
+
+    def error_m(self, lat_e7: int, lon_e7: int) -> float:
+        """Horizontal distance of a MAVLink position (1e-7 deg) from the latest truth."""
+        a = self.frame.geodetic_to_ned(lat_e7 * 1e-7, lon_e7 * 1e-7, self.frame.h0_m)[:2]
+        b = self.frame.geodetic_to_ned(self.truth.lat_int * 1e-7, self.truth.lon_int * 1e-7, self.frame.h0_m)[:2]
+        return float(math.hypot(*(a - b)))
+
+
+def gps_input_flight(workdir: str | Path, *, speedup: float = 2.0, install: SitlInstall | None = None, hover_s: float = 10.0,
+                     altitude_m: float = 10.0, gps_hz: float = GPS_INPUT_HZ) -> GpsInputFlight:
+    """ArduCopter SITL whose only GPS is our GPS_INPUT, in the empty folder `workdir`: SITL boots
+    with ArduPilot's copter defaults plus the SITL folder's ``gps_mav.parm`` (GPS1_TYPE 14, MAV);
+    `MavlinkBridge(autopilot="ardupilot")` connects to SERIAL1 with the vehicle's sysid and
+    component 197, sends SET_GPS_GLOBAL_ORIGIN, then GPS_INPUT at `gps_hz` of the boot clock,
+    built from SITL's own truth (SIM_STATE) with a claimed 1-sigma of `GPS_INPUT_SIGMAS`. Then:
+    wait for the 3D fix in GPS_RAW_INT, for EKF3 to use GPS, arm in GUIDED, take off to
+    `altitude_m`, hover `hover_s` (simulated) noting GPS_RAW_INT and GLOBAL_POSITION_INT against
+    the truth, LAND until disarmed, stop SITL.
+
+    Raises SitlError when there is no SITL build or no gps_mav.parm, when GPS1_TYPE is not 14
+    or the autopilot has a fix before any GPS_INPUT (the figures would not be of our GPS), and
+    when a step fails; SITL is stopped always."""
+    install = install or find_sitl()
+    if install is None:
+        raise SitlError(f"ArduPilot SITL not found: set {SITL_DIR_ENV} to a folder with arducopter and copter.parm "
+                        f"(looked in {', '.join(map(str, sitl_search_dirs()))})")
+    gps_mav = install.directory / "gps_mav.parm"
+    if not gps_mav.is_file():
+        raise SitlError(f"ArduPilot SITL found in {install.directory} but without gps_mav.parm (GPS1_TYPE 14)")
+    if not 2.0 <= altitude_m <= 120.0:
+        raise ConfigError(f"gps_input_flight.altitude_m: expected 2..120 m, got {altitude_m}")
+    if not hover_s > 0 or not gps_hz >= 5.0:
+        raise ConfigError(f"gps_input_flight: expected hover_s > 0 and gps_hz >= 5, got {hover_s}, {gps_hz}")
+    sigma_h, sigma_v, sigma_vel = GPS_INPUT_SIGMAS
+    covariance = np.diag([sigma_h**2] * 2 + [sigma_v**2] + [sigma_vel**2] * 3 + [0.02**2] * 3 + [1e-4] * 3 + [1e-6] * 3)
+    wall0 = time.monotonic()
+    with sitl_session(workdir, install=install, speedup=speedup, extra_defaults=[gps_mav], rates_hz=GPS_INPUT_RATES_HZ) as s:
+        params = {name: s.param(name) for name in GPS_INPUT_PARAMS}
+        if params["GPS1_TYPE"] != 14:
+            s.fail(f"{gps_mav} did not take: GPS1_TYPE is {params['GPS1_TYPE']:g}, not 14 (MAV)")
+        # before any GPS_INPUT: no fix, so the fix below is ours and not SITL's simulated GPS
+        s.wait("SIM_STATE and GPS_RAW_INT", 10.0, lambda m: s.last("SIM_STATE") and s.last("GPS_RAW_INT"))
+        s.wait_s(2.0)
+        fix_type_before = int(s.last("GPS_RAW_INT").fix_type)
+        if fix_type_before >= 3:
+            s.fail(f"a GPS fix before any GPS_INPUT: {s.last('GPS_RAW_INT')}")
+
+        start = s.last("SIM_STATE")
+        lat0, lon0 = start.lat_int * 1e-7, start.lon_int * 1e-7
+        frame = LocalFrame(lat0, lon0, start.alt + geoid_undulation_m(lat0, lon0))
+        with MavlinkBridge(frame, f"tcp:127.0.0.1:{s.serial1_port}", gps_hz, autopilot="ardupilot", source_system=s.sysid,
+                           source_component=GPS_INPUT_COMPID, gps_time_at_t0_s=gps_seconds(None) - s.boot_s) as bridge:
+            bridge.send_origin(s.boot_s)  # as `orthonav mavlink` does before streaming
+            feed = _TruthFeed(s, frame, bridge, gps_hz, covariance)
+            stop_feed = s.on_message(feed)
+
+            gps = s.wait("3D fix from GPS_INPUT in GPS_RAW_INT", 60.0,
+                         lambda m: m if m is not None and m.get_type() == "GPS_RAW_INT" and m.fix_type >= 3 else None)
+            fix_s = s.boot_s
+            fix_err, fix_alt_err = feed.error_m(gps.lat, gps.lon), gps.alt * 1e-3 - feed.truth.alt
+
+            def using_gps(m) -> bool:
+                ekf = s.last("EKF_STATUS_REPORT")
+                said = any("is using GPS" in text for text in s.statustexts)
+                return said and ekf is not None and bool(ekf.flags & M.EKF_POS_HORIZ_ABS)
+
+            s.wait("EKF3 using GPS (STATUSTEXT and EKF_STATUS_REPORT)", 90.0, using_gps)
+            using_s = s.boot_s
+            s.wait("GPS 3D fix and EKF3 position", 30.0, lambda m: s.position_ready())
+
+            s.set_mode("GUIDED")
+            s.arm()
+            armed, armed_s = s.armed, s.boot_s
+            s.takeoff(altitude_m)
+            horiz: list[float] = []
+            rel: list[float] = []
+            fix_errs: list[float] = []
+            hover_end = s.boot_s + hover_s
+
+            def hover(m) -> bool:
+                s.expect_flying("GUIDED")
+                if m is not None and m.get_type() == "GLOBAL_POSITION_INT":
+                    horiz.append(feed.error_m(m.lat, m.lon))
+                    rel.append(m.relative_alt * 1e-3)
+                if m is not None and m.get_type() == "GPS_RAW_INT":
+                    fix_errs.append(feed.error_m(m.lat, m.lon))
+                return s.boot_s >= hover_end
+
+            s.wait(f"hover {hover_s:g} s", hover_s + 5.0, hover)
+            s.land()
+            landed_s = s.boot_s
+            stop_feed()
+            sent, messages = bridge.sent["GPS_INPUT"], bridge.messages
+    return GpsInputFlight(
+        firmware=s.firmware, sitl_commit=install.commit, speedup=speedup, gps_hz=gps_hz, altitude_m=altitude_m, hover_s=hover_s,
+        sigmas=GPS_INPUT_SIGMAS, home=(lat0, lon0, float(start.alt)), params=params, bridge_messages=messages,
+        fix_type_before=fix_type_before, first_input_boot_s=feed.first_s, fix_boot_s=fix_s, fix_err_m=fix_err,
+        fix_alt_err_m=float(fix_alt_err), fix_satellites=int(gps.satellites_visible), fix_eph=int(gps.eph), using_gps_boot_s=using_s,
+        armed=armed, armed_boot_s=armed_s, hover_fix_err_max_m=max(fix_errs, default=None), hover_err_max_m=max(horiz, default=None),
+        hover_err_median_m=statistics.median(horiz) if horiz else None, hover_samples=len(horiz),
+        rel_alt_min_m=min(rel, default=None), rel_alt_max_m=max(rel, default=None), landed_boot_s=landed_s, gps_input_sent=sent,
+        ticks_skipped=feed.skipped, late_max_s=max(feed.lateness, default=None), sitl_stopped=s.proc.poll() is not None,
+        wall_s=time.monotonic() - wall0, statustexts=s.statustexts)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -15,6 +15,7 @@ ROOT = make_docs.ROOT
 PAGES = {"docs/benchmarks/index.md", "docs/benchmarks/sim.md", "docs/benchmarks/fusion.md", "docs/benchmarks/closed_loop.md",
          "docs/benchmarks/matcher.md", "docs/benchmarks/eval_matcher.md", "docs/benchmarks/avl.md",
          "docs/benchmarks/effects_ablation.md", "docs/benchmarks/rotation.md", "docs/benchmarks/appearance.md", "docs/benchmarks/log_replay.md",
+         "docs/benchmarks/autopilot.md",
          "docs/scenarios.md", "docs/training.md"}
 
 

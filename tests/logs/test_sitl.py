@@ -9,6 +9,11 @@ The other tests need no SITL (a stand-in script plays a SITL that dies).
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +22,8 @@ from orthonav.logs import sitl
 from orthonav.logs.tlog_import import import_log
 
 # ~35 s simulated from arming to disarm: 8 m up, 25 m north, 25 m east, land.
+REPO = Path(__file__).resolve().parents[2]
+
 SHORT = sitl.FlightPlan(altitude_m=8.0, waypoints_ne=((25.0, 0.0), (25.0, 25.0)), arrive_radius_m=2.0)
 
 
@@ -86,3 +93,73 @@ def test_a_sitl_that_dies_is_named_with_its_output(tmp_path):
         sitl.fly(tmp_path / "run", SHORT, install=install)
     with pytest.raises(sitl.SitlError, match="empty working folder"):
         sitl.fly(tmp_path / "run", SHORT, install=install)
+
+
+# Enters a session, prints SITL's pid and pumps MAVLink until Ctrl-C; then says so and stays
+# alive until its stdin closes. SITL exits by itself once its parent process has died, so the
+# test looks for SITL while its parent still runs: only the session can have stopped it then.
+CTRL_C_CHILD = """
+import sys
+from orthonav.logs import sitl
+try:
+    with sitl.sitl_session(sys.argv[1], tlog=False) as s:
+        print(s.proc.pid, flush=True)
+        while True:
+            s.pump(0.2)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    sys.stdin.read()
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _gone_within(pid: int, wall_s: float) -> bool:
+    deadline = time.monotonic() + wall_s
+    while _alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return not _alive(pid)
+
+
+@pytest.mark.timeout(120)
+def test_sitl_never_outlives_its_session_on_ctrl_c(tmp_path):
+    """Ctrl-C (SIGINT at its default, to the Python process alone: SITL itself is not signalled)
+    inside a `sitl_session` block: the KeyboardInterrupt leaves the block, SITL is gone, the
+    process exits."""
+    install = sitl.find_sitl()
+    if install is None:
+        pytest.skip(f"ArduPilot SITL not found: set {sitl.SITL_DIR_ENV} to a folder with arducopter and copter.parm "
+                    f"(looked in {', '.join(map(str, sitl.sitl_search_dirs()))})")
+    env = dict(os.environ, PYTHONPATH=str(REPO), **{sitl.SITL_DIR_ENV: str(install.directory)})
+    # a terminal's process has Ctrl-C at its default; the test runner's worker may hand down an ignored SIGINT
+    proc = subprocess.Popen([sys.executable, "-c", CTRL_C_CHILD, str(tmp_path / "sitl")], cwd=REPO, env=env, start_new_session=True,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    sitl_pid = None
+    try:
+        line = proc.stdout.readline()  # once the session is up (empty if the child died)
+        if not line.strip().isdigit():
+            proc.stdin.close()
+            pytest.fail(f"no SITL pid from the child: {line!r} {proc.communicate(timeout=30)}")
+        sitl_pid = int(line)
+        assert _alive(sitl_pid)
+        time.sleep(1.0)  # inside the block, pumping
+        proc.send_signal(signal.SIGINT)
+        assert proc.stdout.readline().strip() == "interrupted"
+        assert proc.poll() is None
+        assert _gone_within(sitl_pid, 5.0), f"SITL (pid {sitl_pid}) outlived its session after Ctrl-C"
+        proc.stdin.close()
+        assert proc.wait(timeout=30) == 0, proc.stderr.read()
+        assert not _alive(sitl_pid)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if sitl_pid is not None and _alive(sitl_pid):
+            os.kill(sitl_pid, signal.SIGKILL)
