@@ -36,6 +36,7 @@ def main(argv: list[str] | None = None) -> dict:
     sidecar = json.loads(sidecar_path.read_text())
     result = run_eval(["litesam"], pairs=int(settings["pairs"]), size=int(settings["size"]), seed=int(settings["seed"]),
                       localizer_frames=int(settings["localizer_frames"]), threads=a.threads, weights=str(a.weights),
+                      crossdate_warps=int(settings.get("crossdate_warps", 1)),
                       log=lambda m: print(m, file=sys.stderr))
     result["candidate"] = {"name": a.name, "reference": str(REFERENCE), **{k: sidecar.get(k) for k in SIDECAR_KEYS}}
     result["machine"] = machine_info()

@@ -23,11 +23,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-crossdate", action="store_true")
     ap.add_argument("--crossdate-dir", type=Path, default=None, help="real two-date pairs (default: $ORTHONAV_CROSSDATE_DIR)")
     ap.add_argument("--localizer-frames", type=int, default=20)
+    ap.add_argument("--crossdate-warps", type=int, default=5, help="homographies per real pair")
     a = ap.parse_args(argv)
     names = matcher_names(a)
     result = run_eval(names, pairs=a.pairs, size=a.size, seed=a.seed, crossdate=not a.no_crossdate,
                       crossdate_dir=a.crossdate_dir, localizer_frames=a.localizer_frames, threads=a.threads,
-                      weights=a.weights, log=lambda m: print(m, file=sys.stderr))
+                      weights=a.weights, crossdate_warps=a.crossdate_warps, log=lambda m: print(m, file=sys.stderr))
     result["machine"] = machine_info()
     print(result["table"])
     if a.json:

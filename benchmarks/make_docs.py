@@ -722,6 +722,7 @@ def eval_page(results: Results) -> str:
     names = sorted(held, key=matcher_key)
     args = [*opt("--matchers", names), *opt("--pairs", s["pairs"]), *opt("--size", s["size"]), *opt("--seed", s["seed"]),
             *opt("--localizer-frames", s["localizer_frames"]), *opt("--threads", rec.sub("machine").get("threads_requested"))]
+    args += opt("--crossdate-warps", s.get("crossdate_warps")) if cross else []
     args += ([] if cross else ["--no-crossdate"]) + ([] if s.get("litesam_weights") in (None, SHIPPED_WEIGHTS)
                                                       else opt("--weights", s["litesam_weights"]))
     lite = held["litesam"]
@@ -755,7 +756,10 @@ def eval_page(results: Results) -> str:
 
     out += ["## Held-out pairs", "", *pair_table(held)]
     if cross:
-        out += ["## Real cross-date pairs", "", *pair_table(cross)]
+        warps = int(s.get("crossdate_warps", 1))
+        out += ["## Real cross-date pairs", "", f"Each real pair seen through {warps} flight homograph{'y' if warps == 1 else 'ies'} "
+                f"(image b warped, image a as the map): {int(next(iter(cross.values())).num('pairs'))} evaluations.", "",
+                *pair_table(cross)]
     out += ["## Localizer", "", f"Success: a fix within {s.num('success_m'):g} m; fix rate: any fix; errors: medians over the fixes.", ""]
     out += table(["matcher", "frames", "success %", "fix rate %", "median h err m", "median v err m", "s per frame", "rejections"],
                  [[n, str(int(r.num("frames"))), pct(r.num("success")), pct(r.num("fix_rate")), num(r.num("median_h_err_m", optional=True)),

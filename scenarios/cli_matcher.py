@@ -95,6 +95,7 @@ def eval_matcher(
     crossdate: bool = typer.Option(True, "--crossdate/--no-crossdate", help="also the real two-date pairs"),
     crossdate_dir: Path | None = typer.Option(None, "--crossdate-dir",
                                               help="folder of NNN_a.png / NNN_b.png pairs (default: $ORTHONAV_CROSSDATE_DIR)"),
+    crossdate_warps: int = typer.Option(5, "--crossdate-warps", min=1, help="homographies per real pair (more: a steadier figure)"),
     localizer_frames: int = typer.Option(20, "--localizer-frames", min=0, help="rendered frames for the localizer column"),
     threads: int | None = typer.Option(None, "--threads", min=1),
     weights: str | None = typer.Option(None, "--weights", help="LiteSAM weights (default: the shipped file)"),
@@ -108,7 +109,7 @@ def eval_matcher(
     try:
         result = run_eval(names, pairs=pairs, size=size, seed=seed, crossdate=crossdate, crossdate_dir=crossdate_dir,
                           localizer_frames=localizer_frames, threads=threads, weights=weights, effects=effects,
-                          log=lambda m: typer.echo(m, err=True))
+                          crossdate_warps=crossdate_warps, log=lambda m: typer.echo(m, err=True))
     except OrthonavError as exc:
         fail(exc)
     result["machine"] = _machine(threads)

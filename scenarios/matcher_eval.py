@@ -167,7 +167,8 @@ def score_localizer(m, trials: list[LocalizerTrial], maps: dict[str, OrthoMap], 
 
 def run_eval(matchers=DEFAULT_MATCHERS, *, pairs: int = 100, size: int = 256, seed: int = 0, crossdate: bool = True,
              crossdate_dir: str | Path | None = None, localizer_frames: int = 20, threads: int | None = None,
-             weights: str | None = None, maps: list[str] | None = None, effects: str = "random", log=print) -> dict:
+             weights: str | None = None, maps: list[str] | None = None, effects: str = "random", crossdate_warps: int = 1,
+             log=print) -> dict:
     """Evaluate every matcher on the same pairs and frames; returns a JSON-ready dict with the
     tables (a matcher that cannot be built is listed with its error, not dropped). `effects`:
     "random" (sim's random effects on the held-out pairs and the localizer frames) or a preset
@@ -187,13 +188,14 @@ def run_eval(matchers=DEFAULT_MATCHERS, *, pairs: int = 100, size: int = 256, se
     elif crossdate:
         if not Path(folder).is_dir():
             raise ConfigError(f"eval-matcher: cross-date pair folder {str(folder)!r} does not exist")
-        sets["crossdate"] = crossdate_pairs(folder, cfg, seed)
+        sets["crossdate"] = crossdate_pairs(folder, cfg, seed, warps=crossdate_warps)
     trials, skipped = localizer_trials(ortho, localizer_frames, seed) if localizer_frames else ([], {})
     log(f"pairs: {', '.join(f'{k} {len(v)}' for k, v in sets.items())}; localizer frames {len(trials)} "
         f"(prepared in {time.perf_counter() - t0:.1f} s)")
     by_name = {m.name: m for m in ortho}
     result: dict = {"sets": {k: [] for k in sets}, "localizer": [], "localizer_rejected_draws": skipped,
                     "settings": {"pairs": pairs, "size": size, "seed": seed, "localizer_frames": len(trials), "effects": effects,
+                                 **({"crossdate_warps": crossdate_warps} if "crossdate" in sets else {}),
                                  "success_m": SUCCESS_M, "maps": [m.name for m in ortho]}}
     for name in matchers:
         try:

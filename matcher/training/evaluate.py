@@ -177,12 +177,16 @@ def turned_pair(pair: EvalPair, rotation_deg: float, scale: float = 1.0) -> Eval
 
 
 def crossdate_pairs(folder: Path | str, cfg: DataConfig | None = None, seed: int = 0,
-                    second: Callable[[np.ndarray, np.ndarray, str], np.ndarray] | None = None) -> list[EvalPair]:
+                    second: Callable[[np.ndarray, np.ndarray, str], np.ndarray] | None = None,
+                    warps: int = 1) -> list[EvalPair]:
     """Real two-date pairs NNN_a.png / NNN_b.png (co-registered): image 0 = a, image 1 = b
-    warped by a flight homography drawn from `cfg` (no synthetic effects: the dates differ).
-    `second(a, b, stem)`, when given, makes the image warped in b's place (the appearance
-    calibration warps a synthetic second date of a through the same homography). Read at run
-    time only; empty when the folder is absent."""
+    warped by a flight homography drawn from `cfg` (no synthetic effects: the dates differ),
+    `warps` homographies per pair (the first is the same whatever `warps` is: a few real pairs
+    make a noisy figure, more views of each steady it). `second(a, b, stem)`, when given, makes
+    the image warped in b's place (the appearance calibration warps a synthetic second date of a
+    through the same homography). Read at run time only; empty when the folder is absent."""
+    if isinstance(warps, bool) or not isinstance(warps, int) or warps < 1:
+        raise ConfigError(f"crossdate warps: expected an integer >= 1, got {warps!r}")
     folder = Path(folder)
     if not folder.is_dir():
         return []
@@ -196,17 +200,17 @@ def crossdate_pairs(folder: Path | str, cfg: DataConfig | None = None, seed: int
             continue
         size = min(a.shape) // 32 * 32
         a, b = a[:size, :size], b[:size, :size]
-        rng = rng_for(seed, f"litesam.crossdate/{a_path.stem}")
-        u = rng.random(7)
-        shift_px = cfg.max_shift * size * 0.5  # real pairs: keep most of the tile in view
-        h = flight_homography(size, math.radians(cfg.heading_error_deg) * (2 * u[0] - 1),
-                              math.exp(math.log(cfg.scale_range[0]) + u[1] * math.log(cfg.scale_range[1] / cfg.scale_range[0])),
-                              math.radians(cfg.tilt_deg) * (2 * u[2] - 1), math.radians(cfg.tilt_deg) * (2 * u[3] - 1),
-                              (shift_px * (2 * u[4] - 1), shift_px * (2 * u[5] - 1)), cfg.hfov_deg)
-        if second is not None:
-            b = second(a, b, a_path.stem[:-2])
-        b1 = cv2.warpPerspective(b, to_cv_index(h), (size, size), flags=cv2.INTER_LINEAR, borderValue=0)
-        out.append(EvalPair(f"crossdate/{a_path.stem[:-2]}", a, b1, h, "crossdate"))
+        for w in range(warps):
+            rng = rng_for(seed, f"litesam.crossdate/{a_path.stem}" + (f"/{w}" if w else ""))
+            u = rng.random(7)
+            shift_px = cfg.max_shift * size * 0.5  # real pairs: keep most of the tile in view
+            h = flight_homography(size, math.radians(cfg.heading_error_deg) * (2 * u[0] - 1),
+                                  math.exp(math.log(cfg.scale_range[0]) + u[1] * math.log(cfg.scale_range[1] / cfg.scale_range[0])),
+                                  math.radians(cfg.tilt_deg) * (2 * u[2] - 1), math.radians(cfg.tilt_deg) * (2 * u[3] - 1),
+                                  (shift_px * (2 * u[4] - 1), shift_px * (2 * u[5] - 1)), cfg.hfov_deg)
+            second_b = second(a, b, a_path.stem[:-2]) if second is not None else b
+            b1 = cv2.warpPerspective(second_b, to_cv_index(h), (size, size), flags=cv2.INTER_LINEAR, borderValue=0)
+            out.append(EvalPair(f"crossdate/{a_path.stem[:-2]}" + (f"/{w}" if w else ""), a, b1, h, "crossdate"))
     return out
 
 

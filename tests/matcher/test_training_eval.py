@@ -70,6 +70,11 @@ def test_crossdate_pairs_warp_b_by_their_homography(tmp_path, autzen):
     c = warp_points(pair.H, np.array([[128.0, 128.0]]))
     assert np.all(np.abs(c - 128.0) < 128.0)  # the tile stays in view
     assert crossdate_pairs(tmp_path / "absent") == []
+    views = crossdate_pairs(tmp_path, DataConfig(), seed=1, warps=3)  # more views of each real pair
+    assert [v.name for v in views] == ["crossdate/001", "crossdate/001/1", "crossdate/001/2"]
+    assert np.array_equal(views[0].H, pair.H) and not np.allclose(views[1].H, pair.H)
+    with pytest.raises(ConfigError, match="crossdate warps"):
+        crossdate_pairs(tmp_path, DataConfig(), warps=0)
 
 
 def test_run_eval_same_pairs_every_matcher():
