@@ -147,6 +147,50 @@ class FlightPlan:
             raise ConfigError(f"FlightPlan.arrive_radius_m: expected > 0 m, got {self.arrive_radius_m}")
 
 
+@dataclass(frozen=True)
+class MissionItem:
+    """One mission item as MISSION_ITEM_INT carries it: a MAV_CMD (`command`), its MAV_FRAME,
+    latitude/longitude (deg), altitude (m, in `frame`) and param1..4. ArduPilot keeps item 0 as
+    home (it overwrites it with the real home): a mission's first item is a placeholder for it."""
+
+    command: int
+    frame: int = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    lat_deg: float = 0.0
+    lon_deg: float = 0.0
+    alt_m: float = 0.0
+    params: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+    @property
+    def name(self) -> str:
+        entry = M.enums["MAV_CMD"].get(self.command)
+        return entry.name if entry is not None else f"MAV_CMD {self.command}"
+
+
+@dataclass
+class MissionFlight:
+    """What `SitlSession.fly_mission` saw. Times are the autopilot's boot clock (simulated s)."""
+
+    count: int                                # items uploaded, home (item 0) included
+    reached: list[tuple[int, float]]          # MISSION_ITEM_REACHED seq and the boot time it came at, in order
+    current: list[int]                        # MISSION_CURRENT seqs, each change once
+    last_reached: bool                        # MISSION_ITEM_REACHED for the last item (count - 1)
+    armed_boot_s: float
+    started_boot_s: float                     # MAV_CMD_MISSION_START accepted
+    disarmed_boot_s: float | None             # None if still armed when the wait ended
+    max_rel_alt_m: float                      # GLOBAL_POSITION_INT relative altitude during the mission
+    final_rel_alt_m: float                    # at the end
+    statustexts: list[str] = field(default_factory=list)
+
+    @property
+    def disarmed(self) -> bool:
+        return self.disarmed_boot_s is not None
+
+    @property
+    def landed(self) -> bool:
+        """Disarmed within 1 m of home's altitude."""
+        return self.disarmed and abs(self.final_rel_alt_m) < 1.0
+
+
 @dataclass
 class SitlFlight:
     """The logs of one SITL flight and what was flown (for SOURCE notes and test messages)."""
@@ -603,6 +647,114 @@ class SitlSession:
         self.set_mode(mode)
         timeout = max(self.position()[3], 0.0) / 0.5 + 90.0 if sim_timeout_s is None else sim_timeout_s
         self.wait(f"{mode} until disarmed", timeout, lambda m: not self.armed)
+
+    # -- missions
+    def upload_mission(self, items: Sequence[MissionItem], sim_timeout_s: float = 10.0) -> int:
+        """Upload `items` (item 0 is home for ArduPilot) with the MAVLink mission protocol:
+        MISSION_COUNT, then answer each MISSION_REQUEST_INT (MISSION_ITEM_INT) or legacy
+        MISSION_REQUEST (MISSION_ITEM) until the MISSION_ACK. Returns the number of items.
+        Raises SitlError naming the item and the MAV_MISSION_RESULT when the ack is not
+        MAV_MISSION_ACCEPTED, when the autopilot asks for an item beyond the count, or when it
+        goes quiet for `sim_timeout_s` (simulated) mid-upload."""
+        items = list(items)
+        if not items:
+            raise ConfigError("SitlSession.upload_mission: no items (item 0, home, at least)")
+        link = self._link
+        link.conn.mav.mission_count_send(*link.target, len(items))
+        sent: list[int] = []
+
+        def answer(m):
+            if m is None:
+                return None
+            name = m.get_type()
+            if name == "MISSION_ACK" and getattr(m, "mission_type", 0) == M.MAV_MISSION_TYPE_MISSION:
+                return m
+            if name in ("MISSION_REQUEST_INT", "MISSION_REQUEST") and getattr(m, "mission_type", 0) == M.MAV_MISSION_TYPE_MISSION:
+                if not 0 <= m.seq < len(items):
+                    self.fail(f"mission upload: the autopilot asked for item {m.seq} of a {len(items)}-item mission")
+                self._send_item(m.seq, items[m.seq], as_int=name == "MISSION_REQUEST_INT")
+                sent.append(m.seq)
+                deadline[0] = self.boot_s + sim_timeout_s
+            return None
+
+        deadline = [self.boot_s + sim_timeout_s]  # moved on by each request: the timeout is per item
+        ack = self.wait("mission upload", 3.0 * sim_timeout_s * len(items), lambda m: answer(m) or self.boot_s > deadline[0])
+        if ack is True:
+            awaited = f"item {sent[-1] + 1} request" if sent and sent[-1] + 1 < len(items) else "MISSION_ACK" if sent else "first item request"
+            self.fail(f"mission upload of {len(items)} items: no {awaited} within {sim_timeout_s:g} s (simulated), items sent {sent}")
+        result = M.enums["MAV_MISSION_RESULT"].get(ack.type)
+        result_name = result.name if result is not None else f"MAV_MISSION_RESULT {ack.type}"
+        if ack.type != M.MAV_MISSION_ACCEPTED:
+            seq = sent[-1] if sent else None
+            item = f"item {seq} ({items[seq].name})" if seq is not None else "MISSION_COUNT (before any item)"
+            self.fail(f"mission upload refused at {item}: MISSION_ACK {result_name}")
+        if sorted(set(sent)) != list(range(len(items))):
+            self.fail(f"mission upload: MISSION_ACK {result_name} but items {sorted(set(range(len(items))) - set(sent))} never requested")
+        self._mission_count = len(items)
+        return len(items)
+
+    def _send_item(self, seq: int, item: MissionItem, as_int: bool) -> None:
+        mav, target = self._link.conn.mav, self._link.target
+        p1, p2, p3, p4 = (list(item.params) + [0.0] * 4)[:4]
+        if as_int:
+            mav.mission_item_int_send(*target, seq, item.frame, item.command, 0, 1, p1, p2, p3, p4,
+                                      round(item.lat_deg * 1e7), round(item.lon_deg * 1e7), item.alt_m)
+        else:  # MISSION_ITEM: float degrees, and the non-INT frame of the same meaning
+            frame = {M.MAV_FRAME_GLOBAL_INT: M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                     M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: M.MAV_FRAME_GLOBAL_TERRAIN_ALT}.get(item.frame, item.frame)
+            mav.mission_item_send(*target, seq, frame, item.command, 0, 1, p1, p2, p3, p4, item.lat_deg, item.lon_deg, item.alt_m)
+
+    def fly_mission(self, sim_timeout_s: float = 300.0, arm_mode: str = "GUIDED") -> MissionFlight:
+        """Fly the mission last uploaded with `upload_mission`, as ArduCopter wants it started from
+        MAVLink: arm in `arm_mode` (GUIDED), switch to AUTO, then MAV_CMD_MISSION_START (which also
+        sets the copter's auto-armed state, so no throttle is needed). Waits on the boot clock
+        until the autopilot disarms (the mission ends with RTL or LAND) or `sim_timeout_s` passes,
+        noting MISSION_ITEM_REACHED and MISSION_CURRENT; fails if it leaves AUTO while armed."""
+        count = getattr(self, "_mission_count", None)
+        if count is None:
+            raise ConfigError("SitlSession.fly_mission: upload a mission first (upload_mission)")
+        reached: list[tuple[int, float]] = []
+        current: list[int] = []
+        alts: list[float] = []
+
+        def note(m) -> None:
+            name = m.get_type()
+            if name == "MISSION_ITEM_REACHED":
+                reached.append((int(m.seq), self.boot_s))
+            elif name == "MISSION_CURRENT" and (not current or current[-1] != m.seq):
+                current.append(int(m.seq))
+            elif name == "GLOBAL_POSITION_INT":
+                alts.append(m.relative_alt * 1e-3)
+
+        self.request_rate("MISSION_CURRENT", 2.0)  # not among the session's streams otherwise
+        self.set_mode(arm_mode)
+        self.arm()
+        armed_s = self.boot_s
+        stop = self.on_message(note)
+        try:
+            self.set_mode("AUTO")
+            result = self.command(M.MAV_CMD_MISSION_START, 0, 0, what="MISSION_START")
+            if result != M.MAV_RESULT_ACCEPTED:
+                self.fail(f"MAV_CMD_MISSION_START refused (MAV_RESULT {result})")
+            started_s = self.boot_s
+            auto = self.mode_number("AUTO")
+
+            def done(m) -> bool:
+                if not self.armed:
+                    return True
+                if self.last("HEARTBEAT").custom_mode != auto:
+                    self.fail(f"left AUTO during the mission (now custom mode {self.last('HEARTBEAT').custom_mode}); reached {reached}")
+                return False
+
+            finished = self.wait("mission in AUTO until disarmed", sim_timeout_s, done, required=False)
+            disarmed_s = self.boot_s if finished else None
+            if finished:
+                self.wait_s(1.0, "MISSION_ITEM_REACHED after disarm")  # the last one may trail the disarm
+        finally:
+            stop()
+        return MissionFlight(count=count, reached=reached, current=current, last_reached=any(seq == count - 1 for seq, _ in reached),
+                             armed_boot_s=armed_s, started_boot_s=started_s, disarmed_boot_s=disarmed_s,
+                             max_rel_alt_m=max(alts, default=0.0), final_rel_alt_m=self.position()[3], statustexts=self.statustexts)
 
 
 @contextlib.contextmanager
