@@ -76,3 +76,15 @@ def make_run():
 @pytest.fixture(scope="session")
 def same_message():
     return assert_same_message
+
+
+@pytest.fixture
+def copter_sitl():
+    """The ArduCopter SITL build (logs.sitl.find_sitl), or the test is skipped saying where it looked."""
+    from orthonav.logs import sitl
+
+    install = sitl.find_sitl()
+    if install is None:
+        pytest.skip(f"ArduPilot SITL not found: set {sitl.SITL_DIR_ENV} to a folder with arducopter and copter.parm "
+                    f"(looked in {', '.join(map(str, sitl.sitl_search_dirs()))})")
+    return install

@@ -46,11 +46,8 @@ def _check_streams(log, imu_rate_hz: tuple[float, float]) -> None:
 
 
 @pytest.mark.timeout(240)
-def test_sitl_flight_logs_import(tmp_path):
-    install = sitl.find_sitl()
-    if install is None:
-        pytest.skip(f"ArduPilot SITL not found: set {sitl.SITL_DIR_ENV} to a folder with arducopter and copter.parm "
-                    f"(looked in {', '.join(map(str, sitl.sitl_search_dirs()))})")
+def test_sitl_flight_logs_import(tmp_path, copter_sitl):
+    install = copter_sitl
     flight = sitl.fly(tmp_path / "sitl", SHORT, install=install, speedup=5)
     assert flight.params["LOG_BITMASK"] == sitl.DEFAULT_PARAMS["LOG_BITMASK"]
     assert flight.duration_s > 0 and len(flight.bins) == 1, flight
@@ -128,14 +125,11 @@ def _gone_within(pid: int, wall_s: float) -> bool:
 
 
 @pytest.mark.timeout(120)
-def test_sitl_never_outlives_its_session_on_ctrl_c(tmp_path):
+def test_sitl_never_outlives_its_session_on_ctrl_c(tmp_path, copter_sitl):
     """Ctrl-C (SIGINT at its default, to the Python process alone: SITL itself is not signalled)
     inside a `sitl_session` block: the KeyboardInterrupt leaves the block, SITL is gone, the
     process exits."""
-    install = sitl.find_sitl()
-    if install is None:
-        pytest.skip(f"ArduPilot SITL not found: set {sitl.SITL_DIR_ENV} to a folder with arducopter and copter.parm "
-                    f"(looked in {', '.join(map(str, sitl.sitl_search_dirs()))})")
+    install = copter_sitl
     env = dict(os.environ, PYTHONPATH=str(REPO), **{sitl.SITL_DIR_ENV: str(install.directory)})
     # a terminal's process has Ctrl-C at its default; the test runner's worker may hand down an ignored SIGINT
     proc = subprocess.Popen([sys.executable, "-c", CTRL_C_CHILD, str(tmp_path / "sitl")], cwd=REPO, env=env, start_new_session=True,

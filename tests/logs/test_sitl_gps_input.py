@@ -18,14 +18,11 @@ TAKEOFF_M, HOVER_S = 10.0, 10.0
 
 
 @pytest.mark.timeout(300)
-def test_arducopter_flies_on_our_gps_input(tmp_path):
+def test_arducopter_flies_on_our_gps_input(tmp_path, copter_sitl):
     """ArduCopter SITL (GPS1_TYPE 14) gets a 3D fix from our GPS_INPUT, EKF3 uses it, and it
     takes off, hovers and lands on it, its position matching SITL's truth. The timings it prints
     are measured, not asserted (the benchmark records them)."""
-    install = sitl.find_sitl()
-    if install is None:
-        pytest.skip(f"ArduPilot SITL not found: set {sitl.SITL_DIR_ENV} to a folder with arducopter and copter.parm "
-                    f"(looked in {', '.join(map(str, sitl.sitl_search_dirs()))})")
+    install = copter_sitl
     if not (install.directory / "gps_mav.parm").is_file():
         pytest.skip(f"ArduPilot SITL found in {install.directory} but without gps_mav.parm (GPS1_TYPE 14)")
 

@@ -23,11 +23,8 @@ UNKNOWN_CMD = 40000                          # no MAV_CMD has this number
 
 
 @pytest.mark.timeout(240)
-def test_arducopter_flies_an_uploaded_mission_in_auto(tmp_path):
-    install = sitl.find_sitl()
-    if install is None:
-        pytest.skip(f"ArduPilot SITL not found: set {sitl.SITL_DIR_ENV} to a folder with arducopter and copter.parm "
-                    f"(looked in {', '.join(map(str, sitl.sitl_search_dirs()))})")
+def test_arducopter_flies_an_uploaded_mission_in_auto(tmp_path, copter_sitl):
+    install = copter_sitl
     with sitl.sitl_session(tmp_path / "sitl", install=install, speedup=SPEEDUP, tlog=False) as s:
         s.wait("GPS 3D fix and EKF3 position", 120.0, lambda m: s.position_ready())
         lat0, lon0, alt0, _ = s.position()
