@@ -16,7 +16,6 @@ camera, so inside a window the estimate is IMU + baro + heading alone.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections import Counter
@@ -34,7 +33,7 @@ from orthonav.nav.estimators import GpsInit, earth_rate_ned, make_estimator
 from orthonav.nav.messages import BaroSample, GpsFix, HeadingSample, ImuSample
 from orthonav.nav.metrics import denial_growth
 from orthonav.scenarios.loader import validate_tables
-from orthonav.scenarios.report import error_figures, in_windows, plot_error_series
+from orthonav.scenarios.report import error_figures, in_windows, plot_error_series, write_metrics_json
 from orthonav.scenarios.schema import Estimator, GpsDenial, Imu, Section, Window
 
 SETTINGS_KEY = "replay"  # the recording's run metadata: LogReplaySettings as imported
@@ -169,16 +168,15 @@ def replay_log(flight: Flight, settings: LogReplaySettings) -> LogReplayResult:
 
 
 def _scored(r: LogReplayResult) -> tuple[np.ndarray, str]:
-    if r.denial:
-        return in_windows(r.t, r.denial), "gps_denied"
-    return np.ones(len(r.t), bool), "whole_log"
+    """The GPS epochs scored (inside the windows, or all without one) where the estimate exists."""
+    mask = in_windows(r.t, r.denial) if r.denial else np.ones(len(r.t), bool)
+    return mask & np.isfinite(r.estimate).all(1), "gps_denied" if r.denial else "whole_log"
 
 
 def log_metrics(r: LogReplayResult) -> dict:
     """metrics.json of a log replay (see the module docstring for what is scored)."""
-    mask, scored = _scored(r)
-    figures = error_figures(r.estimate, r.estimate_cov + r.reference_cov, r.reference, mask)
-    ok = mask & np.isfinite(r.estimate).all(1)
+    ok, scored = _scored(r)
+    figures = error_figures(r.estimate, r.estimate_cov + r.reference_cov, r.reference, ok)
     growth = None
     first = in_windows(r.t, r.denial[:1]) & ok if r.denial else np.zeros(0, bool)
     if first.sum() >= 2:
@@ -204,14 +202,12 @@ def write_log_outputs(r: LogReplayResult, out_dir: str | Path) -> dict:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     metrics = log_metrics(r)
-    mask, _ = _scored(r)
-    ok = mask & np.isfinite(r.estimate).all(1) & np.isfinite(r.estimate_attitude).all(1)
+    ok, _ = _scored(r)
+    ok &= np.isfinite(r.estimate_attitude).all(1)
     identity = np.tile([1.0, 0.0, 0.0, 0.0], (int(ok.sum()), 1))
     write_tum(out / "estimate.tum", TumTrajectory(r.t[ok], r.estimate[ok], r.estimate_attitude[ok]))
     write_tum(out / "truth.tum", TumTrajectory(r.t[ok], r.reference[ok], identity))
-    tmp = out / ".metrics.json.partial"
-    tmp.write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
-    tmp.replace(out / "metrics.json")
+    write_metrics_json(metrics, out)
     err = np.linalg.norm((r.estimate - r.reference)[:, :2], axis=1)
     name = Path(str(metrics["log"] or r.flight.path)).name
     if len(r.t):

@@ -459,6 +459,14 @@ def write_tum_files(r: RunResult, out: Path) -> bool:
     return True
 
 
+def write_metrics_json(metrics: dict, out: Path) -> None:
+    """out/metrics.json, whole or not at all (a second Ctrl-C may end the process while the
+    outputs are written)."""
+    tmp = out / ".metrics.json.partial"
+    tmp.write_text(json.dumps(metrics, indent=2, allow_nan=False, default=_json_default) + "\n")
+    tmp.replace(out / "metrics.json")
+
+
 def write_outputs(r: RunResult, out_dir: str | Path) -> dict:
     """metrics.json, report.md + PNG plots, estimate.tum/truth.tum and (with rerun-sdk)
     flight.rrd in `out_dir`; returns the metrics."""
@@ -466,10 +474,7 @@ def write_outputs(r: RunResult, out_dir: str | Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     metrics = compute_metrics(r)
     tum = write_tum_files(r, out)
-    # Whole or not at all (a second Ctrl-C may end the process while the outputs are written).
-    tmp = out / ".metrics.json.partial"
-    tmp.write_text(json.dumps(metrics, indent=2, allow_nan=False, default=_json_default) + "\n")
-    tmp.replace(out / "metrics.json")
+    write_metrics_json(metrics, out)
     plots = {"horizontal error": "error.png", "track over the orthophoto": "track.png", "NEES": "nees.png"}
     if len(r.t):
         plot_errors(r, out / plots["horizontal error"])
