@@ -57,6 +57,7 @@ class Flight:
     rejections: list[s.RejectionRecord] = field(default_factory=list)
     events: list[s.Event] = field(default_factory=list)
     statuses: list[s.StatusRecord] = field(default_factory=list)
+    autopilot: list[s.AutopilotMessage] = field(default_factory=list)  # an autopilot in the loop's own reports
     timeline: list[Any] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)
     truncated: bool = False
@@ -78,7 +79,7 @@ class Flight:
 _LIST_OF = {
     m.ImuSample: "imu", m.GpsFix: "gps", m.BaroSample: "baro", m.HeadingSample: "heading",
     m.CameraFrame: "camera", m.AbsoluteFix: "fixes", m.NavEstimate: "estimates", m.TruthState: "truth",
-    s.RejectionRecord: "rejections", s.Event: "events", s.StatusRecord: "statuses",
+    s.RejectionRecord: "rejections", s.Event: "events", s.StatusRecord: "statuses", s.AutopilotMessage: "autopilot",
 }
 _RECORD_TYPES = {**s.NAV_TYPES, **{name: cls for name, (cls, _) in s.LOG_RECORDS.items()}}
 

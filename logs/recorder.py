@@ -146,6 +146,10 @@ class Recorder:
         """Something that happened in the run: GPS denied, fault injected, run failed, ..."""
         self._write_log_record(s.Event(float(t), str(kind), dict(detail or {})))
 
+    def write_autopilot(self, t: float, kind: str, boot_s: float, fields: dict) -> None:
+        """A message the autopilot in the loop sent (`s.AutopilotMessage`)."""
+        self._write_log_record(s.AutopilotMessage(float(t), str(kind), float(boot_s), dict(fields)))
+
     def write_status(self, t: float, status: m.EstimatorStatus | str, reason: str = "",
                      detail: dict | None = None) -> None:
         """An estimator health report."""

@@ -80,6 +80,7 @@ TOPIC_ESTIMATE_FIX, TOPIC_ESTIMATE_POSE = "/estimate/fix", "/estimate/pose"
 TOPIC_CAMERA = "/camera/image"
 TOPIC_OVERLAY = "/matcher/overlay"
 TOPIC_REJECTIONS, TOPIC_STATUS, TOPIC_EVENTS = "/fix/rejections", "/estimator/status", "/events"
+TOPIC_AUTOPILOT = "/autopilot/mavlink"  # what an autopilot in the loop (ArduPilot SITL) reported
 POSE_FRAME_ID = "ned"  # the scenario's local NED frame (origin in the file metadata)
 MAP_FRAME_ID = "map"  # ENU at the same origin, the parent of "ned" on /tf
 TOPIC_TF = "/tf"
@@ -145,12 +146,24 @@ class StatusRecord:
     detail: dict = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class AutopilotMessage:
+    """A MAVLink message from the autopilot in the loop, as it reported it: its type, the
+    autopilot's boot time (s) and every field (pymavlink's names and units), at run time `t`."""
+
+    t: float
+    type: str
+    boot_s: float
+    fields: dict = field(default_factory=dict)
+
+
 # The name each log record is recorded under (schema `orthonav.<name>`) -> its type and topic.
 # The names are those of the recorded flights, whatever the Python classes are called now.
 LOG_RECORDS: dict[str, tuple[type, str]] = {
     "Rejection": (RejectionRecord, TOPIC_REJECTIONS),
     "Event": (Event, TOPIC_EVENTS),
     "StatusRecord": (StatusRecord, TOPIC_STATUS),
+    "AutopilotMessage": (AutopilotMessage, TOPIC_AUTOPILOT),
 }
 _LOG_RECORD_NAMES = {cls: name for name, (cls, _) in LOG_RECORDS.items()}
 

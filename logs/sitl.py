@@ -229,10 +229,11 @@ def sitl_search_dirs() -> list[Path]:
     return ([Path(env).expanduser()] if env else []) + [DEFAULT_SITL_DIR]
 
 
-def find_sitl(vehicle: str = "arducopter", defaults: str = "copter.parm") -> SitlInstall | None:
-    """The first folder of `sitl_search_dirs` holding an executable `vehicle` and its `defaults`
-    parameter file, or None. Nothing is copied: SITL runs from where it is."""
-    for directory in sitl_search_dirs():
+def find_sitl(vehicle: str = "arducopter", defaults: str = "copter.parm",
+              directories: Sequence[Path] | None = None) -> SitlInstall | None:
+    """The first folder of `directories` (default `sitl_search_dirs`) holding an executable
+    `vehicle` and its `defaults` parameter file, or None. Nothing is copied: SITL runs from where it is."""
+    for directory in (sitl_search_dirs() if directories is None else directories):
         binary, parm = directory / vehicle, directory / defaults
         if binary.is_file() and os.access(binary, os.X_OK) and parm.is_file():
             return SitlInstall(directory.resolve(), binary.resolve(), parm.resolve(), _readme_commit(directory))
@@ -247,7 +248,8 @@ def _readme_commit(directory: Path) -> str | None:
     return found.group(1) if found else None
 
 
-def _port_in_use(port: int) -> bool:
+def port_in_use(port: int) -> bool:
+    """Something listens on TCP `port` of loopback (a SITL instance serving its SERIAL0)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.settimeout(0.2)
         return s.connect_ex(("127.0.0.1", port)) == 0
@@ -269,7 +271,7 @@ def _pick_instance(instance: int | None) -> int:
     """A SITL instance whose SERIAL0 port nobody serves yet: a SITL already on that port (another
     test, another engineer's run) would take our commands."""
     for i in [instance] if instance is not None else range(10):
-        if not _port_in_use(BASE_PORT + 10 * i):
+        if not port_in_use(BASE_PORT + 10 * i):
             return i
     if instance is not None:
         raise SitlError(f"TCP port {BASE_PORT + 10 * instance} (SITL instance {instance}) is already served by another process")
@@ -762,7 +764,7 @@ def sitl_session(workdir: str | Path, *, install: SitlInstall | None = None, mod
                  instance: int | None = None, params: dict[str, float] | None = None, boot_params: dict[str, float] | None = None,
                  extra_defaults: Sequence[str | Path] = (), rates_hz: dict[str, float] | None = None,
                  home: tuple[float, float, float, float] | None = None, sysid: int | None = None,
-                 tlog: bool = True) -> Iterator[SitlSession]:
+                 tlog: bool = True, wall_speedup: float | None = None) -> Iterator[SitlSession]:
     """Start ArduPilot SITL in the empty folder `workdir`, connect, configure, and yield the
     `SitlSession`; SITL is stopped when the block ends, however it ends (also on an exception or
     KeyboardInterrupt).
@@ -774,7 +776,9 @@ def sitl_session(workdir: str | Path, *, install: SitlInstall | None = None, mod
     EKF_STATUS_REPORT are always requested, the waits watch them). `home` is SITL's
     ``--home lat,lon,alt,yaw`` (default its own: CMAC, Canberra), `instance` None takes the first
     free SITL instance, `sysid` (MAV_SYSID, default random in 2..250) tells our SITL from one
-    started beside it. With `tlog` every message received is kept in ``workdir/flight.tlog``."""
+    started beside it. With `tlog` every message received is kept in ``workdir/flight.tlog``.
+    `wall_speedup` is the pace the waits' wall-clock caps assume (default `speedup`): lower it when
+    an external physics (the JSON backend, in lockstep) runs the autopilot's clock slower."""
     install = install or find_sitl()
     if install is None:
         raise SitlError(f"ArduPilot SITL not found: set {SITL_DIR_ENV} to a folder with arducopter and copter.parm "
@@ -816,7 +820,8 @@ def sitl_session(workdir: str | Path, *, install: SitlInstall | None = None, mod
             cmd += ["--home", ",".join(f"{x:.10g}" for x in home)]
         proc = subprocess.Popen(cmd, cwd=workdir, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
         try:
-            link = _connect(BASE_PORT + 10 * instance, sysid, proc, output, tlog_file, speedup)
+            link = _connect(BASE_PORT + 10 * instance, sysid, proc, output, tlog_file,
+                            speedup if wall_speedup is None else wall_speedup)
             picking.close()  # our SITL serves its SERIAL0 now: a session starting beside us sees the instance taken
             session = SitlSession(link, install=install, workdir=workdir, model=model, speedup=speedup, instance=instance,
                                   sysid=sysid, rates_hz=rates_hz, started_utc=started_utc, tlog=tlog_path, output=output)

@@ -352,9 +352,9 @@ class Relocalizer:
         gsd = max(ortho.gsd, foot.frame_gsd, min(long_m / frame_px, cfg.max_search_gsd_ratio * ortho.gsd))
         window_m = np.maximum(cfg.window_px * gsd, 2.0 * extent)
         size = (int(math.ceil(window_m[0] / gsd)), int(math.ceil(window_m[1] / gsd)))
-        if max(size) > 8192:
-            raise ConfigError(f"relocalizer.window_px: the footprint needs {max(size)} px windows (max 8192); "
-                              f"raise search_frame_px or lower the camera resolution")
+        if max(size) > 8192:  # a footprint this long (a steep bank, a nadir camera near the horizon): no search
+            raise Reject(RejectReason.SEARCH_TOO_LARGE, f"the frame's footprint ({extent[0]:.0f} x {extent[1]:.0f} m) needs "
+                                                        f"{max(size)} px search windows (max 8192)")
         window_m = np.array(size, float) * gsd
         core = window_m - extent
         right, fwd = foot.axes

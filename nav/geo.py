@@ -71,6 +71,45 @@ class LocalFrame:
         return np.stack(np.broadcast_arrays(lat, lon, h), axis=-1)
 
 
+# ArduPilot's Location arithmetic (AP_Common/Location.cpp): metres per 1e-7 degree of latitude
+ARDUPILOT_SCALING_M_PER_E7 = 0.011131884502145034
+
+
+@dataclass(frozen=True)
+class FlatEarthFrame(LocalFrame):
+    """The local frame as ArduPilot computes it: a sphere's degree length
+    (`ARDUPILOT_SCALING_M_PER_E7` per 1e-7°) scaled in longitude by the cosine of the mean
+    latitude, and heights as the origin's height minus down. ArduPilot SITL turns the NED
+    positions an external physics sends into latitude/longitude this way; mapping our GPS_INPUT
+    and its reports through the same arithmetic keeps ArduPilot's world and ours one and the
+    same (WGS84's tangent plane differs from it by ~0.2 %: 1 m at 500 m from home). `h0_m` is
+    whatever height the autopilot takes for home (SITL: MSL)."""
+
+    def _lon_scale(self, lat_deg) -> np.ndarray:
+        return np.maximum(np.cos(np.radians(lat_deg)), 0.01)
+
+    def geodetic_to_ned(self, lat_deg, lon_deg, h_m) -> np.ndarray:
+        lat = np.asarray(lat_deg, dtype=np.float64)
+        lon = np.asarray(lon_deg, dtype=np.float64)
+        k = ARDUPILOT_SCALING_M_PER_E7 * 1e7
+        n = (lat - self.lat0_deg) * k
+        dlon = (lon - self.lon0_deg + 180.0) % 360.0 - 180.0
+        e = dlon * k * self._lon_scale((lat + self.lat0_deg) / 2.0)
+        d = self.h0_m - np.asarray(h_m, dtype=np.float64)
+        return np.stack(np.broadcast_arrays(n, e, d), axis=-1)
+
+    def ned_to_geodetic(self, ned) -> np.ndarray:
+        ned = np.asarray(ned, dtype=np.float64)
+        k = ARDUPILOT_SCALING_M_PER_E7 * 1e7
+        dlat = ned[..., 0] / k
+        lon = self.lon0_deg + ned[..., 1] / (k * self._lon_scale(self.lat0_deg + dlat / 2.0))
+        lon = (lon + 180.0) % 360.0 - 180.0
+        return np.stack(np.broadcast_arrays(self.lat0_deg + dlat, lon, self.h0_m - ned[..., 2]), axis=-1)
+
+    def ecef_to_ned(self, p_ecef_m) -> np.ndarray:
+        raise NotImplementedError("FlatEarthFrame has no ECEF mapping: it is ArduPilot's flat-earth arithmetic")
+
+
 def ecef_to_ned_rotation(lat_deg: float, lon_deg: float) -> np.ndarray:
     """3x3 C with v_ned = C @ v_ecef for the NED axes at a geodetic (not geocentric) latitude
     and longitude in degrees (scalar math: it runs once per simulator step)."""

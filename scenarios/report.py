@@ -48,7 +48,7 @@ def in_windows(t: np.ndarray, windows: list[tuple[float, float]]) -> np.ndarray:
 
 
 def _finite_rows(a: np.ndarray) -> np.ndarray:
-    return np.all(np.isfinite(a.reshape(len(a), -1)), axis=1)
+    return np.isfinite(a).all(axis=tuple(range(1, a.ndim)))  # rows of any shape, none at all included
 
 
 def error_figures(est: np.ndarray, cov: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> dict:
@@ -174,6 +174,7 @@ def compute_metrics(r: RunResult) -> dict:
         "stage_share": {k: r.stage_seconds.get(k, 0.0) / loop for k in STAGES},
         "heights": "metres above the WGS84 ellipsoid (no geoid model)",
         **({"tum": tum} if (tum := tum_summary(r)) is not None else {}),
+        **({"autopilot": r.autopilot} if r.autopilot is not None else {}),
     }
     return out
 
@@ -371,6 +372,7 @@ def report_markdown(r: RunResult, metrics: dict, plots: dict[str, str]) -> str:
         f"{metrics['relocalization_fixes']}; accepted by the estimator: {metrics['relocalization_successes']}"
         + (f"; outcomes {metrics['relocalization_outcomes']}" if metrics["relocalizations"] else ""),
         f"- median localization time: {_fmt(metrics['matcher_ms_median'], 0)} ms", "",
+        *autopilot_markdown(metrics.get("autopilot")),
         "## Where the time goes", "",
         "| stage | s | share of the loop |", "|---|---|---|",
         *[f"| {k} | {metrics['stage_seconds'][k]:.2f} | {100 * metrics['stage_share'][k]:.0f} % |" for k in STAGES], "",
@@ -382,6 +384,27 @@ def report_markdown(r: RunResult, metrics: dict, plots: dict[str, str]) -> str:
     if r.traceback:
         lines += ["", "## Traceback", "", "```", r.traceback.rstrip(), "```"]
     return "\n".join(lines) + "\n"
+
+
+def autopilot_markdown(a: dict | None) -> list[str]:
+    """The report's section on an autopilot in the loop (none for the built-in one)."""
+    if not a:
+        return []
+    m = a["mission"]
+    return [
+        "## ArduPilot in the loop", "",
+        f"- {a['firmware']} (SITL commit {a['sitl_commit'] or 'unknown'}); fixes reach it as {a['fix_path']} "
+        f"({a['gps_input']['gps']} from the GPS receiver, {a['gps_input']['estimate']} from the estimate in denial)",
+        f"- flying the aircraft from {_fmt(a['handed_over_at_s'], 1)} s (AUTO); mission of {m['items']} items "
+        f"({m['laps']} laps of {m['waypoints_per_lap']} waypoints, then a loiter): {m['reached']} waypoints reached, "
+        + (f"**completed** at {m['completed_at_s']:.1f} s" + (" GPS-denied" if m["denied_completed"] else "")
+           if m["completed"] else "**not completed**"),
+        f"- ArduPilot's own EKF against the truth, horizontal: RMSE {_fmt(a['ekf_rmse_h_denied_m'])} m, max "
+        f"{_fmt(a['ekf_max_h_denied_m'])} m over the denied part ({a['ekf_samples_denied']} samples); "
+        f"{_fmt(a['ekf_rmse_h_m'])} m RMSE since it took over",
+        "- EKF_STATUS_REPORT flag changes: " + (", ".join(f"{c['flags']} at {c['t']:g} s" for c in a["ekf_flag_changes"]) or "none"),
+        "",
+    ]
 
 
 # -- rerun ------------------------------------------------------------------------------------------

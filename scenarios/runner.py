@@ -42,12 +42,14 @@ from orthonav.nav.camera import camera_pose
 from orthonav.nav.errors import MapError, SimError
 from orthonav.nav.estimators import Estimator
 from orthonav.nav.maps import MAPS_DIR, map_meta, shipped_maps
-from orthonav.nav.messages import AbsoluteFix, EstimatorStatus, ImuSample, NavEstimate, TruthState
+from orthonav.nav.messages import AbsoluteFix, EstimatorStatus, GpsFix, ImuSample, NavEstimate, TruthState
 from orthonav.nav.provenance import provenance
 from orthonav.nav.rotation import euler_from_quat
+from orthonav.scenarios.ardupilot_loop import ArduPilotLoop
 from orthonav.scenarios.fix_source import FixAttempt, localize_trigger
 from orthonav.scenarios.schema import Scenario
 from orthonav.scenarios.world import World, build_world
+from orthonav.sim.aircraft import vehicle_spec
 from orthonav.sim.autopilot import NavInput
 from orthonav.sim.sensors import SampleClock, SensorSuite
 
@@ -187,6 +189,7 @@ class RunResult:
     warnings: list[str] = field(default_factory=list)  # what the run lacked (a replay's missing channels)
     truth_attitude: np.ndarray | None = None     # (n, 4) body->NED at the times `t` (the TUM files)
     estimate_attitude: np.ndarray | None = None  # (n, 4), NaN where `estimate` is
+    autopilot: dict | None = None                # ArduPilot in the loop: ArduPilotLoop.summary
 
     @property
     def realtime_factor(self) -> float:
@@ -264,6 +267,7 @@ class _Loop:
         self._last_status: str | None = None
         self._rejections_seen = 0
         self._edges = sorted({t for w in world.denial for t in w if t <= s.duration_s})
+        self.ardupilot = ardupilot_loop(world, self.sim, self.out) if s.autopilot.kind == "ardupilot" else None
 
     # -- the autopilot's navigation source ----------------------------------------------------
     def _nav_source(self, truth: TruthState) -> NavInput:
@@ -285,6 +289,10 @@ class _Loop:
         t_start = time.perf_counter()
         try:
             self._open_recorder()
+            if self.ardupilot is not None:
+                self.sim = self.ardupilot.start(self.sim)
+                self._event(0.0, "autopilot_started", {"kind": "ardupilot", "firmware": self.ardupilot.session.firmware,
+                                                       "hold_s": self.ardupilot.hold_s})
             n_steps = int(round(s.duration_s / self.dt))
             every = max(1, int(round(1.0 / (s.record.rate_hz * self.dt))))
             progress_every = max(1, int(round(1.0 / self.dt)))
@@ -307,6 +315,8 @@ class _Loop:
             else:
                 status, reason, trace = "error", f"{type(exc).__name__}: {exc}", traceback.format_exc(limit=8)
         finally:
+            if self.ardupilot is not None:
+                self._stop_ardupilot()
             self._close_recorder(status, reason)
         wall = time.perf_counter() - t_start
         reason = " ".join(reason.split())  # one line (GTSAM's messages span several)
@@ -325,6 +335,8 @@ class _Loop:
             world=self.world, out_dir=self.out, thumbnails=self.thumbnails, heading=self.heading_track.arrays(),
             heading_widenings=restart_counts(self.est), truth_attitude=np.array(self.truth_attitude).reshape(-1, 4),
             estimate_attitude=self.main_track.attitudes(),
+            autopilot=self.ardupilot.summary(np.array(self.times), np.array(self.truth).reshape(-1, 3), self.sim.t)
+            if self.ardupilot is not None else None,
         )
 
     def _step(self) -> None:
@@ -350,10 +362,30 @@ class _Loop:
             raise _Stop("solver_failed", self.est.failed)
         if self._edges and truth.t >= self._edges[0] - 1e-9:
             self._denial_edge(self._edges.pop(0))
+        if self.ardupilot is not None:
+            self.ardupilot.after_step(truth.t, self._estimate_for_autopilot)
+
+    def _estimate_for_autopilot(self, t: float) -> NavEstimate | None:
+        """What ArduPilot is sent in a denial: our estimate now, once there is a good one."""
+        if not self.est.initialized:
+            return None
+        a = time.perf_counter()
+        est = self.est.estimate(t)
+        self.timers["estimator"] += time.perf_counter() - a
+        return est
+
+    def _stop_ardupilot(self) -> None:
+        """Stop SITL (always), keeping what it reported last in the recording."""
+        try:
+            self.ardupilot.close()
+        finally:
+            self._record_autopilot()
 
     def _measurement(self, msg) -> None:
         if isinstance(msg, ImuSample):
             self.last_gyro = msg.angular_rate
+        elif self.ardupilot is not None and isinstance(msg, GpsFix):
+            self.ardupilot.gps(msg)
         a = time.perf_counter()
         self.est.push(msg)
         b = time.perf_counter()
@@ -436,6 +468,7 @@ class _Loop:
                 self.recorder.write(est)
             self._record_status(est)
             self._record_estimator_rejections()
+            self._record_autopilot()
         self.timers["recording"] += time.perf_counter() - c
         n, e, _ = truth.position_ned
         if not self.world.nav_map.contains(n, e):
@@ -479,6 +512,13 @@ class _Loop:
                                                 "pending_fixes": pending})
         finally:
             self.recorder.close()
+
+    def _record_autopilot(self) -> None:
+        if self.ardupilot is None:
+            return
+        for t, kind, boot_s, fields in self.ardupilot.drain():
+            if self.recorder is not None:
+                self.recorder.write_autopilot(t, kind, boot_s, fields)
 
     def _record(self, msg) -> None:
         if self.recorder is not None:
@@ -525,6 +565,17 @@ class _Loop:
     def _event(self, t: float, kind: str, detail: dict) -> None:
         if self.recorder is not None:
             self.recorder.write_event(t, kind, detail)
+
+
+def ardupilot_loop(world: World, flight, out: Path | None) -> ArduPilotLoop:
+    """The ArduPilot SITL of a run with `[autopilot] kind = "ardupilot"`, set up for `flight`'s
+    route and airframe (not started: `execute` starts it and always stops it)."""
+    s = world.scenario
+    spec = vehicle_spec(s.vehicle.aircraft)
+    speed = s.vehicle.speed_mps or spec.cruise_airspeed_mps
+    path = flight.autopilot.path
+    return ArduPilotLoop(s, out, world.nav_map.frame, path.points_ned, path.closed, speed, flight.aircraft.trim.throttle,
+                         math.degrees(spec.max_bank_rad), spec.min_turn_radius_m(speed))
 
 
 def restart_counts(est: Estimator) -> dict[str, int]:

@@ -578,6 +578,25 @@ class Faults(Section):
         return self
 
 
+class AutopilotSection(Section):
+    """Who flies the aircraft. "builtin": orthonav's own autopilot (the default). "ardupilot": a
+    real ArduPilot SITL (ArduPlane for a fixed-wing) started as a child process, our JSBSim its
+    physics through ArduPilot's JSON interface, the route uploaded as its mission (`laps` times
+    round, then a loiter over its centre) and flown in AUTO; our GPS receiver, then during denial our estimate, reach
+    it as GPS_INPUT (`fix_path`). `sitl_dir`: the folder with the SITL build (else
+    $ORTHONAV_SITL_DIR, else shared/sitl beside the project). `params`: ArduPilot parameters set
+    on top of those orthonav applies. `speedup`: ArduPilot's own cap on its pace (the pair runs in
+    lockstep, as fast as both can); `ready_timeout_s`: simulated seconds for its EKF to use GPS."""
+
+    kind: Literal["builtin", "ardupilot"] = "builtin"
+    sitl_dir: str | None = None
+    fix_path: Literal["gps_input"] = "gps_input"
+    laps: Annotated[int, Field(ge=1)] = 2
+    speedup: Pos = 20.0
+    ready_timeout_s: Pos = 120.0
+    params: dict[str, float] = {}
+
+
 class Termination(Section):
     """When a run stops early (besides leaving the map and a solver failure): `lost_error_m`,
     the horizontal error of the estimate against the truth (the simulator's judgement, never
@@ -628,12 +647,22 @@ class Scenario(Section):
     relocalization: Relocalization = Relocalization()
     estimator: Estimator = Estimator()
     faults: Faults = Faults()
+    autopilot: AutopilotSection = AutopilotSection()
     termination: Termination = Termination()
     record: Record = Record()
 
     @model_validator(mode="after")
     def _consistent(self):
         windows = self.gps_denial.windows
+        if self.autopilot.kind == "ardupilot":
+            spec = VEHICLES[self.vehicle.aircraft]
+            if spec.kind != "fixed_wing":
+                raise ValueError(f"autopilot.kind: 'ardupilot' flies a fixed-wing (ArduPlane) in the loop; {spec.name} is a "
+                                 f"{spec.kind}, whose per-motor outputs our JSBSim model does not take yet")
+            if self.sensors.gps.rate_hz < 10.0:
+                raise ValueError(f"sensors.gps.rate_hz: ArduPilot in the loop gets GPS_INPUT at the receiver's rate, which must be "
+                                 f"10 Hz or more (at 5 Hz ArduPlane 4.7 in lockstep calls the GPS unhealthy and will not arm); "
+                                 f"got {self.sensors.gps.rate_hz} Hz")
         if self.estimator.init == "gps" and windows:
             need = self.estimator.gps_init.min_span_s + self.estimator.gps_init.min_fixes / self.sensors.gps.rate_hz
             if windows[0][0] < need:

@@ -48,11 +48,14 @@ import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+
+import numpy as np
 
 from orthonav.nav.errors import ConfigError, SimError
 from orthonav.nav.geo import LocalFrame
 from orthonav.nav.messages import TruthState
+from orthonav.nav.rotation import quat_to_dcm
 from orthonav.sim.aircraft import Aircraft
 from orthonav.sim.autopilot import ControlCommand
 
@@ -150,6 +153,15 @@ def physics_reply(truth: TruthState, t: float) -> bytes:
     return b"\n" + json.dumps(values, separators=(",", ":")).encode("ascii") + b"\n"
 
 
+def held_state(truth: TruthState, gravity_mps2: float = 9.80665) -> TruthState:
+    """`truth` held still where it is, as on a launch rail or a crane: no velocity, no rotation,
+    the accelerometers reading gravity alone (and no airspeed). What ArduPilot is sent while it
+    boots, before the aircraft is released; a state it can hold without contradiction."""
+    c_bn = quat_to_dcm(truth.attitude)  # body -> NED
+    return replace(truth, velocity_ned=np.zeros(3), angular_rate=np.zeros(3),
+                   specific_force=c_bn.T @ np.array([0.0, 0.0, -gravity_mps2]), airspeed_mps=0.0)
+
+
 # --------------------------------------------------------------------------- the link
 class JsonPhysicsLink:
     """A UDP server on `host`:`port` that is the physics of one ArduPilot SITL: for each new servo
@@ -181,7 +193,9 @@ class JsonPhysicsLink:
         self.last_frame: ServoFrame | None = None
         self.last_truth: TruthState | None = None
         self._reply = b""
-        self._t0 = aircraft.t
+        self._sender = None
+        self.time_s = 0.0
+        self.held: TruthState | None = None  # while set, `handle` sends this state and does not step
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._error: BaseException | None = None
@@ -189,21 +203,23 @@ class JsonPhysicsLink:
     @property
     def physics_time_s(self) -> float:
         """Physics seconds served so far (the timestamp of the last reply)."""
-        return self.aircraft.t - self._t0
+        return self.time_s
 
-    # -- one datagram
+    # -- one frame at a time
     def _wait(self, timeout_s: float) -> tuple[bytes, tuple] | None:
         ready, _, _ = select.select([self._sock], [], [], timeout_s)
         return self._sock.recvfrom(4096) if ready else None
 
-    def handle(self, data: bytes, sender) -> bool:
-        """Answer one datagram from `sender`; True if it was a new frame (the physics stepped)."""
+    def accept(self, data: bytes, sender) -> ServoFrame | None:
+        """Check one datagram from `sender`: a re-sent frame is answered again with the last
+        reply (None returned); a new one is returned for the caller to step and `reply` to."""
         frame = parse_servo_frame(data)
         last = self.last_frame
         if last is not None and frame.frame_count == last.frame_count:
             self.repeats += 1  # ArduPilot did not get our reply in time and asks again
-            self._sock.sendto(self._reply, sender)
-            return False
+            if self._reply:
+                self._sock.sendto(self._reply, sender)
+            return None
         if last is not None and frame.frame_count < last.frame_count:
             raise SimError(f"ardupilot_json: frame_count went back from {last.frame_count} to {frame.frame_count}: "
                            "ArduPilot SITL restarted; start a new aircraft and link")
@@ -211,15 +227,60 @@ class JsonPhysicsLink:
             raise SimError(f"ardupilot_json: servo frame {frame.frame_count} asks for frame_rate {frame.frame_rate} Hz")
         if last is not None:
             self.gaps += frame.frame_count - last.frame_count - 1
-        self.aircraft.apply(self.controls(frame.pwm))
-        self.aircraft.step(max(1, round(1.0 / (frame.frame_rate * self.aircraft.dt))))
-        truth = self.aircraft.state(self.frame)
-        self._reply = physics_reply(truth, self.physics_time_s)
-        self._sock.sendto(self._reply, sender)
-        self.last_frame, self.last_truth = frame, truth
+        self.last_frame, self._sender = frame, sender
+        return frame
+
+    def steps_for(self, frame: ServoFrame) -> int:
+        """JSBSim steps one frame stands for: its period in aircraft steps, at least one."""
+        return max(1, round(1.0 / (frame.frame_rate * self.aircraft.dt)))
+
+    def receive(self) -> ServoFrame:
+        """Block until ArduPilot's next new servo frame and return it (re-sent ones are answered
+        on the way); SimError after the module's timeouts (wall clock) without one."""
+        heard = time.monotonic()
+        while True:
+            got = self._wait(0.2)
+            if got is None:
+                self._check_silence(heard)
+                continue
+            heard = time.monotonic()
+            frame = self.accept(*got)
+            if frame is not None:
+                return frame
+
+    def _check_silence(self, heard: float) -> None:
+        limit = self.first_frame_timeout_s if self.last_frame is None else self.frame_timeout_s
+        silent = time.monotonic() - heard
+        if silent > limit:
+            what = ("no servo frame from ArduPilot" if self.last_frame is None
+                    else f"ArduPilot stopped sending servo frames after frame_count {self.last_frame.frame_count}")
+            raise SimError(f"ardupilot_json: {what} for {silent:.1f} s (wall clock) on UDP {self.address[0]}:{self.address[1]}")
+
+    def reply(self, truth: TruthState, dt_s: float) -> None:
+        """Answer the last new frame with `truth`, `dt_s` physics seconds after the last reply."""
+        if self.last_frame is None:
+            raise SimError("ardupilot_json: reply before any servo frame")
+        self.time_s += dt_s
+        self._reply = physics_reply(truth, self.time_s)
+        self._sock.sendto(self._reply, self._sender)
+        self.last_truth = truth
         self.frames += 1
         if self.on_frame is not None:
-            self.on_frame(frame, truth)
+            self.on_frame(self.last_frame, truth)
+
+    def handle(self, data: bytes, sender) -> bool:
+        """Answer one datagram from `sender`; True if it was a new frame (the physics stepped).
+        With `held` set, the aircraft is not stepped: the held state is sent, time advancing."""
+        frame = self.accept(data, sender)
+        if frame is None:
+            return False
+        n = self.steps_for(frame)
+        if self.held is not None:
+            self.reply(self.held, n * self.aircraft.dt)
+            return True
+        self.aircraft.apply(self.controls(frame.pwm))
+        self.aircraft.step(n)
+        self.reply(self.aircraft.state(self.frame), n * self.aircraft.dt)
         return True
 
     # -- serving
@@ -239,12 +300,7 @@ class JsonPhysicsLink:
                 break
             got = self._wait(0.2)
             if got is None:
-                limit = self.first_frame_timeout_s if self.last_frame is None else self.frame_timeout_s
-                silent = time.monotonic() - heard
-                if silent > limit:
-                    what = ("no servo frame from ArduPilot" if self.last_frame is None
-                            else f"ArduPilot stopped sending servo frames after frame_count {self.last_frame.frame_count}")
-                    raise SimError(f"ardupilot_json: {what} for {silent:.1f} s (wall clock) on UDP {self.address[0]}:{self.address[1]}")
+                self._check_silence(heard)
                 continue
             heard = time.monotonic()
             self.handle(*got)
@@ -264,6 +320,18 @@ class JsonPhysicsLink:
         self._thread = threading.Thread(target=run, name="ardupilot-json-physics", daemon=True)
         self._thread.start()
         return self._thread
+
+    def stop_background(self) -> None:
+        """Stop the background server and keep the socket (the caller serves on with `receive`
+        and `reply`); raise the server's error, if it failed."""
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join(timeout=5.0)
+            if self._thread.is_alive():
+                raise SimError("ardupilot_json: the background server did not stop within 5 s")
+            self._thread = None
+            self._stop.clear()
+        self.check()
 
     def check(self) -> None:
         """Raise the background server's error, if it failed."""
