@@ -62,6 +62,22 @@ VEHICLES: dict[str, VehicleSpec] = {
 # specific force at 0.41 / 0.412 is 9.76 / 9.84 m/s² against g = 9.80 m/s² at 44°N, 120 m
 # AGL); the altitude loop's integrator trims the rest.
 MULTIROTOR_HOVER_THROTTLE: dict[str, float] = {"F450": 0.411}
+# Per-motor inputs of the multirotors an external flight controller can fly motor by motor
+# (`Aircraft(..., per_motor=True)`), in JSBSim's engine order. F450's FlightControl.xml sums
+# these "external" commands into each ESC after its own mixer; with its rate loops disengaged
+# (fcs/ScasEngage 0) and no collective (fcs/throttle-cmd-norm 0) the mixer adds exactly zero,
+# so each input drives its ESC actuator (0..1) alone -- the model's own hook, no file changed.
+# F450 order: 0 front right, 1 aft left, 2 front left, 3 aft right: ArduCopter's frame X motors
+# 1..4; engines 0 and 1 turn counter-clockwise seen from above, 2 and 3 clockwise (measured by
+# tests/sim/test_ardupilot_copter.py: more thrust on 0 and 1 yaws the nose right), as frame X's.
+MOTOR_INPUTS: dict[str, tuple[str, ...]] = {
+    "F450": ("fcs/cmdFR_ext_nd", "fcs/cmdAL_ext_nd", "fcs/cmdFL_ext_nd", "fcs/cmdAR_ext_nd"),
+}
+# Height of the CG above flat terrain with the multirotor resting on its gear (m; measured: F450
+# settles at 0.1507 m, its contact points 0.1524 m below the CG). A per-motor multirotor started
+# at most GROUND_START_MARGIN_M above that starts on the ground with its rotors stopped.
+MULTIROTOR_REST_HEIGHT_M: dict[str, float] = {"F450": 0.151}
+GROUND_START_MARGIN_M = 0.1
 DEFAULT_AIRCRAFT = "J3Cub"
 # 200 Hz: the IMU samples exactly once per JSBSim step (DESIGN.md: IMU 200 Hz).
 DEFAULT_DT = 1.0 / 200.0
@@ -72,6 +88,21 @@ def vehicle_spec(name: str) -> VehicleSpec:
     if name not in VEHICLES:
         raise ConfigError(f"aircraft.name: unknown aircraft {name!r}; expected one of {sorted(VEHICLES)}")
     return VEHICLES[name]
+
+
+@dataclass(frozen=True)
+class MotorCommand:
+    """One normalised command per motor in [0, 1] (0 = stopped), in the JSBSim model's engine
+    order (`MOTOR_INPUTS`): an external flight controller's mixer output, e.g. ArduCopter's."""
+
+    throttles: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        values = tuple(float(v) for v in self.throttles)
+        bad = [(i, v) for i, v in enumerate(values) if not 0.0 <= v <= 1.0]  # NaN fails too
+        if bad:
+            raise SimError(f"MotorCommand.throttles: motor commands must be in [0, 1], got {bad} (index, value)")
+        object.__setattr__(self, "throttles", values)
 
 
 @dataclass(frozen=True)
@@ -170,6 +201,12 @@ class Aircraft:
     `terrain_height` optionally maps (north, east) in `frame` to the terrain height above the
     ellipsoid for `height_agl_m` (e.g. `OrthoMap.ground_height` over a DEM); by default the
     terrain is flat at `start.terrain_height_m`.
+
+    `per_motor=True` (a multirotor in `MOTOR_INPUTS`) hands the motors to an external flight
+    controller: JSBSim's own rate loops and mixer are off and `apply` takes a `MotorCommand`.
+    Airborne it starts with every rotor at the hover command; started on its gear (`start` at
+    most `GROUND_START_MARGIN_M` above `MULTIROTOR_REST_HEIGHT_M`) it starts with them stopped,
+    as a disarmed vehicle on the ground.
     """
 
     def __init__(
@@ -181,8 +218,14 @@ class Aircraft:
         wind: Wind | None = None,
         seed: int = 0,
         terrain_height: Callable[[float, float], float] | None = None,
+        per_motor: bool = False,
     ) -> None:
         self.spec = vehicle_spec(name)
+        if not isinstance(per_motor, bool):
+            raise ConfigError(f"aircraft.per_motor: expected True or False, got {per_motor!r}")
+        if per_motor and name not in MOTOR_INPUTS:
+            raise ConfigError(f"aircraft.per_motor: {name!r} has no per-motor inputs; expected one of {sorted(MOTOR_INPUTS)}")
+        self.per_motor = per_motor
         if not isinstance(start, StartState):
             raise ConfigError(f"aircraft.start: expected a StartState, got {type(start).__name__}")
         dt = positive(dt, "aircraft.dt", ConfigError)
@@ -202,6 +245,7 @@ class Aircraft:
         nodes = self._fdm.get_property_manager()
         self._state_getters = tuple(nodes.get_node(k).get_double_value for k in _STATE_PROPS)
         self._control_setters = tuple(nodes.get_node(k).set_double_value for k in _CONTROL_PROPS)
+        self._motor_setters = tuple(nodes.get_node(k).set_double_value for k in MOTOR_INPUTS[name]) if per_motor else ()
         self._frame_cache: _FrameConstants | None = None
 
     # -- set-up ----------------------------------------------------------------------------
@@ -269,9 +313,18 @@ class Aircraft:
             # the hover collective for 1 s, then re-apply the initial conditions: run_ic()
             # keeps the rotor speeds, so the vehicle starts at the requested state with
             # hover thrust (and a valid specific force) at t = 0.
-            fdm["fcs/ScasEngage"] = 1.0
             throttle = MULTIROTOR_HOVER_THROTTLE[self.spec.name]
-            fdm["fcs/throttle-cmd-norm"] = throttle
+            if self.per_motor:
+                # Rate loops off, no collective: the mixer adds zero and the motor inputs alone
+                # drive the ESCs (see MOTOR_INPUTS). On the ground the rotors stay stopped.
+                fdm["fcs/ScasEngage"] = 0.0
+                fdm["fcs/throttle-cmd-norm"] = 0.0
+                on_ground = s.height_m - s.terrain_height_m <= MULTIROTOR_REST_HEIGHT_M[self.spec.name] + GROUND_START_MARGIN_M
+                for key in MOTOR_INPUTS[self.spec.name]:
+                    fdm[key] = 0.0 if on_ground else throttle
+            else:
+                fdm["fcs/ScasEngage"] = 1.0
+                fdm["fcs/throttle-cmd-norm"] = throttle
             for _ in range(round(1.0 / self.dt)):
                 fdm.run()
             fdm.run_ic()
@@ -300,9 +353,21 @@ class Aircraft:
         """Simulated time since the start (s)."""
         return self._fdm.get_sim_time()
 
-    def apply(self, cmd: ControlCommand) -> None:
+    def apply(self, cmd: ControlCommand | MotorCommand) -> None:
         """Set the normalised control inputs (multirotor: stick = body-rate reference, 0.75 rad/s
-        per unit; throttle = collective)."""
+        per unit; throttle = collective), or with `per_motor` one command per motor."""
+        if self.per_motor:
+            if not isinstance(cmd, MotorCommand):
+                raise SimError(f"aircraft: {self.spec.name} is flown per motor (per_motor=True): apply a MotorCommand, "
+                               f"not a {type(cmd).__name__}")
+            if len(cmd.throttles) != len(self._motor_setters):
+                raise SimError(f"aircraft: {self.spec.name} has {len(self._motor_setters)} motors, "
+                               f"the MotorCommand has {len(cmd.throttles)}")
+            for set_motor, value in zip(self._motor_setters, cmd.throttles):
+                set_motor(value)
+            return
+        if isinstance(cmd, MotorCommand):
+            raise SimError(f"aircraft: a MotorCommand needs Aircraft({self.spec.name!r}, ..., per_motor=True)")
         aileron, elevator, rudder, throttle = self._control_setters
         aileron(cmd.aileron)
         elevator(cmd.elevator)

@@ -36,6 +36,13 @@ backend's parameter file, ``plane-jsbsim.parm``, sets ``SERVO2_REVERSED 1`` and 
 ``SERVO3_MAX 2000``): ArduPlane's nose-up elevator and right-yaw rudder demands then come out
 below 1500 µs, which JSBSim reads as negative elevator (nose up) and negative rudder (yaw right).
 Start ArduPlane with ``plane-jsbsim.parm`` (or those four reversals) for these signs to hold.
+
+`copter_controls` maps ArduCopter's motor outputs to a `MotorCommand` for a multirotor flown per
+motor (``Aircraft("F450", ..., per_motor=True)``): SERVO1..4 are frame X's motors 1..4 (front
+right, aft left, front left, aft right), the F450's JSBSim engines 0..3 in the same order, each
+(pwm - 1000) / 1000 in [0, 1] (ArduCopter's default MOT_PWM_MIN/MAX 1000/2000 µs; 0 µs, no
+output, reads as stopped). The F450's rotors 0 and 1 turn counter-clockwise seen from above and
+2 and 3 clockwise, as frame X's motors 1, 2 and 3, 4, so ArduCopter's yaw mixing holds unchanged.
 """
 
 from __future__ import annotations
@@ -56,7 +63,7 @@ from orthonav.nav.errors import ConfigError, SimError
 from orthonav.nav.geo import LocalFrame
 from orthonav.nav.messages import TruthState
 from orthonav.nav.rotation import quat_to_dcm
-from orthonav.sim.aircraft import Aircraft
+from orthonav.sim.aircraft import Aircraft, MotorCommand
 from orthonav.sim.autopilot import ControlCommand
 
 MAGIC_16 = 18458  # 16 servo channels
@@ -132,6 +139,18 @@ def plane_controls(pwm: Sequence[int]) -> ControlCommand:
     return ControlCommand(aileron=surface(pwm[0]), elevator=surface(pwm[1]), rudder=surface(pwm[3]), throttle=throttle)
 
 
+COPTER_MOTORS = 4  # frame X quad: SERVO1..4
+
+
+def copter_controls(pwm: Sequence[int]) -> MotorCommand:
+    """ArduCopter's frame X motor outputs SERVO1..4 to per-motor commands (pwm - 1000) / 1000,
+    clipped to [0, 1]; a channel at 0 µs (no output) reads as stopped. See the module docstring
+    for the motor order and spin senses."""
+    if len(pwm) < COPTER_MOTORS:
+        raise SimError(f"copter_controls: expected at least {COPTER_MOTORS} servo channels, got {len(pwm)}")
+    return MotorCommand(tuple(0.0 if us == 0 else _clip((us - 1000) / 1000.0, 0.0, 1.0) for us in pwm[:COPTER_MOTORS]))
+
+
 # --------------------------------------------------------------------------- the reply
 def physics_reply(truth: TruthState, t: float) -> bytes:
     """The JSON line ArduPilot reads for state `truth` at physics time `t` (s): NED position and
@@ -167,6 +186,8 @@ class JsonPhysicsLink:
     """A UDP server on `host`:`port` that is the physics of one ArduPilot SITL: for each new servo
     frame it applies ``controls(pwm)`` to `aircraft`, steps it (see the module docstring), and
     replies with its state in `frame` (which must be ArduPilot's home, see `sitl_home`).
+    `controls` is `plane_controls` (a ControlCommand) or, for an ``Aircraft(..., per_motor=True)``,
+    `copter_controls` (a MotorCommand).
 
     `first_frame_timeout_s` (wall clock) bounds the wait for ArduPilot's first frame (its boot),
     `frame_timeout_s` the silence after that; either raises SimError. `on_frame(frame, truth)`,
@@ -176,7 +197,7 @@ class JsonPhysicsLink:
     `serve` on a thread, whose error `close()` (or `check()`) raises."""
 
     def __init__(self, aircraft: Aircraft, frame: LocalFrame, port: int = BASE_PORT, *, host: str = "127.0.0.1",
-                 controls: Callable[[Sequence[int]], ControlCommand] = plane_controls, first_frame_timeout_s: float = 60.0,
+                 controls: Callable[[Sequence[int]], ControlCommand | MotorCommand] = plane_controls, first_frame_timeout_s: float = 60.0,
                  frame_timeout_s: float = 5.0, on_frame: Callable[[ServoFrame, TruthState], None] | None = None) -> None:
         if not (first_frame_timeout_s > 0 and frame_timeout_s > 0):
             raise ConfigError(f"JsonPhysicsLink: timeouts must be > 0 s, got {first_frame_timeout_s}, {frame_timeout_s}")
