@@ -64,28 +64,30 @@ def plane_params(speed_mps: float, trim_throttle: float, max_bank_deg: float, tu
     """ArduPlane parameters for our airframe and our GPS: GPS_INPUT as its only GPS (GPS1_TYPE
     14) with the latency it really has (one step, not the 200 ms a MAVLink GPS is assumed to
     have), cruise airspeed and trim throttle from our JSBSim trim, the bank our route allows,
-    waypoint and loiter radii for its turns, and a DataFlash log of the flight only."""
+    waypoint and loiter radii for its turns, a DataFlash log of the flight only, EKF3 alone
+    (ArduPilot's JSBSim-plane defaults also run the retired EKF2), and no airspeed sensor:
+    SITL's simulated pitot, fed our true airspeed through the JSON link, read 19 m/s at 25 and
+    sank further as its simulated board warmed, until ArduPilot disabled it, so ArduPlane flies
+    on its synthetic airspeed (EKF3's wind estimate), as a plane without a pitot does."""
     return {
-        "GPS1_TYPE": 14, "GPS1_DELAY_MS": 50,
+        "GPS1_TYPE": 14, "GPS1_DELAY_MS": 10,
         "AIRSPEED_CRUISE": round(speed_mps, 1), "AIRSPEED_MIN": round(0.75 * speed_mps),
         "AIRSPEED_MAX": round(1.4 * speed_mps), "TRIM_THROTTLE": round(100.0 * trim_throttle),
         "ROLL_LIMIT_DEG": round(max_bank_deg), "WP_RADIUS": 40, "WP_LOITER_RAD": round(1.5 * turn_radius_m),
-        "LOG_DISARMED": 0,
+        "LOG_DISARMED": 0, "EK2_ENABLE": 0, "ARSPD_TYPE": 0,
     }
 
 
 def mission_items(path_ned: np.ndarray, closed: bool, frame: LocalFrame, laps: int, loiter_radius_m: float) -> list[sitl.MissionItem]:
     """Item 0 (home, a placeholder ArduPilot overwrites), the route's waypoints `laps` times
-    (altitude relative to home, which is our frame's origin), then an unlimited loiter over the
-    route's centre at the route's mean height: the mission's end, over the map (home, our frame's
-    origin, may lie at its edge, so RTL is left to ArduPilot's failsafes)."""
-    wps = [sitl.MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat_deg=float(lat), lon_deg=float(lon), alt_m=float(-d))
-           for (lat, lon, _), (_, _, d) in zip(frame.ned_to_geodetic(path_ned), path_ned, strict=True)]
-    home = sitl.MissionItem(M.MAV_CMD_NAV_WAYPOINT, lat_deg=frame.lat0_deg, lon_deg=frame.lon0_deg, alt_m=0.0)
-    centre = np.mean(path_ned, axis=0)
-    lat, lon, _ = frame.ned_to_geodetic(centre)
-    loiter = sitl.MissionItem(M.MAV_CMD_NAV_LOITER_UNLIM, lat_deg=float(lat), lon_deg=float(lon), alt_m=float(-centre[2]),
-                              params=(0.0, 0.0, float(loiter_radius_m), 0.0))
+    (altitude MSL: `frame`'s heights, as ArduPlane moves home to where it arms, in the air), then
+    an unlimited loiter over the route's centre at the route's mean height: the mission's end,
+    over the map (home may lie at its edge, so RTL is left to ArduPilot's failsafes)."""
+    msl = M.MAV_FRAME_GLOBAL_INT
+    wps = [sitl.MissionItem(M.MAV_CMD_NAV_WAYPOINT, msl, float(lat), float(lon), float(h)) for lat, lon, h in frame.ned_to_geodetic(path_ned)]
+    home = sitl.MissionItem(M.MAV_CMD_NAV_WAYPOINT, msl, frame.lat0_deg, frame.lon0_deg, frame.h0_m)
+    lat, lon, h = frame.ned_to_geodetic(np.mean(path_ned, axis=0))
+    loiter = sitl.MissionItem(M.MAV_CMD_NAV_LOITER_UNLIM, msl, float(lat), float(lon), float(h), (0.0, 0.0, float(loiter_radius_m), 0.0))
     return [home, *(wps * (laps if closed else 1)), loiter]
 
 

@@ -67,9 +67,10 @@ def test_waypoints_and_mission_from_a_racetrack():
     frame = FlatEarthFrame(*AUTZEN, 130.0)
     items = mission_items(wps, True, frame, laps=2, loiter_radius_m=170.0)
     assert len(items) == 1 + 2 * len(wps) + 1
-    assert items[0].command == M.MAV_CMD_NAV_WAYPOINT and (items[0].lat_deg, items[0].lon_deg) == AUTZEN
+    assert items[0].command == M.MAV_CMD_NAV_WAYPOINT and (items[0].lat_deg, items[0].lon_deg, items[0].alt_m) == (*AUTZEN, 130.0)
     assert all(i.command == M.MAV_CMD_NAV_WAYPOINT for i in items[1:-1])
-    np.testing.assert_allclose([i.alt_m for i in items[1:1 + len(wps)]], -wps[:, 2])  # above home, our frame's origin
+    assert all(i.frame == M.MAV_FRAME_GLOBAL_INT for i in items)  # MSL: ArduPlane's home moves to where it arms
+    np.testing.assert_allclose([i.alt_m for i in items[1:1 + len(wps)]], 130.0 - wps[:, 2])  # the frame's heights
     back = frame.geodetic_to_ned(items[1].lat_deg, items[1].lon_deg, 0.0)
     np.testing.assert_allclose(back[:2], wps[0, :2], atol=1e-6)
     assert items[1 + len(wps)].lat_deg == items[1].lat_deg  # the second lap starts where the first did
