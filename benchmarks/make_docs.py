@@ -69,6 +69,9 @@ TARGETS = {
     "crossdate_auc_min": {"auc@5": 0.40, "auc@10": 0.65},  # litesam on the real two-date pairs (and >= aliked-lightglue)
     "eval_localizer_min": 0.95,  # localizer success within 5 m
     "rotation_scale_range": (0.6, 1.6),  # litesam AUC@5 >= sift's at every rotation and at these scales
+    # ArduPilot in the loop: its own EKF's horizontal RMSE over the denial (m), the pair's real-time factor
+    "ardupilot_ekf_rmse_max_m": {"ardupilot_plane_denied": 5.0, "ardupilot_copter_denied": 3.0},
+    "ardupilot_rtf_min": 1.0,
 }
 
 
@@ -477,7 +480,76 @@ def autopilot_page(results: Results) -> str:
     out += ["STATUSTEXTs naming GPS, EKF3 or arming, with the boot time they came at:", "", "```", *a["texts"], "```", ""]
     args = ["--speedup", f"{st.num('speedup'):g}", "--hover-s", f"{st.num('hover_s'):g}", "--altitude-m", f"{st.num('altitude_m'):g}"]
     out += run_section(results, rec, "ORTHONAV_SITL_DIR=/path/to/sitl " + command("sitl_gps_input", args, rec.file))
+    out += ["", *in_loop_section(results)]
     return "\n".join(out)
+
+
+# -- ArduPilot in the loop -------------------------------------------------------------------------
+def in_loop_figures(results: Results) -> dict:
+    """ardupilot_loop.json: the scenario flown by ArduPilot and by the built-in autopilot."""
+    rec = results.load("ardupilot_loop.json")
+    cases = {c["case"]: c for c in rec.items("cases")}
+    for name in ("ardupilot", "builtin"):
+        if name not in cases:
+            raise rec.fail("cases", f"no {name!r} case")
+    ap = cases["ardupilot"].sub("autopilot")
+    scenario = rec.sub("settings")["scenario"]
+    limit = TARGETS["ardupilot_ekf_rmse_max_m"][scenario]
+    ekf, rtf = ap.num("ekf_rmse_h_denied_m", optional=True), cases["ardupilot"].num("realtime_factor")
+    mission = ap.sub("mission")
+    ok = (ekf is not None and ekf <= limit and bool(mission["denied_completed"]) and rtf >= TARGETS["ardupilot_rtf_min"]
+          and cases["ardupilot"]["status"] == "completed")
+    return {"rec": rec, "cases": cases, "ap": ap, "mission": mission, "scenario": scenario, "limit": limit, "ekf": ekf,
+            "rtf": rtf, "ok": ok}
+
+
+def in_loop_headline(f: dict) -> tuple[str, str, str, str]:
+    m, ap, b = f["mission"], f["ap"], f["cases"]["builtin"]
+    value = (f"{f['scenario']}: mission {'completed GPS-denied' if m['denied_completed'] else 'not completed GPS-denied'}, "
+             f"ArduPilot's EKF RMSE_h {num(f['ekf'])} m (max {num(ap.num('ekf_max_h_denied_m', optional=True))}), "
+             f"our estimate {num(f['cases']['ardupilot'].num('rmse_h_m'))} m, {f['rtf']:.2f}× real time; built-in autopilot "
+             f"{num(b.num('rmse_h_m'))} m, {b.num('realtime_factor'):.2f}×")
+    target = f"completed, EKF ≤ {f['limit']:g} m, ≥ {TARGETS['ardupilot_rtf_min']:g}×"
+    return "ArduPilot SITL in the loop (GPS denied)", value, target, status(f["ok"])
+
+
+def in_loop_section(results: Results) -> list[str]:
+    f = in_loop_figures(results)
+    rec, cases, ap, m = f["rec"], f["cases"], f["ap"], f["mission"]
+    st = rec.sub("settings")
+    out = ["## ArduPlane in the loop", "",
+           f"The shipped `{f['scenario']}` ({st.num('duration_s'):.0f} s, seed {st['seed']}) flown twice: by the real ArduPlane "
+           f"(SITL {code(ap['firmware'])}, commit {code((ap.get('sitl_commit') or DASH)[:8])}; our JSBSim its physics in lockstep, "
+           "the racetrack its AUTO mission, our GPS receiver and then, GPS denied, our LiteSAM-aided estimate its only GPS as "
+           "`GPS_INPUT`) and by orthonav's built-in autopilot on the same seed. How it works and the parameters: "
+           "[ArduPilot in the loop](../autopilots.md#ardupilot-in-the-loop). ArduPilot's error is its own EKF's "
+           "(`GLOBAL_POSITION_INT`) against the JSBSim truth at each message's boot time.", ""]
+    rows = []
+    for name, c in cases.items():
+        a = c.get("autopilot")
+        rows.append([name, c["status"], num(c.num("rmse_h_m")), num(c.num("max_err_h_m")), num(c.num("dead_reckoning_rmse_h_m")),
+                     f"{c['fixes_accepted']}/{c['frames']}", DASH if a is None else num(a["ekf_rmse_h_denied_m"]),
+                     DASH if a is None else num(a["ekf_max_h_denied_m"]), f"{c.num('realtime_factor'):.2f}×"])
+    out += table(["autopilot", "status", "our RMSE_h (m)", "our max (m)", "dead reckoning (m)", "fixes accepted",
+                  "ArduPilot EKF RMSE_h (m)", "ArduPilot EKF max (m)", "× real time"], rows)
+    gi = ap.sub("gps_input")
+    out += [f"ArduPilot took the aircraft at {num(ap.num('handed_over_at_s'), 1)} s (its boot hold {num(ap.num('hold_s'), 1)} s "
+            f"before our t = 0); its mission ({m['items']} items: {m['laps']} laps of {m['waypoints_per_lap']} waypoints, then a "
+            f"loiter) {'was completed at ' + num(m.num('completed_at_s'), 1) + ' s' if m['completed'] else 'was not completed'}"
+            f"{', GPS-denied' if m['denied_completed'] else ''}; {m['reached']} waypoints reached. `GPS_INPUT` sent: "
+            f"{gi['gps']} from the GPS receiver, {gi['estimate']} from our estimate in the denial. Target: "
+            f"{in_loop_headline(f)[2]}: {status(f['ok'])}.", "",
+            "What the pilot did and the EKF flag changes (run time, s):", "",
+            *[f"- {e['t']:g} s: {e['what']}" for e in ap.items("events")],
+            *[f"- {e['t']:g} s: EKF_STATUS_REPORT flags {e['flags']}" for e in ap.items("ekf_flag_changes")], "",
+            "ArduPilot's STATUSTEXTs naming GPS, EKF3, arming, the mission or a failsafe (boot clock):", "",
+            "```", *[str(t) for t in ap["statustexts"]], "```", "",
+            "Parameters orthonav set on top of ArduPilot's JSBSim-plane defaults:", ""]
+    out += table(["parameter", "value"], [[code(k), f"{v:g}"] for k, v in ap["params"].items()])
+    args = [] if st.num("duration_s") == 300 else ["--duration-s", f"{st.num('duration_s'):g}"]
+    out += ["### Run", "", *file_block(results, rec, "ORTHONAV_SITL_DIR=/path/to/sitl " + command("ardupilot_loop", args, rec.file),
+                                         level=4)]
+    return out
 
 
 # -- closed loop -----------------------------------------------------------------------------------
@@ -1420,6 +1492,7 @@ def headline(results: Results, link_prefix: str = "docs/benchmarks/") -> str:
         first = next(iter(ests.values()))
         span = sum(b - a for a, b in first["gps_denied"])
         parts.append(f"{log} ({round(span, 1):g} s): " + " / ".join(f"{num(e.num('rmse_h_m'))}" for e in ests.values()) + " m")
+    add(*in_loop_headline(in_loop_figures(results)), "autopilot.md")
     add("real logs replayed, GPS cut: RMSE_h " + " / ".join(next(iter(by_log.values()))), "; ".join(parts), DASH, DASH,
         "log_replay.md")
     return "\n".join(table(["figure", "measured", "target", "status", "details"], rows))
@@ -1479,8 +1552,9 @@ PAGES = (
     Page("appearance.md", "Cross-epoch appearance", "the epoch effect model fitted to real two-date pairs", appearance_page),
     Page("log_replay.md", "Real autopilot logs", "the estimators replayed on real PX4 and ArduPilot logs, GPS cut in a window",
          log_replay_page),
-    Page("autopilot.md", "ArduPilot on orthonav's GPS_INPUT",
-         "the real ArduCopter (SITL) on the bridge's GPS_INPUT: fix and EKF3 timings, hover error from the truth", autopilot_page),
+    Page("autopilot.md", "ArduPilot: GPS_INPUT and in the loop",
+         "the real ArduCopter (SITL) on the bridge's GPS_INPUT: fix and EKF3 timings, hover error from the truth; the real "
+         "ArduPlane flying our JSBSim on our fixes, GPS denied, beside the built-in autopilot", autopilot_page),
 )
 
 
