@@ -706,12 +706,27 @@ class SitlSession:
                      M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: M.MAV_FRAME_GLOBAL_TERRAIN_ALT}.get(item.frame, item.frame)
             mav.mission_item_send(*target, seq, frame, item.command, 0, 1, p1, p2, p3, p4, item.lat_deg, item.lon_deg, item.alt_m)
 
+    def start_mission(self, arm_mode: str = "GUIDED", on_armed: Callable[[], None] | None = None) -> float:
+        """Start the mission last uploaded as ArduCopter wants it started from MAVLink: arm in
+        `arm_mode` (GUIDED), call `on_armed()` (e.g. hand the motors to the autopilot), switch to
+        AUTO, then MAV_CMD_MISSION_START (which also sets the copter's auto-armed state, so no
+        throttle is needed). Returns the boot time it armed at."""
+        self.set_mode(arm_mode)
+        self.arm()
+        armed_s = self.boot_s
+        if on_armed is not None:
+            on_armed()
+        self.set_mode("AUTO")
+        result = self.command(M.MAV_CMD_MISSION_START, 0, 0, what="MISSION_START")
+        if result != M.MAV_RESULT_ACCEPTED:
+            self.fail(f"MAV_CMD_MISSION_START refused (MAV_RESULT {result})")
+        return armed_s
+
     def fly_mission(self, sim_timeout_s: float = 300.0, arm_mode: str = "GUIDED") -> MissionFlight:
-        """Fly the mission last uploaded with `upload_mission`, as ArduCopter wants it started from
-        MAVLink: arm in `arm_mode` (GUIDED), switch to AUTO, then MAV_CMD_MISSION_START (which also
-        sets the copter's auto-armed state, so no throttle is needed). Waits on the boot clock
-        until the autopilot disarms (the mission ends with RTL or LAND) or `sim_timeout_s` passes,
-        noting MISSION_ITEM_REACHED and MISSION_CURRENT; fails if it leaves AUTO while armed."""
+        """Fly the mission last uploaded with `upload_mission`, started by `start_mission` (arm in
+        `arm_mode`, AUTO, MAV_CMD_MISSION_START). Waits on the boot clock until the autopilot
+        disarms (the mission ends with RTL or LAND) or `sim_timeout_s` passes, noting
+        MISSION_ITEM_REACHED and MISSION_CURRENT; fails if it leaves AUTO while armed."""
         count = getattr(self, "_mission_count", None)
         if count is None:
             raise ConfigError("SitlSession.fly_mission: upload a mission first (upload_mission)")
@@ -729,15 +744,9 @@ class SitlSession:
                 alts.append(m.relative_alt * 1e-3)
 
         self.request_rate("MISSION_CURRENT", 2.0)  # not among the session's streams otherwise
-        self.set_mode(arm_mode)
-        self.arm()
-        armed_s = self.boot_s
-        stop = self.on_message(note)
+        stops: list[Callable[[], None]] = []
         try:
-            self.set_mode("AUTO")
-            result = self.command(M.MAV_CMD_MISSION_START, 0, 0, what="MISSION_START")
-            if result != M.MAV_RESULT_ACCEPTED:
-                self.fail(f"MAV_CMD_MISSION_START refused (MAV_RESULT {result})")
+            armed_s = self.start_mission(arm_mode, on_armed=lambda: stops.append(self.on_message(note)))
             started_s = self.boot_s
             auto = self.mode_number("AUTO")
 
@@ -753,7 +762,8 @@ class SitlSession:
             if finished:
                 self.wait_s(1.0, "MISSION_ITEM_REACHED after disarm")  # the last one may trail the disarm
         finally:
-            stop()
+            for stop in stops:
+                stop()
         return MissionFlight(count=count, reached=reached, current=current, last_reached=any(seq == count - 1 for seq, _ in reached),
                              armed_boot_s=armed_s, started_boot_s=started_s, disarmed_boot_s=disarmed_s,
                              max_rel_alt_m=max(alts, default=0.0), final_rel_alt_m=self.position()[3], statustexts=self.statustexts)

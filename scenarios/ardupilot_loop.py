@@ -1,24 +1,31 @@
-"""ArduPilot SITL in the loop (`[autopilot] kind = "ardupilot"`): a real ArduPlane flies our
-JSBSim aircraft on our GPS, then on our visual-inertial estimate.
+"""ArduPilot SITL in the loop (`[autopilot] kind = "ardupilot"`): a real ArduPlane (fixed-wing)
+or ArduCopter (the F450, motor by motor) flies our JSBSim aircraft on our GPS, then on our
+visual-inertial estimate.
 
 How a run goes (the runner calls `ArduPilotLoop.start`, `after_step`, `drain` and `close`):
 
-1. ArduPlane starts as a child process in ``<out>/ardupilot`` (its eeprom, its DataFlash logs,
-   its console output, a .tlog of our link), on the first free SITL instance (its own TCP and
-   UDP ports, so runs beside each other do not meet), with ArduPilot's JSBSim-plane defaults plus
-   `plane_params` (GPS from MAVLink, our airframe's cruise speed, trim throttle and bank limit;
-   `[autopilot] params` on top). Its physics is our JSBSim (`sim.ardupilot_flight`): while it
-   boots, the start state is held still; its home is our frame's origin at its MSL height.
-2. The route becomes its mission (item 0 home; the route's path every `WAYPOINT_SPACING_M`,
-   `laps` times round; then a loiter over its centre), uploaded before our t = 0.
-3. From t = 0 the aircraft flies, at first under our built-in autopilot, and every GPS epoch
-   (the receiver's rate, >= 5 Hz) ArduPilot gets a GPS_INPUT: our simulated receiver's fix
-   while GPS is there, our estimator's estimate (IMU-propagated between visual fixes) while it
-   is denied. Our MAVLink bridge builds it (`autopilot="ardupilot"`, no yaw: ArduPilot steers
-   by its own compass), from SERIAL1.
-4. A pilot thread waits for ArduPilot's EKF3 to use that GPS, arms, sets the mission's current
-   item to the waypoint ahead and switches to AUTO; from the next servo frame on ArduPilot's
-   outputs fly the aircraft. The camera, the matcher and our estimator run as in any run.
+1. The vehicle's firmware (`FIRMWARE`) starts as a child process in ``<out>/ardupilot`` (its
+   eeprom, its DataFlash logs, its console output, a .tlog of our link), on the first free SITL
+   instance (its own TCP and UDP ports, so runs beside each other do not meet), with ArduPilot's
+   defaults for the model plus `plane_params` or `copter_params` (GPS from MAVLink, our
+   airframe's speed and limits; `[autopilot] params` on top). Its physics is our JSBSim
+   (`sim.ardupilot_flight`): while it boots, the start state is held still; its home is our
+   frame's origin at its MSL height.
+2. The route becomes its mission (item 0 home; for a copter a take-off to the route's height;
+   the route's path every `WAYPOINT_SPACING_M`, a copter's corners kept, `laps` times round;
+   then a loiter over its centre), uploaded before our t = 0.
+3. From t = 0 the aircraft flies, a plane at first under our built-in autopilot (a copter waits
+   on the ground, its motors stopped), and every GPS epoch (the receiver's rate, >= 5 Hz)
+   ArduPilot gets a GPS_INPUT: our simulated receiver's fix while GPS is there, our
+   estimator's estimate (IMU-propagated between visual fixes) while it is denied. Our MAVLink
+   bridge builds it (`autopilot="ardupilot"`, no yaw: ArduPilot steers by its own compass),
+   from SERIAL1.
+4. A pilot thread waits for ArduPilot's EKF3 to use that GPS. ArduPlane: arm, set the mission's
+   current item to the waypoint ahead, switch to AUTO and hand over. ArduCopter: arm in GUIDED
+   on the ground and hand over there (its armed motor outputs now spin the rotors), then AUTO
+   and MAV_CMD_MISSION_START: it takes off and flies the route. From the hand-over on
+   ArduPilot's outputs fly the aircraft. The camera, the matcher and our estimator run as in
+   any run.
 5. Every message of `RECORDED` goes into flight.mcap (``/autopilot/mavlink``); at the end
    `summary` scores ArduPilot's own EKF position (GLOBAL_POSITION_INT) against the JSBSim truth.
 
@@ -35,6 +42,7 @@ import contextlib
 import math
 import tempfile
 import threading
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,18 +54,42 @@ from orthonav.nav.errors import ConfigError, SimError
 from orthonav.nav.geo import FlatEarthFrame, LocalFrame
 from orthonav.nav.geoid import geoid_undulation_m
 from orthonav.nav.messages import EstimatorStatus, GpsFix, NavEstimate
+from orthonav.sim.aircraft import MotorCommand
 from orthonav.sim.ardupilot_flight import ArduPilotFlight
-from orthonav.sim.ardupilot_json import JsonPhysicsLink, json_port, plane_controls
+from orthonav.sim.ardupilot_json import COPTER_MOTORS, JsonPhysicsLink, copter_controls, json_port, plane_controls
+from orthonav.sim.autopilot import ControlCommand
 from orthonav.sim.flight import FlightSim
+from orthonav.sim.sensors import TIME_TOL_S
 
 M = sitl.M
 WAYPOINT_SPACING_M = 150.0      # the route's path sampled this often into mission waypoints
+CORNER_DEG = 30.0               # a copter's waypoints keep the path's turns sharper than this
 GPS_INPUT_COMPID = sitl.GPS_INPUT_COMPID
 # what the run records from ArduPilot, and at what rate it is asked for (simulated Hz)
 RATES_HZ: dict[str, float] = {"GLOBAL_POSITION_INT": 10.0, "LOCAL_POSITION_NED": 10.0, "EKF_STATUS_REPORT": 2.0,
                               "GPS_RAW_INT": 5.0, "ATTITUDE": 10.0, "MISSION_CURRENT": 1.0, "SYS_STATUS": 1.0,
                               "SYSTEM_TIME": 1.0, "SERVO_OUTPUT_RAW": 2.0}
 RECORDED = frozenset(RATES_HZ) | {"STATUSTEXT", "MISSION_ITEM_REACHED", "HEARTBEAT"}
+
+
+@dataclass(frozen=True)
+class Firmware:
+    """One ArduPilot vehicle as the loop runs it: its SITL binary and ArduPilot's default
+    parameters for the model, the waf target that builds it (for the error that says so), and
+    how its servo outputs drive our aircraft (`sim.ardupilot_json`)."""
+
+    name: str
+    binary: str
+    defaults: str
+    waf_target: str
+    controls: Callable[[Sequence[int]], ControlCommand | MotorCommand]
+
+
+# by vehicle kind (sim.aircraft.VehicleSpec.kind)
+FIRMWARE: dict[str, Firmware] = {
+    "fixed_wing": Firmware("ArduPlane", "arduplane", "plane-jsbsim.parm", "plane", plane_controls),
+    "multirotor": Firmware("ArduCopter", "arducopter", "copter.parm", "copter", copter_controls),
+}
 
 
 def plane_params(speed_mps: float, trim_throttle: float, max_bank_deg: float, turn_radius_m: float) -> dict[str, float]:
@@ -78,30 +110,83 @@ def plane_params(speed_mps: float, trim_throttle: float, max_bank_deg: float, tu
     }
 
 
-def mission_items(path_ned: np.ndarray, closed: bool, frame: LocalFrame, laps: int, loiter_radius_m: float) -> list[sitl.MissionItem]:
-    """Item 0 (home, a placeholder ArduPilot overwrites), the route's waypoints `laps` times
-    (altitude MSL: `frame`'s heights, as ArduPlane moves home to where it arms, in the air), then
-    an unlimited loiter over the route's centre at the route's mean height: the mission's end,
-    over the map (home may lie at its edge, so RTL is left to ArduPilot's failsafes)."""
+def copter_params(speed_mps: float, max_tilt_deg: float, gps_sigma_h_m: float) -> dict[str, float]:
+    """ArduCopter parameters for our F450 flown motor by motor and for our GPS: a frame X quad
+    (FRAME_CLASS 1, FRAME_TYPE 1: motors 1..4 are the F450's JSBSim engines 0..3, see
+    `sim.ardupilot_json`; copter.parm has the plus frame), the PWM range `copter_controls` maps
+    to 0..1 (MOT_PWM_MIN/MAX), its hover thrust (MOT_THST_HOVER 0.19: our hover command 0.411
+    through ArduCopter's spin range and thrust curve, as tests/sim/test_ardupilot_copter.py
+    measured), GPS_INPUT as its only GPS with the latency it really has (GPS1_TYPE 14,
+    GPS1_DELAY_MS 10, as for ArduPlane), the route's speed as its waypoint speed (WPNAV_SPEED,
+    cm/s), its lean limited to the tilt our vehicle allows (ANGLE_MAX, cdeg), no geofence
+    (copter.parm's FENCE_RADIUS 150 m round home would cut a route's far side), a DataFlash log
+    of the flight only, and an arming HDOP limit our receiver passes: the bridge sends HDOP as
+    the fix's 1-sigma horizontal accuracy in metres, so our receiver's `gps_sigma_h_m` (1.5 m by
+    default) reads HDOP 1.5, which ArduCopter's default GPS_HDOP_GOOD 1.4 refused ("Arm: High
+    GPS HDOP") until the denial; the limit is twice that sigma (never below the default), so a
+    healthy receiver arms and one twice as bad does not."""
+    return {
+        "FRAME_CLASS": 1, "FRAME_TYPE": 1, "MOT_PWM_MIN": 1000, "MOT_PWM_MAX": 2000, "MOT_THST_HOVER": 0.19,
+        "GPS1_TYPE": 14, "GPS1_DELAY_MS": 10, "GPS_HDOP_GOOD": max(140, round(200.0 * gps_sigma_h_m)),
+        "WPNAV_SPEED": round(100.0 * speed_mps), "ANGLE_MAX": round(100.0 * max_tilt_deg),
+        "FENCE_ENABLE": 0, "LOG_DISARMED": 0,
+    }
+
+
+def mission_items(path_ned: np.ndarray, closed: bool, frame: LocalFrame, laps: int, loiter_radius_m: float,
+                  takeoff: bool = False) -> list[sitl.MissionItem]:
+    """Item 0 (home, a placeholder ArduPilot overwrites), with `takeoff` (a copter on the ground)
+    a NAV_TAKEOFF straight up to the first waypoint's height, the route's waypoints `laps` times
+    (altitude MSL: `frame`'s heights, as ArduPlane moves home to where it arms, in the air, and a
+    copter's home is the take-off point, not our frame's origin), then an unlimited loiter over
+    the route's centre at the route's mean height: the mission's end, over the map (home may lie
+    at its edge, so RTL is left to ArduPilot's failsafes; a copter's RTL would also land it,
+    which our run scores as a crash below `termination.min_height_agl_m`)."""
     msl = M.MAV_FRAME_GLOBAL_INT
     wps = [sitl.MissionItem(M.MAV_CMD_NAV_WAYPOINT, msl, float(lat), float(lon), float(h)) for lat, lon, h in frame.ned_to_geodetic(path_ned)]
     home = sitl.MissionItem(M.MAV_CMD_NAV_WAYPOINT, msl, frame.lat0_deg, frame.lon0_deg, frame.h0_m)
+    climb = [sitl.MissionItem(M.MAV_CMD_NAV_TAKEOFF, msl, wps[0].lat_deg, wps[0].lon_deg, wps[0].alt_m)] if takeoff else []
     lat, lon, h = frame.ned_to_geodetic(np.mean(path_ned, axis=0))
     loiter = sitl.MissionItem(M.MAV_CMD_NAV_LOITER_UNLIM, msl, float(lat), float(lon), float(h), (0.0, 0.0, float(loiter_radius_m), 0.0))
-    return [home, *(wps * (laps if closed else 1)), loiter]
+    return [home, *climb, *(wps * (laps if closed else 1)), loiter]
 
 
-def waypoints_along(points_ned: np.ndarray, closed: bool, spacing_m: float = WAYPOINT_SPACING_M) -> np.ndarray:
+def waypoints_along(points_ned: np.ndarray, closed: bool, spacing_m: float = WAYPOINT_SPACING_M,
+                    corner_deg: float | None = None) -> np.ndarray:
     """The path's points every `spacing_m` of its length (a closed path's last one short of the
-    start, which the next lap begins with)."""
+    start, which the next lap begins with). With `corner_deg` (a copter, which flies straight
+    from waypoint to waypoint) the start and every vertex where the path turns by more than
+    that are kept, and each stretch between two of them is sampled on its own at `spacing_m` or
+    less, so no corner is cut."""
     pts = np.asarray(points_ned, float)
+    if corner_deg is not None:  # repeated points have no direction
+        pts = pts[np.r_[True, np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1) > 1e-9]]
+        if closed and len(pts) > 1 and np.linalg.norm(pts[-1, :2] - pts[0, :2]) <= 1e-9:
+            pts = pts[:-1]
     if closed:
         pts = np.vstack([pts, pts[:1]])
     seg = np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(3, int(round(s[-1] / spacing_m)))
-    at = np.linspace(0.0, s[-1], n, endpoint=not closed)
+    if corner_deg is None:
+        n = max(3, int(round(s[-1] / spacing_m)))
+        at = np.linspace(0.0, s[-1], n, endpoint=not closed)
+    else:
+        ends = s[sorted({0, *_corners(pts, closed, corner_deg), len(pts) - 1})]
+        at = np.concatenate([np.linspace(a, b, max(1, math.ceil((b - a) / spacing_m - 1e-9)), endpoint=False)
+                             for a, b in zip(ends[:-1], ends[1:])] + ([] if closed else [s[-1:]]))
     return np.stack([np.interp(at, s, pts[:, k]) for k in range(3)], axis=-1)
+
+
+def _corners(ring: np.ndarray, closed: bool, corner_deg: float) -> list[int]:
+    """Indices into `ring` (a closed path's first point repeated at its end) of the vertices
+    where the horizontal direction turns by more than `corner_deg`."""
+    d = np.diff(ring[:, :2], axis=0)
+    heading = np.arctan2(d[:, 1], d[:, 0])
+    turn = np.degrees(np.abs(np.remainder(np.diff(heading) + math.pi, 2 * math.pi) - math.pi))  # at vertices 1..n-2
+    out = [i + 1 for i in np.flatnonzero(turn > corner_deg)]
+    if closed and math.degrees(abs(math.remainder(heading[0] - heading[-1], 2 * math.pi))) > corner_deg:
+        out.append(0)
+    return out
 
 
 @dataclass
@@ -110,23 +195,30 @@ class _Stopped(Exception):
 
 
 class ArduPilotLoop:
-    """ArduPlane SITL for one run: see the module docstring. `start(flight)` returns the flight
-    the runner steps; `after_step(truth_t, gps, estimator)` after every step; `drain()` the
-    recorded messages so far; `close()` always."""
+    """ArduPilot SITL for one run: see the module docstring. `kind` is the vehicle's kind
+    ("fixed_wing": ArduPlane, "multirotor": ArduCopter), `params` its firmware's parameters
+    (`plane_params`, `copter_params`; `[autopilot] params` go on top). `start(flight)` returns
+    the flight the runner steps; `after_step(truth_t, gps, estimator)` after every step;
+    `drain()` the recorded messages so far; `close()` always."""
 
     def __init__(self, scenario, out: Path | None, frame: LocalFrame, route_path: np.ndarray, route_closed: bool,
-                 speed_mps: float, trim_throttle: float, max_bank_deg: float, turn_radius_m: float) -> None:
+                 kind: str, params: dict[str, float]) -> None:
+        if kind not in FIRMWARE:
+            raise ConfigError(f"ArduPilotLoop.kind: no ArduPilot firmware for a {kind!r}; expected one of {sorted(FIRMWARE)}")
         a = scenario.autopilot
         self.scenario, self.settings = scenario, a
-        self.install = self._find(a.sitl_dir)
+        self.kind, self.firmware = kind, FIRMWARE[kind]
+        self.copter = kind == "multirotor"
+        self.install = self._find(a.sitl_dir, kind)
         # SITL's working folder: under the run's --out, else a temporary one (a run without outputs)
         self.workdir = (out if out is not None else Path(tempfile.mkdtemp(prefix="orthonav-"))) / "ardupilot"
         self.frame = frame
         self.undulation_m = float(geoid_undulation_m(frame.lat0_deg, frame.lon0_deg))
         self.ap_frame = FlatEarthFrame(frame.lat0_deg, frame.lon0_deg, frame.h0_m - self.undulation_m)  # home, MSL
-        self.params = plane_params(speed_mps, trim_throttle, max_bank_deg, turn_radius_m) | dict(a.params)
-        self.waypoints = waypoints_along(route_path, route_closed)
-        self.items = mission_items(self.waypoints, route_closed, self.ap_frame, a.laps, self.params["WP_LOITER_RAD"])
+        self.params = dict(params) | dict(a.params)
+        self.waypoints = waypoints_along(route_path, route_closed, corner_deg=CORNER_DEG if self.copter else None)
+        self.items = mission_items(self.waypoints, route_closed, self.ap_frame, a.laps,
+                                   0.0 if self.copter else self.params["WP_LOITER_RAD"], takeoff=self.copter)
         self.gps_period = 1.0 / scenario.sensors.gps.rate_hz
         self.denial = scenario.denial_windows()
         self._stack = contextlib.ExitStack()
@@ -147,18 +239,20 @@ class ArduPilotLoop:
         self.current: list[tuple[float, int]] = []
 
     @staticmethod
-    def _find(sitl_dir: str | None) -> sitl.SitlInstall:
+    def _find(sitl_dir: str | None, kind: str = "fixed_wing") -> sitl.SitlInstall:
+        """The SITL build of `kind`'s firmware in `sitl_dir`, else in `sitl.sitl_search_dirs()`."""
+        fw = FIRMWARE[kind]
         if sitl_dir is not None:
             directory = Path(sitl_dir).expanduser()
-            install = sitl.find_sitl("arduplane", "plane-jsbsim.parm", [directory])
+            install = sitl.find_sitl(fw.binary, fw.defaults, [directory])
             where = [directory]
         else:
-            install = sitl.find_sitl("arduplane", "plane-jsbsim.parm")
+            install = sitl.find_sitl(fw.binary, fw.defaults)
             where = sitl.sitl_search_dirs()
         if install is None:
-            raise ConfigError(f"autopilot.kind = 'ardupilot': no ArduPlane SITL (arduplane and plane-jsbsim.parm) in "
+            raise ConfigError(f"autopilot.kind = 'ardupilot': no {fw.name} SITL ({fw.binary} and {fw.defaults}) in "
                               f"{', '.join(map(str, where))}; set autopilot.sitl_dir or ${sitl.SITL_DIR_ENV} to the folder "
-                              "of an ArduPilot SITL build (./waf configure --board sitl && ./waf plane)")
+                              f"of an ArduPilot SITL build (./waf configure --board sitl && ./waf {fw.waf_target})")
         return install
 
     # -- the clock
@@ -179,7 +273,9 @@ class ArduPilotLoop:
         stack = self._stack
         instance, link = self._link_on_free_instance(flight)
         stack.callback(link.close)
-        self.flight = ap = ArduPilotFlight(flight, link, plane_controls)
+        # a copter waits on the ground with its motors stopped until it is armed and handed over
+        idle = MotorCommand((0.0,) * COPTER_MOTORS) if self.copter else None
+        self.flight = ap = ArduPilotFlight(flight, link, self.firmware.controls, idle)
         ap.hold()
         self.workdir.mkdir(parents=True, exist_ok=True)
         home = (self.ap_frame.lat0_deg, self.ap_frame.lon0_deg, self.ap_frame.h0_m, 0.0)
@@ -202,8 +298,8 @@ class ArduPilotLoop:
             if sitl.port_in_use(sitl.BASE_PORT + 10 * instance):
                 continue
             try:
-                link = JsonPhysicsLink(flight.aircraft, flight.frame, json_port(instance), first_frame_timeout_s=60.0,
-                                       frame_timeout_s=30.0)
+                link = JsonPhysicsLink(flight.aircraft, flight.frame, json_port(instance), controls=self.firmware.controls,
+                                       first_frame_timeout_s=60.0, frame_timeout_s=30.0)
             except SimError:
                 continue
             return instance, link
@@ -214,22 +310,46 @@ class ArduPilotLoop:
         s, a = self.session, self.settings
         try:
             s.wait("EKF3 using our GPS_INPUT (3D fix and absolute position)", a.ready_timeout_s, lambda m: s.position_ready())
-            self.events.append((s.boot_s - self.hold_s, "ekf_ready"))
-            s.rc_override({3: 1000})
-            s.set_mode("MANUAL")
-            s.arm(30.0)
-            self.events.append((s.boot_s - self.hold_s, "armed"))
-            seq = self._waypoint_ahead()
-            if s.command(M.MAV_CMD_DO_SET_MISSION_CURRENT, seq, what="DO_SET_MISSION_CURRENT") != M.MAV_RESULT_ACCEPTED:
-                s.fail(f"DO_SET_MISSION_CURRENT {seq} refused")
-            s.set_mode("AUTO")
-            self.flight.hand_over()
-            self.events.append((s.boot_s - self.hold_s, f"auto from item {seq}"))
+            self._step_done("ekf_ready")
+            if self.copter:
+                self._start_copter()
+            else:
+                self._start_plane()
             s.wait("the run", math.inf, lambda m: False)
         except _Stopped:
             pass
         except BaseException as exc:  # handed to the runner's thread by after_step
             self.error = exc
+
+    def _step_done(self, what: str) -> None:
+        self.events.append((self.session.boot_s - self.hold_s, what))
+
+    def _start_plane(self) -> None:
+        """ArduPlane, flying under our autopilot: arm in MANUAL at idle throttle, make the
+        waypoint ahead current, AUTO, and hand over."""
+        s = self.session
+        s.rc_override({3: 1000})
+        s.set_mode("MANUAL")
+        s.arm(30.0)
+        self._step_done("armed")
+        seq = self._waypoint_ahead()
+        if s.command(M.MAV_CMD_DO_SET_MISSION_CURRENT, seq, what="DO_SET_MISSION_CURRENT") != M.MAV_RESULT_ACCEPTED:
+            s.fail(f"DO_SET_MISSION_CURRENT {seq} refused")
+        s.set_mode("AUTO")
+        self.flight.hand_over()
+        self._step_done(f"auto from item {seq}")
+
+    def _start_copter(self) -> None:
+        """ArduCopter, on the ground, motors stopped: arm in GUIDED and hand over at once (from
+        now its armed outputs, spinning up, drive the rotors), then AUTO and MISSION_START: the
+        take-off item and the route."""
+
+        def armed() -> None:
+            self.flight.hand_over()
+            self._step_done("armed, motors handed over")
+
+        self.session.start_mission("GUIDED", on_armed=armed)
+        self._step_done("auto: mission started")
 
     def _waypoint_ahead(self) -> int:
         """The mission item of the first waypoint ahead of the aircraft (more than one waypoint
@@ -273,13 +393,15 @@ class ArduPilotLoop:
             error, self.error = self.error, None
             raise error if isinstance(error, SimError) else SimError(f"ArduPilot pilot: {type(error).__name__}: {error}")
         tick = self._k * self.gps_period
-        if t < tick - 1e-9:
+        if t < tick - TIME_TOL_S:
             return
-        self._k = math.floor(t / self.gps_period + 1e-9) + 1
+        # the next epoch after t, with the same tolerance in seconds (JSBSim's clock, a sum of
+        # steps, runs a little behind k * period: one in periods made many epochs go out twice)
+        self._k = math.floor((t + TIME_TOL_S) / self.gps_period) + 1
         denied = any(t0 <= tick < t1 for t0, t1 in self.denial)
         if not denied:
             fix = self._last_gps
-            if fix is None or fix.t < tick - 1e-9:
+            if fix is None or fix.t < tick - TIME_TOL_S:
                 return
             self.bridge.send(self._fix_estimate(fix))
             self.sent["gps"] += 1
@@ -318,7 +440,8 @@ class ArduPilotLoop:
         """What ArduPilot did and how well its own EKF knew where it was, against the truth."""
         s = self.session
         out: dict = {
-            "kind": "ardupilot", "firmware": s.firmware if s else None,
+            "kind": "ardupilot", "vehicle": self.firmware.name, "firmware": s.firmware if s else None,
+            "hand_over": "armed in GUIDED, then AUTO" if self.copter else "in AUTO",
             "sitl_commit": self.install.commit, "fix_path": self.settings.fix_path,
             "hold_s": self.hold_s, "handed_over_at_s": self.flight.handed_over_t if self.flight else None,
             "events": [{"t": round(et, 2), "what": what} for et, what in self.events],
@@ -334,7 +457,7 @@ class ArduPilotLoop:
         last_wp = len(self.items) - 2  # the item before the final loiter
         reached = [seq for _, seq in self.reached]
         done = next((rt for rt, seq in self.reached if seq == last_wp), None)
-        return {"items": len(self.items), "waypoints_per_lap": len(self.waypoints), "laps": self.settings.laps,
+        return {"items": len(self.items), "waypoints_per_lap": len(self.waypoints), "laps": self.settings.laps, "takeoff": self.copter,
                 "reached": len(reached), "completed": done is not None, "completed_at_s": done,
                 "denied_completed": done is not None and any(t0 <= done < t1 for t0, t1 in self.denial)}
 

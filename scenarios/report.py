@@ -393,10 +393,12 @@ def autopilot_markdown(a: dict | None) -> list[str]:
     m = a["mission"]
     return [
         "## ArduPilot in the loop", "",
-        f"- {a['firmware']} (SITL commit {a['sitl_commit'] or 'unknown'}); fixes reach it as {a['fix_path']} "
-        f"({a['gps_input']['gps']} from the GPS receiver, {a['gps_input']['estimate']} from the estimate in denial)",
-        f"- flying the aircraft from {_fmt(a['handed_over_at_s'], 1)} s (AUTO); mission of {m['items']} items "
-        f"({m['laps']} laps of {m['waypoints_per_lap']} waypoints, then a loiter): {m['reached']} waypoints reached, "
+        f"- {a.get('vehicle', 'ArduPilot')} {a['firmware']} (SITL commit {a['sitl_commit'] or 'unknown'}); fixes reach it as "
+        f"{a['fix_path']} ({a['gps_input']['gps']} from the GPS receiver, {a['gps_input']['estimate']} from the estimate in denial)",
+        f"- flying the aircraft from {_fmt(a['handed_over_at_s'], 1)} s ({a.get('hand_over', 'in AUTO')}); mission of {m['items']} items "
+        f"({'a take-off, ' if m.get('takeoff') else ''}{m['laps']} lap{'' if m['laps'] == 1 else 's'} of {m['waypoints_per_lap']} "
+        "waypoints, then a loiter): "
+        f"{m['reached']} items reached, "
         + (f"**completed** at {m['completed_at_s']:.1f} s" + (" GPS-denied" if m["denied_completed"] else "")
            if m["completed"] else "**not completed**"),
         f"- ArduPilot's own EKF against the truth, horizontal: RMSE {_fmt(a['ekf_rmse_h_denied_m'])} m, max "

@@ -15,10 +15,10 @@ state, the latest gyro reading minus the estimated bias, and the pitot's true ai
 
 The truth is used only to render frames, to feed an oracle fix source, and for scoring and
 ending the run: leaving the map (`off_map`), falling below `termination.min_height_agl_m`
-(`crashed`), drifting beyond `termination.lost_error_m` (`lost`), a failed estimator
-(`solver_failed`), a simulator failure (`sim_error`), a recording the OS refused to write (a full
-disk, a file-size limit: `recording_failed`) or an unexpected exception (`error`)
-end it early; everything recorded so far is kept. The wall time of every stage is measured.
+(`crashed`; a start on the ground counts from lift-off), drifting beyond
+`termination.lost_error_m` (`lost`), a failed estimator (`solver_failed`), a simulator failure
+(`sim_error`), a recording the OS refused to write (a full disk, a file-size limit:
+`recording_failed`) or an unexpected exception (`error`) end it early; everything recorded so far is kept. The wall time of every stage is measured.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from orthonav.nav.maps import MAPS_DIR, map_meta, shipped_maps
 from orthonav.nav.messages import AbsoluteFix, EstimatorStatus, GpsFix, ImuSample, NavEstimate, TruthState
 from orthonav.nav.provenance import provenance
 from orthonav.nav.rotation import euler_from_quat
-from orthonav.scenarios.ardupilot_loop import ArduPilotLoop
+from orthonav.scenarios.ardupilot_loop import ArduPilotLoop, copter_params, plane_params
 from orthonav.scenarios.fix_source import FixAttempt, localize_trigger
 from orthonav.scenarios.schema import Scenario
 from orthonav.scenarios.world import World, build_world
@@ -267,6 +267,9 @@ class _Loop:
         self._last_status: str | None = None
         self._rejections_seen = 0
         self._edges = sorted({t for w in world.denial for t in w if t <= s.duration_s})
+        # below termination.min_height_agl_m is a crash once the aircraft has been above it (a
+        # start on the ground, as ArduCopter's, is not one)
+        self.airborne = self.sim.truth.height_agl_m >= s.termination.min_height_agl_m
         self.ardupilot = ardupilot_loop(world, self.sim, self.out) if s.autopilot.kind == "ardupilot" else None
 
     # -- the autopilot's navigation source ----------------------------------------------------
@@ -474,7 +477,9 @@ class _Loop:
         if not self.world.nav_map.contains(n, e):
             raise _Stop("off_map", f"the aircraft left map {self.world.nav_map.name!r} at t={truth.t:.1f} s "
                                    f"(N {n:.0f}, E {e:.0f}) m")
-        if truth.height_agl_m < self.s.termination.min_height_agl_m:
+        if not self.airborne:  # a ground start (a copter waiting to take off) counts from lift-off
+            self.airborne = truth.height_agl_m >= self.s.termination.min_height_agl_m
+        elif truth.height_agl_m < self.s.termination.min_height_agl_m:
             raise _Stop("crashed", f"{truth.height_agl_m:.1f} m above the ground at t={truth.t:.1f} s")
         if self.est.initialized and est.status != EstimatorStatus.FAILED:
             err = float(np.hypot(*(est.position_ned[:2] - truth.position_ned[:2])))
@@ -569,13 +574,17 @@ class _Loop:
 
 def ardupilot_loop(world: World, flight, out: Path | None) -> ArduPilotLoop:
     """The ArduPilot SITL of a run with `[autopilot] kind = "ardupilot"`, set up for `flight`'s
-    route and airframe (not started: `execute` starts it and always stops it)."""
+    route and airframe (not started: `execute` starts it and always stops it): ArduPlane for a
+    fixed-wing, ArduCopter for a multirotor."""
     s = world.scenario
     spec = vehicle_spec(s.vehicle.aircraft)
     speed = s.vehicle.speed_mps or spec.cruise_airspeed_mps
     path = flight.autopilot.path
-    return ArduPilotLoop(s, out, world.nav_map.frame, path.points_ned, path.closed, speed, flight.aircraft.trim.throttle,
-                         math.degrees(spec.max_bank_rad), spec.min_turn_radius_m(speed))
+    if spec.kind == "multirotor":
+        params = copter_params(speed, math.degrees(spec.max_bank_rad), s.sensors.gps.sigma_horizontal_m)
+    else:
+        params = plane_params(speed, flight.aircraft.trim.throttle, math.degrees(spec.max_bank_rad), spec.min_turn_radius_m(speed))
+    return ArduPilotLoop(s, out, world.nav_map.frame, path.points_ned, path.closed, spec.kind, params)
 
 
 def restart_counts(est: Estimator) -> dict[str, int]:

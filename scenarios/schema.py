@@ -41,7 +41,7 @@ from orthonav.nav.errors import LogError, OrthonavError
 from orthonav.nav.estimators.base import EstimatorConfig, GateConfig, GpsInit
 from orthonav.nav.estimators.gtsam_estimator import GtsamConfig
 from orthonav.nav.imu_model import IMU_PRESETS, ImuNoise
-from orthonav.sim.aircraft import VEHICLES
+from orthonav.sim.aircraft import MOTOR_INPUTS, VEHICLES
 from orthonav.sim.camera import CameraConfig
 from orthonav.sim.effects import (
     Clouds,
@@ -580,13 +580,15 @@ class Faults(Section):
 
 class AutopilotSection(Section):
     """Who flies the aircraft. "builtin": orthonav's own autopilot (the default). "ardupilot": a
-    real ArduPilot SITL (ArduPlane for a fixed-wing) started as a child process, our JSBSim its
-    physics through ArduPilot's JSON interface, the route uploaded as its mission (`laps` times
-    round, then a loiter over its centre) and flown in AUTO; our GPS receiver, then during denial our estimate, reach
-    it as GPS_INPUT (`fix_path`). `sitl_dir`: the folder with the SITL build (else
-    $ORTHONAV_SITL_DIR, else shared/sitl beside the project). `params`: ArduPilot parameters set
-    on top of those orthonav applies. `speedup`: ArduPilot's own cap on its pace (the pair runs in
-    lockstep, as fast as both can); `ready_timeout_s`: simulated seconds for its EKF to use GPS."""
+    real ArduPilot SITL (ArduPlane for a fixed-wing; ArduCopter for the F450, flown motor by motor
+    from the ground under the route's start at a 1200 Hz physics step) started as a child
+    process, our JSBSim its physics through ArduPilot's JSON interface, the route uploaded as its
+    mission (a copter's take-off first, `laps` times round, then a loiter over its centre) and
+    flown in AUTO; our GPS receiver, then during denial our estimate, reach it as GPS_INPUT
+    (`fix_path`). `sitl_dir`: the folder with the SITL build (else $ORTHONAV_SITL_DIR, else
+    shared/sitl beside the project). `params`: ArduPilot parameters set on top of those orthonav
+    applies. `speedup`: ArduPilot's own cap on its pace (the pair runs in lockstep, as fast as
+    both can); `ready_timeout_s`: simulated seconds for its EKF to use GPS."""
 
     kind: Literal["builtin", "ardupilot"] = "builtin"
     sitl_dir: str | None = None
@@ -656,9 +658,9 @@ class Scenario(Section):
         windows = self.gps_denial.windows
         if self.autopilot.kind == "ardupilot":
             spec = VEHICLES[self.vehicle.aircraft]
-            if spec.kind != "fixed_wing":
-                raise ValueError(f"autopilot.kind: 'ardupilot' flies a fixed-wing (ArduPlane) in the loop; {spec.name} is a "
-                                 f"{spec.kind}, whose per-motor outputs our JSBSim model does not take yet")
+            if spec.kind == "multirotor" and spec.name not in MOTOR_INPUTS:
+                raise ValueError(f"autopilot.kind: 'ardupilot' flies a multirotor (ArduCopter) motor by motor; our JSBSim model of "
+                                 f"{spec.name} takes no per-motor inputs (multirotors ArduCopter can fly: {sorted(MOTOR_INPUTS)})")
             if self.sensors.gps.rate_hz < 10.0:
                 raise ValueError(f"sensors.gps.rate_hz: ArduPilot in the loop gets GPS_INPUT at the receiver's rate, which must be "
                                  f"10 Hz or more (at 5 Hz ArduPlane 4.7 in lockstep calls the GPS unhealthy and will not arm); "

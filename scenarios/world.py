@@ -28,6 +28,7 @@ from orthonav.nav.rotation import quat_from_euler, quat_multiply
 from orthonav.scenarios.fix_source import FaultInjector, FixSource, MatcherFixSource, OracleFixSource, RelocalizationPolicy
 from orthonav.scenarios.schema import LawnmowerRoute, RacetrackRoute, Scenario, WaypointRoute, effects_config
 from orthonav.sim.aircraft import vehicle_spec
+from orthonav.sim.ardupilot_json import COPTER_DT
 from orthonav.sim.camera import CameraConfig, CameraRenderer
 from orthonav.sim.flight import FlightSim, NavSource
 from orthonav.sim.routes import Route, lawnmower, racetrack
@@ -64,10 +65,20 @@ class World:
         """The simulated compass bias at `t` (rad; 0 without a compass): scoring only."""
         return self.heading.bias_at(t) if self.heading is not None else 0.0
 
+    @property
+    def arducopter(self) -> bool:
+        """ArduCopter flies this multirotor (`[autopilot] kind = "ardupilot"`)."""
+        return self.scenario.autopilot.kind == "ardupilot" and self.kind == "multirotor"
+
     def flight(self, nav_source: NavSource | None = None) -> FlightSim:
+        """The aircraft at the route's start and its built-in autopilot. For ArduCopter the
+        multirotor is flown per motor, starts on its gear under the route's first point and
+        steps at the 1200 Hz ArduCopter's servo frames come at (`COPTER_DT`; the sensors keep
+        their own rates); anything else starts in the air at the default step."""
         v = self.scenario.vehicle
+        external = dict(dt=COPTER_DT, per_motor=True, on_ground=True) if self.arducopter else {}
         return FlightSim.from_route(self.route, self.nav_map, aircraft=v.aircraft, speed_mps=v.speed_mps, wind=self.wind,
-                                    seed=self.scenario.seed, nav_source=nav_source)
+                                    seed=self.scenario.seed, nav_source=nav_source, **external)
 
     def renderer(self) -> CameraRenderer:
         return CameraRenderer(self.render_map, self.camera, self.camera_config, seed=self.scenario.seed)

@@ -7,9 +7,12 @@ The runner steps a flight one JSBSim step at a time (`step()`, `truth`, `t`, `ai
 the frame, after the last step of the frame it replies with the state, so ArduPilot's clock and
 ours advance in lockstep and ArduPilot's own sensors (IMU, baro, compass, airspeed) simulate
 from the aircraft the camera renders. Until `hand_over()` the route's built-in autopilot flies
-(ArduPilot boots, aligns and arms meanwhile, its outputs unused); from then on ArduPilot's PWM
-drives the controls (`controls`, e.g. `plane_controls`). While ArduPilot starts (before the
-runner's first step) `hold()` serves it the start state held still in a background thread.
+(ArduPilot boots, aligns and arms meanwhile, its outputs unused), or, given `idle`, that command
+is held (a multirotor flown per motor waits on the ground with its motors stopped: the built-in
+autopilot's stick-and-collective command cannot drive it); from then on ArduPilot's PWM drives
+the controls (`controls`: `plane_controls`, or `copter_controls` for a per-motor multirotor).
+While ArduPilot starts (before the runner's first step) `hold()` serves it the start state held
+still in a background thread.
 """
 
 from __future__ import annotations
@@ -18,20 +21,28 @@ from collections.abc import Callable, Sequence
 
 from orthonav.nav.errors import SimError
 from orthonav.nav.messages import TruthState
+from orthonav.sim.aircraft import MotorCommand
 from orthonav.sim.ardupilot_json import JsonPhysicsLink, held_state, plane_controls
 from orthonav.sim.autopilot import ControlCommand
 from orthonav.sim.flight import FlightSim
 
+Command = ControlCommand | MotorCommand  # what drives the aircraft: sticks and throttle, or one per motor
+
 
 class ArduPilotFlight:
     """`flight` (its aircraft, frame and built-in autopilot) stepped in lockstep with ArduPilot
-    through `link` (which must serve `flight.aircraft` in `flight.frame`)."""
+    through `link` (which must serve `flight.aircraft` in `flight.frame`). `idle`, if given, is
+    applied instead of the built-in autopilot until the hand-over (required for an aircraft
+    flown per motor)."""
 
     def __init__(self, flight: FlightSim, link: JsonPhysicsLink,
-                 controls: Callable[[Sequence[int]], ControlCommand] = plane_controls) -> None:
+                 controls: Callable[[Sequence[int]], Command] = plane_controls, idle: Command | None = None) -> None:
         if link.aircraft is not flight.aircraft:
             raise SimError("ArduPilotFlight: the JSON link serves another aircraft than the flight's")
-        self.flight, self.link, self.controls = flight, link, controls
+        if idle is None and flight.aircraft.per_motor:
+            raise SimError(f"ArduPilotFlight: {flight.aircraft.spec.name} is flown per motor, which the built-in autopilot "
+                           "cannot do; give the command to hold until the hand-over (idle=MotorCommand(...))")
+        self.flight, self.link, self.controls, self.idle = flight, link, controls, idle
         self.aircraft, self.frame = flight.aircraft, flight.frame
         self.in_control = False          # ArduPilot's outputs drive the aircraft
         self.handed_over_t: float | None = None
@@ -79,7 +90,9 @@ class ArduPilotFlight:
             self._pwm = frame.pwm
             if self.in_control:
                 self.aircraft.apply(self.controls(self._pwm))
-        if self.in_control:
+            elif self.idle is not None:
+                self.aircraft.apply(self.idle)
+        if self.in_control or self.idle is not None:
             self.aircraft.step()
             self.flight.n_steps += 1
             self.flight.truth = self.aircraft.state(self.frame)

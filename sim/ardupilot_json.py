@@ -140,6 +140,10 @@ def plane_controls(pwm: Sequence[int]) -> ControlCommand:
 
 
 COPTER_MOTORS = 4  # frame X quad: SERVO1..4
+# The physics step ArduCopter wants (s): its servo frames come at 1200 Hz, three per 400 Hz main
+# loop, and it refuses to arm with a slower gyro ("Gyro 0 rate 200Hz < loop rate x1.8"), so a
+# multirotor flown by ArduCopter steps at this dt (one JSBSim step per frame).
+COPTER_DT = 1.0 / 1200.0
 
 
 def copter_controls(pwm: Sequence[int]) -> MotorCommand:

@@ -10,6 +10,7 @@ updates), which is what keeps long runs fast.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,7 +23,14 @@ from orthonav.nav.maps import load_map
 from orthonav.nav.messages import TruthState
 from orthonav.nav.orthomap import OrthoMap
 from orthonav.nav.validate import non_negative, positive
-from orthonav.sim.aircraft import DEFAULT_AIRCRAFT, DEFAULT_DT, Aircraft, StartState, vehicle_spec
+from orthonav.sim.aircraft import (
+    DEFAULT_AIRCRAFT,
+    DEFAULT_DT,
+    MULTIROTOR_REST_HEIGHT_M,
+    Aircraft,
+    StartState,
+    vehicle_spec,
+)
 from orthonav.sim.autopilot import LOITER_RADIUS_FACTOR, Autopilot, NavInput, make_autopilot
 from orthonav.sim.routes import FlightPath, Route, distance_inside
 from orthonav.sim.wind import Wind
@@ -113,13 +121,24 @@ class FlightSim:
         seed: int = 0,
         margin_m: float | None = None,
         nav_source: NavSource | None = None,
+        per_motor: bool = False,
+        on_ground: bool = False,
     ) -> FlightSim:
         """Check `route` against the map and the vehicle, start the aircraft at the route's
         first point heading along it (trimmed, or hovering), and follow it. `autopilot_hz`
         must divide the JSBSim rate 1/dt; by default the divisor nearest 50 Hz (50 Hz at the
         default 200 Hz step). `margin_m` (default: the turn radius at airspeed + wind for a
-        fixed-wing, 10 m for a multirotor) is how far inside the map's edge the route stays."""
+        fixed-wing, 10 m for a multirotor) is how far inside the map's edge the route stays.
+        `per_motor` and `on_ground` are for a multirotor an external flight controller flies
+        (ArduCopter): motor by motor (`Aircraft(per_motor=True)`), and starting on its gear
+        under the route's first point, rotors stopped, as a copter waits to arm and take off.
+        The autopilot is still built (it carries the path) but cannot fly a per-motor aircraft."""
         spec = vehicle_spec(aircraft)
+        if not isinstance(on_ground, bool):
+            raise ConfigError(f"on_ground: expected True or False, got {on_ground!r}")
+        if on_ground and (spec.kind != "multirotor" or not per_motor):
+            raise ConfigError(f"on_ground: only a multirotor flown per motor starts on the ground; {aircraft} is a {spec.kind}"
+                              + ("" if spec.kind != "multirotor" else " and per_motor is False"))
         if not isinstance(route, Route):
             raise ConfigError(f"route: expected a sim.routes.Route, got {type(route).__name__}")
         the_map = load_map(ortho_map) if isinstance(ortho_map, str) else ortho_map
@@ -148,7 +167,11 @@ class FlightSim:
                 )
         start = start_on_path(path, the_map, speed if spec.kind == "fixed_wing" else None)
         terrain = TerrainGrid(the_map) if the_map.has_dem else None
-        plane = Aircraft(aircraft, start, dt=dt, wind=wind, seed=seed, terrain_height=terrain)
+        if on_ground:  # resting on its gear on the ground the truth's height above ground is measured from
+            n, e = path.points_ned[0, :2]
+            ground = start.terrain_height_m if terrain is None else terrain(float(n), float(e))
+            start = dataclasses.replace(start, height_m=ground + MULTIROTOR_REST_HEIGHT_M[spec.name], terrain_height_m=ground)
+        plane = Aircraft(aircraft, start, dt=dt, wind=wind, seed=seed, terrain_height=terrain, per_motor=per_motor)
         if autopilot_hz is None:  # the whole-step rate nearest the 50 Hz the gains were tuned at
             autopilot_hz = 1.0 / (plane.dt * max(1, round(1.0 / (AUTOPILOT_HZ * plane.dt))))
         pilot = make_autopilot(spec, path, plane.trim, speed_mps=speed, rate_hz=autopilot_hz)

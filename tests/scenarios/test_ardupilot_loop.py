@@ -1,15 +1,19 @@
 """ArduPilot SITL in the loop (`[autopilot] kind = "ardupilot"`).
 
-The unit tests need no SITL: ArduPilot's flat-earth frame, the mission built from a route, the
-held boot state, the lockstep flight against a fake ArduPilot, and the scenario checks. The SITL
-tests run where the ArduPlane build is found ($ORTHONAV_SITL_DIR, else shared/sitl beside the
-repository) and are skipped elsewhere, saying where they looked: a short flight in which ArduPlane
-flies our J3Cub in AUTO and goes on flying on our estimate when GPS is denied, and a Ctrl-C in the
-middle of one, after which no SITL process may be left.
+The unit tests need no SITL: ArduPilot's flat-earth frame, the mission built from a route (a
+plane's, and a copter's with its take-off and corners), the ArduCopter parameters, the held boot
+state, the copter's world (per motor, on the ground, 1200 Hz), the lockstep flight against a fake
+ArduPilot, and the scenario checks. The SITL tests run where the ArduPlane / ArduCopter build is
+found ($ORTHONAV_SITL_DIR, else shared/sitl beside the repository) and are skipped elsewhere,
+saying where they looked: a short flight in which ArduPlane flies our J3Cub in AUTO and goes on
+flying on our estimate when GPS is denied, a Ctrl-C in the middle of one, after which no SITL
+process may be left, and a short flight in which ArduCopter takes our F450 off the ground and
+flies the square through a denial.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -27,14 +31,18 @@ from orthonav.logs import sitl
 from orthonav.logs.reader import read_flight
 from orthonav.nav.errors import ConfigError, OrthonavError
 from orthonav.nav.geo import FlatEarthFrame, LocalFrame
+from orthonav.nav.maps import load_map
+from orthonav.nav.messages import EstimatorStatus, GpsFix, NavEstimate
 from orthonav.nav.rotation import quat_to_dcm
-from orthonav.scenarios.ardupilot_loop import ArduPilotLoop, mission_items, waypoints_along
+from orthonav.scenarios.ardupilot_loop import CORNER_DEG, ArduPilotLoop, copter_params, mission_items, waypoints_along
 from orthonav.scenarios.cli_common import EXIT_SIGINT
 from orthonav.scenarios.loader import load_scenario
 from orthonav.scenarios.runner import run
 from orthonav.scenarios.world import build_world
+from orthonav.sim.aircraft import MOTOR_INPUTS, MULTIROTOR_REST_HEIGHT_M, VEHICLES, MotorCommand, VehicleSpec
 from orthonav.sim.ardupilot_flight import ArduPilotFlight
-from orthonav.sim.ardupilot_json import JsonPhysicsLink, ServoFrame, held_state, pack_servo_frame
+from orthonav.sim.ardupilot_json import COPTER_DT, JsonPhysicsLink, ServoFrame, copter_controls, held_state, pack_servo_frame
+from orthonav.sim.flight import FlightSim
 from orthonav.sim.routes import racetrack
 
 M = sitl.M
@@ -58,8 +66,6 @@ def test_flat_earth_frame_is_ardupilots_arithmetic():
 
 def test_waypoints_and_mission_from_a_racetrack():
     route = racetrack(center_ne=(0.0, 0.0), length_m=600.0, turn_radius_m=180.0, height_agl_m=150.0)
-    from orthonav.nav.maps import load_map
-
     path = route.path(load_map("autzen"), 100.0)
     wps = waypoints_along(path.points_ned, closed=True, spacing_m=150.0)
     gaps = np.linalg.norm(np.diff(np.vstack([wps, wps[:1]])[:, :2], axis=0), axis=1)
@@ -79,6 +85,76 @@ def test_waypoints_and_mission_from_a_racetrack():
     np.testing.assert_allclose(frame.geodetic_to_ned(loiter.lat_deg, loiter.lon_deg, 0.0)[:2], wps[:, :2].mean(axis=0), atol=1.0)
 
 
+SQUARE_NE = np.array([[-150.0, -150.0], [150.0, -150.0], [150.0, 150.0], [-150.0, 150.0]])  # ardupilot_copter_denied
+
+
+def test_copter_mission_takes_off_and_keeps_the_corners():
+    s = load_scenario("ardupilot_copter_denied", ["record.enabled=false"])
+    path = build_world(s).flight().autopilot.path  # over the DEM: a vertex every 20 m
+    assert len(path.points_ned) > 20
+    wps = waypoints_along(path.points_ned, closed=True, corner_deg=CORNER_DEG)
+    # the four corners (the first one first) and each 300 m side split once, at 150 m
+    np.testing.assert_allclose(wps[::2, :2], SQUARE_NE, atol=1e-6)
+    gaps = np.linalg.norm(np.diff(np.vstack([wps, wps[:1]])[:, :2], axis=0), axis=1)
+    assert len(wps) == 8 and np.allclose(gaps, 150.0)
+    # a side of 250 m is sampled in two 125 m pieces, not across the corner (uniform sampling would cut it)
+    small = waypoints_along(np.c_[SQUARE_NE * 250.0 / 300.0, np.full(4, -60.0)], closed=True, corner_deg=CORNER_DEG)
+    np.testing.assert_allclose(small[::2, :2], SQUARE_NE * 250.0 / 300.0, atol=1e-9)
+    # an open path keeps its end; a racetrack's 5-degree arc steps are no corners
+    line = waypoints_along(np.array([[0.0, 0.0, -50.0], [0.0, 400.0, -50.0], [300.0, 400.0, -50.0]]), closed=False, corner_deg=CORNER_DEG)
+    np.testing.assert_allclose(line[:, :2], [[0, 0], [0, 133.333333], [0, 266.666667], [0, 400], [150, 400], [300, 400]], atol=1e-5)
+    track = racetrack(center_ne=(0.0, 0.0), length_m=200.0, turn_radius_m=80.0, height_agl_m=60.0).path(load_map("vienna"), 10.0)
+    even = waypoints_along(track.points_ned, True, corner_deg=CORNER_DEG)
+    gaps = np.diff(np.r_[0.0, [track.locate(n, e)[1] for n, e in even[1:, :2]], track.length_m])
+    assert np.ptp(gaps) < 1.0 and gaps.max() <= 150.0, gaps
+
+    frame = FlatEarthFrame(48.185, 16.312, 190.0)
+    items = mission_items(wps, True, frame, laps=2, loiter_radius_m=0.0, takeoff=True)
+    assert len(items) == 1 + 1 + 2 * len(wps) + 1
+    takeoff = items[1]
+    assert takeoff.command == M.MAV_CMD_NAV_TAKEOFF and takeoff.frame == M.MAV_FRAME_GLOBAL_INT
+    assert (takeoff.lat_deg, takeoff.lon_deg, takeoff.alt_m) == (items[2].lat_deg, items[2].lon_deg, items[2].alt_m)
+    assert takeoff.alt_m == pytest.approx(190.0 - wps[0, 2])  # straight up to the route's height over the first corner
+    assert all(i.command == M.MAV_CMD_NAV_WAYPOINT for i in items[2:-1]) and items[-1].command == M.MAV_CMD_NAV_LOITER_UNLIM
+    assert [i.command for i in mission_items(wps, True, frame, 1, 170.0)][:2] == [M.MAV_CMD_NAV_WAYPOINT] * 2  # a plane: no take-off
+
+
+def test_copter_params():
+    p = copter_params(8.0, 20.0, 1.5)
+    assert {k: p[k] for k in ("FRAME_CLASS", "FRAME_TYPE", "MOT_PWM_MIN", "MOT_PWM_MAX", "MOT_THST_HOVER")} == {
+        "FRAME_CLASS": 1, "FRAME_TYPE": 1, "MOT_PWM_MIN": 1000, "MOT_PWM_MAX": 2000, "MOT_THST_HOVER": 0.19}
+    assert p["GPS1_TYPE"] == 14 and p["GPS1_DELAY_MS"] == 10 and p["FENCE_ENABLE"] == 0
+    assert p["WPNAV_SPEED"] == 800 and p["ANGLE_MAX"] == 2000  # cm/s and centidegrees
+    assert p["GPS_HDOP_GOOD"] == 300  # HDOP x 100: twice the receiver's 1.5 m, which the bridge sends as HDOP 1.5
+    assert copter_params(10.55, 25.0, 0.3)["WPNAV_SPEED"] == 1055 and copter_params(8.0, 20.0, 0.3)["GPS_HDOP_GOOD"] == 140
+
+
+def test_copter_world_starts_on_the_ground_per_motor_at_1200_hz():
+    s = load_scenario("ardupilot_copter_denied", ["record.enabled=false"])
+    world = build_world(s)
+    flight = world.flight()
+    a, truth = flight.aircraft, flight.truth
+    assert a.per_motor and a.dt == COPTER_DT and flight.steps_per_update == 24  # the built-in autopilot's 50 Hz divides 1200 Hz
+    assert truth.height_agl_m == pytest.approx(MULTIROTOR_REST_HEIGHT_M["F450"], abs=0.005)  # on its gear
+    np.testing.assert_allclose(truth.position_ned[:2], SQUARE_NE[0], atol=0.01)  # under the route's first point (settled on its gear)
+    assert a.property("propulsion/engine[0]/engine-rpm") == 0.0  # rotors stopped
+    # nothing else changes: the same F450 without ArduPilot hovers at the route's height at the default step
+    builtin = build_world(load_scenario("ardupilot_copter_denied", ["record.enabled=false", 'autopilot.kind="builtin"'])).flight()
+    assert not builtin.aircraft.per_motor and builtin.aircraft.dt == 1.0 / 200.0
+    assert builtin.truth.height_agl_m == pytest.approx(60.0, abs=0.5)
+    with pytest.raises(ConfigError, match="on_ground: only a multirotor flown per motor starts on the ground; F450 is a multirotor "
+                                          "and per_motor is False"):
+        FlightSim.from_route(world.route, world.nav_map, aircraft="F450", on_ground=True)
+    with pytest.raises(ConfigError, match="on_ground: .* J3Cub is a fixed_wing"):
+        FlightSim.from_route(world.route, world.nav_map, aircraft="J3Cub", per_motor=True, on_ground=True)
+    link = JsonPhysicsLink(a, flight.frame, port=0, controls=copter_controls)
+    try:
+        with pytest.raises(OrthonavError, match="F450 is flown per motor.*idle=MotorCommand"):
+            ArduPilotFlight(flight, link, copter_controls)
+    finally:
+        link.close()
+
+
 def test_held_state_is_still_and_feels_gravity():
     s = load_scenario("ardupilot_plane_denied", ["record.enabled=false"])
     truth = build_world(s).flight().truth
@@ -88,14 +164,21 @@ def test_held_state_is_still_and_feels_gravity():
     np.testing.assert_array_equal(held.position_ned, truth.position_ned)
 
 
-def test_scenario_checks_for_ardupilot():
-    with pytest.raises(OrthonavError, match="F450 is a multirotor"):
-        load_scenario("ardupilot_plane_denied", ['vehicle.aircraft="F450"', 'route.kind="racetrack"'])
+def test_scenario_checks_for_ardupilot(monkeypatch):
+    # a multirotor without per-motor inputs in our JSBSim model is refused, naming it and the ones that work
+    monkeypatch.setitem(VEHICLES, "X8", VehicleSpec("X8", "multirotor", 8.0, math.radians(20.0)))
+    with pytest.raises(OrthonavError, match=r"X8 takes no per-motor inputs \(multirotors ArduCopter can fly: \['F450'\]\)"):
+        load_scenario("ardupilot_copter_denied", ['vehicle.aircraft="X8"'])
+    assert "X8" not in MOTOR_INPUTS and load_scenario("ardupilot_copter_denied").vehicle.aircraft == "F450"
     with pytest.raises(OrthonavError, match="10 Hz or more"):
         load_scenario("ardupilot_plane_denied", ["sensors.gps.rate_hz=5.0"])
+    with pytest.raises(OrthonavError, match="10 Hz or more"):
+        load_scenario("ardupilot_copter_denied", ["sensors.gps.rate_hz=5.0"])
     s = load_scenario("ardupilot_plane_denied", ["autopilot.sitl_dir='/nonexistent/sitl'"])
     with pytest.raises(ConfigError, match=r"no ArduPlane SITL .* /nonexistent/sitl; set autopilot.sitl_dir or \$ORTHONAV_SITL_DIR"):
         ArduPilotLoop._find(s.autopilot.sitl_dir)
+    with pytest.raises(ConfigError, match=r"no ArduCopter SITL \(arducopter and copter.parm\) in /nonexistent/sitl.*\./waf copter"):
+        ArduPilotLoop._find(s.autopilot.sitl_dir, "multirotor")
 
 
 # --------------------------------------------------------------------------- lockstep against a fake ArduPilot
@@ -143,13 +226,84 @@ def test_flight_steps_in_lockstep_and_hands_over_the_controls():
         sock.close()
 
 
-# --------------------------------------------------------------------------- real ArduPlane SITL
-def _arduplane() -> sitl.SitlInstall:
-    install = sitl.find_sitl("arduplane", "plane-jsbsim.parm")
+def test_copter_waits_with_motors_stopped_until_handed_over():
+    s = load_scenario("ardupilot_copter_denied", ["record.enabled=false"])
+    flight = build_world(s).flight()
+    link = JsonPhysicsLink(flight.aircraft, flight.frame, port=0, controls=copter_controls, frame_timeout_s=2.0)
+    ap = ArduPilotFlight(flight, link, copter_controls, idle=MotorCommand((0.0,) * 4))
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.settimeout(5.0)
+    esc_inputs = MOTOR_INPUTS["F450"]
+
+    def exchange(k, motor_us):  # 1200 Hz frames: one JSBSim step each
+        sock.sendto(pack_servo_frame(ServoFrame(1200, k, (motor_us,) * 4 + (0,) * 12)), link.address)
+        ap.step()
+        return json.loads(sock.recv(65536))
+
+    try:
+        ap.hold()
+        ap.release()
+        rest = flight.truth.height_agl_m
+        for k in range(120):  # 0.1 s of ArduPilot asking for 60 % on every motor: not armed, not ours yet
+            reply = exchange(k, 1600)
+        assert [flight.aircraft.property(p) for p in esc_inputs] == [0.0] * 4  # held stopped, no built-in autopilot
+        assert flight.truth.height_agl_m == pytest.approx(rest, abs=0.005) and reply["timestamp"] == pytest.approx(0.1)  # on its gear
+        ap.hand_over()
+        exchange(120, 1600)
+        assert [flight.aircraft.property(p) for p in esc_inputs] == pytest.approx([0.6] * 4)  # ArduCopter's PWM now
+        assert flight.n_steps == 121 and ap.handed_over_t == pytest.approx(120 * COPTER_DT)
+    finally:
+        link.close()
+        sock.close()
+
+
+class _SentTimes:
+    """Stands in for the MAVLink bridge (no SITL here): the times of the estimates sent."""
+
+    def __init__(self) -> None:
+        self.t: list[float] = []
+
+    def send(self, est) -> None:
+        self.t.append(est.t)
+
+
+@pytest.mark.parametrize("name, hz", [("ardupilot_plane_denied", 200), ("ardupilot_copter_denied", 1200)])
+def test_gps_input_goes_out_once_per_epoch(tmp_path, name, hz):
+    """One GPS_INPUT per 10 Hz epoch on JSBSim's clock, a running sum of steps that lags
+    k * period by a little more every step: epochs used to go out twice late in a flight."""
+    fake = tmp_path / "sitl"  # what _find looks for; nothing is started
+    fake.mkdir()
+    for f in ("arduplane", "arducopter", "plane-jsbsim.parm", "copter.parm"):
+        (fake / f).write_text("")
+        (fake / f).chmod(0o755)
+    s = load_scenario(name, [f"autopilot.sitl_dir='{fake}'"])
+    kind = "multirotor" if "copter" in name else "fixed_wing"
+    square = np.array([[0.0, 0.0, -60.0], [100.0, 0.0, -60.0], [100.0, 100.0, -60.0], [0.0, 100.0, -60.0]])
+    loop = ArduPilotLoop(s, tmp_path, LocalFrame(*AUTZEN, 130.0), square, True, kind, {"WP_LOITER_RAD": 100.0})
+    loop.bridge = sent = _SentTimes()
+    est = NavEstimate(0.0, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3), np.eye(15), EstimatorStatus.HEALTHY)
+    t, dt, k_gps = 0.0, 1.0 / hz, 0
+    for _ in range(300 * hz):
+        t += dt  # as JSBSim's sim time grows
+        if t >= k_gps * 0.1 - 1e-6:  # the receiver's 10 Hz fixes, stamped k * period
+            loop.gps(GpsFix(k_gps * 0.1, np.zeros(3), np.zeros(3), np.eye(3), np.eye(3)))
+            k_gps += 1
+        loop.after_step(t, lambda at: dataclasses.replace(est, t=at))
+    assert loop.sent == {"gps": 599, "estimate": 2401}  # epochs 1..599 before the denial at 60 s, 600..3000 in it
+    np.testing.assert_allclose(np.diff(sent.t), 0.1, atol=dt)
+
+
+# --------------------------------------------------------------------------- real ArduPlane / ArduCopter SITL
+def _sitl_build(binary: str = "arduplane", defaults: str = "plane-jsbsim.parm") -> sitl.SitlInstall:
+    install = sitl.find_sitl(binary, defaults)
     if install is None:
-        pytest.skip(f"ArduPilot SITL not found: set {sitl.SITL_DIR_ENV} to a folder with arduplane and plane-jsbsim.parm "
+        pytest.skip(f"ArduPilot SITL not found: set {sitl.SITL_DIR_ENV} to a folder with {binary} and {defaults} "
                     f"(looked in {', '.join(map(str, sitl.sitl_search_dirs()))})")
     return install
+
+
+def _arduplane() -> sitl.SitlInstall:
+    return _sitl_build("arduplane", "plane-jsbsim.parm")
 
 
 def _sitl_processes_in(folder: Path) -> list[int]:
@@ -205,3 +359,33 @@ def test_ctrl_c_stops_sitl_with_the_run(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "interrupted" and "Ctrl-C" in m["reason"], m["reason"]
     assert not _sitl_processes_in(out), "SITL outlived the run"
+
+
+@pytest.mark.timeout(600)
+def test_arducopter_takes_off_and_flies_the_square_on_our_estimate(tmp_path):
+    _sitl_build("arducopter", "copter.parm")
+    s = load_scenario("ardupilot_copter_denied", ["duration_s=100", 'fix_source.kind="oracle"', "record.camera_every_n=0"])
+    r = run(s, tmp_path)
+    a = r.autopilot
+    climb = r.truth[0, 2] - r.truth[:, 2]
+    print("ArduCopter in the loop:", {k: a[k] for k in ("handed_over_at_s", "events", "gps_input", "mission", "ekf_rmse_h_m",
+                                                        "ekf_rmse_h_denied_m", "ekf_max_h_denied_m", "ekf_samples_denied")},
+          "climb max", round(float(climb.max()), 1), "m, wall", round(r.wall_s, 1), "s")
+    assert r.status == "completed", (r.reason, a["statustexts"][-10:])
+    assert a["vehicle"] == "ArduCopter" and a["firmware"].startswith("4.")
+    assert [e["what"] for e in a["events"]] == ["ekf_ready", "armed, motors handed over", "auto: mission started"]
+    assert a["handed_over_at_s"] < 45.0 and a["gps_input"]["estimate"] >= 10 * 35  # 10 Hz in the denial
+    # took off from the ground to the route's 60 m AGL (the F450 started on its gear) and flew on along the square
+    assert climb.max() > 55.0 and abs(climb[-1] - 60.0) < 10.0, climb.max()
+    seqs = set(range(2, a["mission"]["items"] - 1))  # the route's waypoints (1 is the take-off, the last the loiter)
+    reached = set(_reached(tmp_path))
+    assert 1 in reached and len(reached & seqs) >= 2, reached  # the take-off, then waypoints of the route
+    moved = np.linalg.norm(r.truth[-1, :2] - r.truth[0, :2])
+    assert moved > 80.0, moved
+    assert a["ekf_samples_denied"] > 200 and a["ekf_rmse_h_denied_m"] < 3.0, a["ekf_rmse_h_denied_m"]
+    assert not _sitl_processes_in(tmp_path)  # SITL stopped with the run
+
+
+def _reached(out: Path) -> list[int]:
+    """The MISSION_ITEM_REACHED seqs recorded in `out`/flight.mcap."""
+    return [int(rec.fields["seq"]) for rec in read_flight(out / "flight.mcap").autopilot if rec.type == "MISSION_ITEM_REACHED"]
