@@ -43,7 +43,7 @@ import math
 import tempfile
 import threading
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +69,7 @@ GPS_INPUT_COMPID = sitl.GPS_INPUT_COMPID
 RATES_HZ: dict[str, float] = {"GLOBAL_POSITION_INT": 10.0, "LOCAL_POSITION_NED": 10.0, "EKF_STATUS_REPORT": 2.0,
                               "GPS_RAW_INT": 5.0, "ATTITUDE": 10.0, "MISSION_CURRENT": 1.0, "SYS_STATUS": 1.0,
                               "SYSTEM_TIME": 1.0, "SERVO_OUTPUT_RAW": 2.0}
-RECORDED = frozenset(RATES_HZ) | {"STATUSTEXT", "MISSION_ITEM_REACHED", "HEARTBEAT"}
+RECORDED = frozenset(RATES_HZ) | {"STATUSTEXT", "MISSION_ITEM_REACHED", "HEARTBEAT", "GPS_GLOBAL_ORIGIN"}
 
 
 @dataclass(frozen=True)
@@ -131,6 +131,16 @@ def copter_params(speed_mps: float, max_tilt_deg: float, gps_sigma_h_m: float) -
         "WPNAV_SPEED": round(100.0 * speed_mps), "ANGLE_MAX": round(100.0 * max_tilt_deg),
         "FENCE_ENABLE": 0, "LOG_DISARMED": 0,
     }
+
+
+def external_nav_params() -> dict[str, float]:
+    """EKF3's second source set for `fix_path = "external_nav"`: horizontal position and velocity
+    from ExternalNav (our ODOMETRY), height from the baro, yaw from the compass, as ArduPilot's
+    GPS/non-GPS transitions are set up; VISO_TYPE 1 takes ODOMETRY from MAVLink with the latency
+    it has (VISO_DELAY_MS 10, as GPS1_DELAY_MS), and EK3_SRC_OPTIONS 0 fuses only the active
+    set's velocities. The run switches to set 2 when GPS is denied and back when it returns."""
+    return {"VISO_TYPE": 1, "VISO_DELAY_MS": 10, "EK3_SRC2_POSXY": 6, "EK3_SRC2_VELXY": 6, "EK3_SRC2_POSZ": 1,
+            "EK3_SRC2_VELZ": 6, "EK3_SRC2_YAW": 1, "EK3_SRC_OPTIONS": 0}
 
 
 def mission_items(path_ned: np.ndarray, closed: bool, frame: LocalFrame, laps: int, loiter_radius_m: float,
@@ -215,7 +225,8 @@ class ArduPilotLoop:
         self.frame = frame
         self.undulation_m = float(geoid_undulation_m(frame.lat0_deg, frame.lon0_deg))
         self.ap_frame = FlatEarthFrame(frame.lat0_deg, frame.lon0_deg, frame.h0_m - self.undulation_m)  # home, MSL
-        self.params = dict(params) | dict(a.params)
+        self.external_nav = a.fix_path == "external_nav"
+        self.params = dict(params) | (external_nav_params() if self.external_nav else {}) | dict(a.params)
         self.waypoints = waypoints_along(route_path, route_closed, corner_deg=CORNER_DEG if self.copter else None)
         self.items = mission_items(self.waypoints, route_closed, self.ap_frame, a.laps,
                                    0.0 if self.copter else self.params["WP_LOITER_RAD"], takeoff=self.copter)
@@ -229,9 +240,12 @@ class ArduPilotLoop:
         self.flight: ArduPilotFlight | None = None
         self.session: sitl.SitlSession | None = None
         self.bridge: MavlinkBridge | None = None
+        self.odometry: MavlinkBridge | None = None   # external_nav: ODOMETRY on SERIAL2
+        self.ekf_origin_ned: np.ndarray | None = None  # ArduPilot's EKF origin in our frame (GPS_GLOBAL_ORIGIN)
+        self._source_set = 1                          # EKF3 source set wanted (the pilot switches it)
         self._k = 1                          # next GPS_INPUT epoch, k * gps_period
         self._last_gps: GpsFix | None = None
-        self.sent = {"gps": 0, "estimate": 0}
+        self.sent = {"gps": 0, "estimate": 0, "odometry": 0}
         self.events: list[tuple[float, str]] = []   # (t, what) of the pilot's steps
         self.positions: list[tuple[float, float, float, float]] = []  # GLOBAL_POSITION_INT: t, n, e, d (our frame)
         self.ekf_flags: list[tuple[float, int]] = []  # EKF_STATUS_REPORT flags, each change once
@@ -288,6 +302,10 @@ class ArduPilotLoop:
             self.ap_frame, f"tcp:127.0.0.1:{s.serial1_port}", 1.0 / self.gps_period, autopilot="ardupilot",
             source_system=s.sysid, source_component=GPS_INPUT_COMPID, geoid_undulation_m=0.0, send_yaw=False,
             gps_time_at_t0_s=gps_seconds(self.scenario.record.start_utc)))
+        if self.external_nav:
+            self.odometry = stack.enter_context(MavlinkBridge(
+                self.ap_frame, f"tcp:127.0.0.1:{s.serial_port(2)}", 1.0 / self.gps_period, messages=("ODOMETRY",),
+                autopilot="ardupilot", source_system=s.sysid, source_component=GPS_INPUT_COMPID))
         ap.release()
         self._pilot = threading.Thread(target=self._fly, name="ardupilot-pilot", daemon=True)
         self._pilot.start()
@@ -315,11 +333,25 @@ class ArduPilotLoop:
                 self._start_copter()
             else:
                 self._start_plane()
-            s.wait("the run", math.inf, lambda m: False)
+            s.wait("the run", math.inf, lambda m: self._switch_sources())
         except _Stopped:
             pass
         except BaseException as exc:  # handed to the runner's thread by after_step
             self.error = exc
+
+    def _switch_sources(self) -> bool:
+        """external_nav: put EKF3 on the source set the denial wants (MAV_CMD_SET_EKF_SOURCE_SET,
+        checked); never done (the pilot pumps until the run ends)."""
+        wanted = self._source_set
+        if self.external_nav and wanted != getattr(self, "_active_set", 1):
+            s = self.session
+            if self.ekf_origin_ned is None:  # sent once when the origin was set; ask again
+                s.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, what="request GPS_GLOBAL_ORIGIN")
+            if s.command(M.MAV_CMD_SET_EKF_SOURCE_SET, wanted, what="SET_EKF_SOURCE_SET") != M.MAV_RESULT_ACCEPTED:
+                s.fail(f"MAV_CMD_SET_EKF_SOURCE_SET {wanted} refused")
+            self._active_set = wanted
+            self._step_done(f"EKF3 source set {wanted} ({'ExternalNav' if wanted == 2 else 'GPS'})")
+        return False
 
     def _step_done(self, what: str) -> None:
         self.events.append((self.session.boot_s - self.hold_s, what))
@@ -378,6 +410,8 @@ class ArduPilotLoop:
             self.ekf_flags.append((t, int(msg.flags)))
         elif name == "MISSION_ITEM_REACHED":
             self.reached.append((t, int(msg.seq)))
+        elif name == "GPS_GLOBAL_ORIGIN":
+            self.ekf_origin_ned = self.ap_frame.geodetic_to_ned(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif name == "MISSION_CURRENT" and (not self.current or self.current[-1][1] != msg.seq):
             self.current.append((t, int(msg.seq)))
 
@@ -387,8 +421,10 @@ class ArduPilotLoop:
         self._last_gps = fix
 
     def after_step(self, t: float, estimate) -> None:
-        """Send the GPS_INPUT due at `t` (the receiver's fix, or in denial `estimate(t)`), and
-        raise the pilot thread's error, if it failed."""
+        """Send what is due at `t`: GPS_INPUT (the receiver's fix; in denial `estimate(t)`), and
+        with external_nav ODOMETRY from `estimate(t)` at every epoch (ArduPilot will not arm
+        while its visual odometry is silent) and no GPS_INPUT in denial, where the pilot puts
+        EKF3 on its ExternalNav source set. Raises the pilot thread's error, if it failed."""
         if self.error is not None:
             error, self.error = self.error, None
             raise error if isinstance(error, SimError) else SimError(f"ArduPilot pilot: {type(error).__name__}: {error}")
@@ -399,15 +435,19 @@ class ArduPilotLoop:
         # steps, runs a little behind k * period: one in periods made many epochs go out twice)
         self._k = math.floor((t + TIME_TOL_S) / self.gps_period) + 1
         denied = any(t0 <= tick < t1 for t0, t1 in self.denial)
+        self._source_set = 2 if denied else 1
+        est = estimate(t) if denied or self.external_nav else None
+        if self.external_nav and est is not None and self.ekf_origin_ned is not None:
+            # ExternalNav positions are NED from ArduPilot's EKF origin
+            self.odometry.send(replace(est, position_ned=est.position_ned - self.ekf_origin_ned))
+            self.sent["odometry"] += 1
         if not denied:
             fix = self._last_gps
             if fix is None or fix.t < tick - TIME_TOL_S:
                 return
             self.bridge.send(self._fix_estimate(fix))
             self.sent["gps"] += 1
-            return
-        est = estimate(t)
-        if est is not None:
+        elif est is not None and not self.external_nav:
             self.bridge.send(est)
             self.sent["estimate"] += 1
 
@@ -448,7 +488,7 @@ class ArduPilotLoop:
             "gps_input": dict(self.sent), "params": self.params,
             "mission": self._mission_figures(t_end),
             "ekf_flag_changes": [{"t": round(ft, 2), "flags": hex(flags)} for ft, flags in self.ekf_flags],
-            "statustexts": s.statustexts[-40:] if s else [],
+            "statustexts": s.statustexts if s else [],
         }
         out |= self._ekf_errors(t, truth)
         return out

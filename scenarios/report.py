@@ -394,7 +394,8 @@ def autopilot_markdown(a: dict | None) -> list[str]:
     return [
         "## ArduPilot in the loop", "",
         f"- {a.get('vehicle', 'ArduPilot')} {a['firmware']} (SITL commit {a['sitl_commit'] or 'unknown'}); fixes reach it as "
-        f"{a['fix_path']} ({a['gps_input']['gps']} from the GPS receiver, {a['gps_input']['estimate']} from the estimate in denial)",
+        f"{a['fix_path']} (GPS_INPUT: {a['gps_input']['gps']} from the GPS receiver, {a['gps_input']['estimate']} from the "
+        f"estimate in denial; ODOMETRY: {a['gps_input'].get('odometry', 0)} from the estimate)",
         f"- flying the aircraft from {_fmt(a['handed_over_at_s'], 1)} s ({a.get('hand_over', 'in AUTO')}); mission of {m['items']} items "
         f"({'a take-off, ' if m.get('takeoff') else ''}{m['laps']} lap{'' if m['laps'] == 1 else 's'} of {m['waypoints_per_lap']} "
         "waypoints, then a loiter): "

@@ -585,14 +585,15 @@ class AutopilotSection(Section):
     process, our JSBSim its physics through ArduPilot's JSON interface, the route uploaded as its
     mission (a copter's take-off first, `laps` times round, then a loiter over its centre) and
     flown in AUTO; our GPS receiver, then during denial our estimate, reach it as GPS_INPUT
-    (`fix_path`). `sitl_dir`: the folder with the SITL build (else $ORTHONAV_SITL_DIR, else
+    (`fix_path` "gps_input"), or with "external_nav" (a multirotor) in denial as ODOMETRY to EKF3's
+    ExternalNav source set, switched to when GPS is denied. `sitl_dir`: the folder with the SITL build (else $ORTHONAV_SITL_DIR, else
     shared/sitl beside the project). `params`: ArduPilot parameters set on top of those orthonav
     applies. `speedup`: ArduPilot's own cap on its pace (the pair runs in lockstep, as fast as
     both can); `ready_timeout_s`: simulated seconds for its EKF to use GPS."""
 
     kind: Literal["builtin", "ardupilot"] = "builtin"
     sitl_dir: str | None = None
-    fix_path: Literal["gps_input"] = "gps_input"
+    fix_path: Literal["gps_input", "external_nav"] = "gps_input"
     laps: Annotated[int, Field(ge=1)] = 2
     speedup: Pos = 20.0
     ready_timeout_s: Pos = 120.0
@@ -661,6 +662,9 @@ class Scenario(Section):
             if spec.kind == "multirotor" and spec.name not in MOTOR_INPUTS:
                 raise ValueError(f"autopilot.kind: 'ardupilot' flies a multirotor (ArduCopter) motor by motor; our JSBSim model of "
                                  f"{spec.name} takes no per-motor inputs (multirotors ArduCopter can fly: {sorted(MOTOR_INPUTS)})")
+            if self.autopilot.fix_path == "external_nav" and spec.kind != "multirotor":
+                raise ValueError("autopilot.fix_path: 'external_nav' (ODOMETRY to EKF3's ExternalNav) is for a multirotor; "
+                                 "ArduPilot does not support non-GPS navigation for a conventional plane: use 'gps_input'")
             if self.sensors.gps.rate_hz < 10.0:
                 raise ValueError(f"sensors.gps.rate_hz: ArduPilot in the loop gets GPS_INPUT at the receiver's rate, which must be "
                                  f"10 Hz or more (at 5 Hz ArduPlane 4.7 in lockstep calls the GPS unhealthy and will not arm); "

@@ -262,35 +262,61 @@ class _SentTimes:
 
     def __init__(self) -> None:
         self.t: list[float] = []
+        self.position: list[np.ndarray] = []
 
     def send(self, est) -> None:
         self.t.append(est.t)
+        self.position.append(est.position_ned)
 
 
-@pytest.mark.parametrize("name, hz", [("ardupilot_plane_denied", 200), ("ardupilot_copter_denied", 1200)])
-def test_gps_input_goes_out_once_per_epoch(tmp_path, name, hz):
-    """One GPS_INPUT per 10 Hz epoch on JSBSim's clock, a running sum of steps that lags
-    k * period by a little more every step: epochs used to go out twice late in a flight."""
+def _fly_epochs(tmp_path, name: str, hz: int, overrides: tuple[str, ...] = (), origin=None):
+    """300 s of the loop's per-step sending on JSBSim's clock at `hz`, bridges standing in."""
     fake = tmp_path / "sitl"  # what _find looks for; nothing is started
     fake.mkdir()
     for f in ("arduplane", "arducopter", "plane-jsbsim.parm", "copter.parm"):
         (fake / f).write_text("")
         (fake / f).chmod(0o755)
-    s = load_scenario(name, [f"autopilot.sitl_dir='{fake}'"])
+    s = load_scenario(name, [f"autopilot.sitl_dir='{fake}'", *overrides])
     kind = "multirotor" if "copter" in name else "fixed_wing"
     square = np.array([[0.0, 0.0, -60.0], [100.0, 0.0, -60.0], [100.0, 100.0, -60.0], [0.0, 100.0, -60.0]])
     loop = ArduPilotLoop(s, tmp_path, LocalFrame(*AUTZEN, 130.0), square, True, kind, {"WP_LOITER_RAD": 100.0})
-    loop.bridge = sent = _SentTimes()
+    loop.bridge, loop.odometry, loop.ekf_origin_ned = _SentTimes(), _SentTimes(), origin
     est = NavEstimate(0.0, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3), np.eye(15), EstimatorStatus.HEALTHY)
     t, dt, k_gps = 0.0, 1.0 / hz, 0
+    wanted = []
     for _ in range(300 * hz):
         t += dt  # as JSBSim's sim time grows
         if t >= k_gps * 0.1 - 1e-6:  # the receiver's 10 Hz fixes, stamped k * period
             loop.gps(GpsFix(k_gps * 0.1, np.zeros(3), np.zeros(3), np.eye(3), np.eye(3)))
             k_gps += 1
         loop.after_step(t, lambda at: dataclasses.replace(est, t=at))
-    assert loop.sent == {"gps": 599, "estimate": 2401}  # epochs 1..599 before the denial at 60 s, 600..3000 in it
-    np.testing.assert_allclose(np.diff(sent.t), 0.1, atol=dt)
+        if not wanted or wanted[-1][1] != loop._source_set:
+            wanted.append((round(t, 3), loop._source_set))
+    return loop, wanted
+
+
+@pytest.mark.parametrize("name, hz", [("ardupilot_plane_denied", 200), ("ardupilot_copter_denied", 1200)])
+def test_gps_input_goes_out_once_per_epoch(tmp_path, name, hz):
+    """One GPS_INPUT per 10 Hz epoch on JSBSim's clock, a running sum of steps that lags
+    k * period by a little more every step: epochs used to go out twice late in a flight."""
+    loop, _ = _fly_epochs(tmp_path, name, hz)
+    assert loop.sent == {"gps": 599, "estimate": 2401, "odometry": 0}  # epochs 1..599 before the denial at 60 s, 600..3000 in it
+    np.testing.assert_allclose(np.diff(loop.bridge.t), 0.1, atol=1.0 / hz)
+
+
+def test_external_nav_streams_odometry_and_switches_the_source_set_in_the_denial(tmp_path):
+    """fix_path = "external_nav": ODOMETRY at every epoch (ArduCopter will not arm while its
+    visual odometry is silent), NED from ArduPilot's EKF origin; GPS_INPUT only while GPS is
+    there; EKF3's source set 2 (ExternalNav) wanted from the denial on; the parameters for it."""
+    loop, wanted = _fly_epochs(tmp_path, "ardupilot_copter_denied", 1200, ('autopilot.fix_path="external_nav"',),
+                               origin=np.array([5.0, -3.0, 1.0]))
+    assert loop.sent == {"gps": 599, "estimate": 0, "odometry": 3000}
+    assert wanted == [(0.001, 1), (60.0, 2)]
+    np.testing.assert_allclose(np.diff(loop.odometry.t), 0.1, atol=1.0 / 1200)
+    np.testing.assert_array_equal(loop.odometry.position[0], [-5.0, 3.0, -1.0])  # our estimate at 0, from the EKF origin
+    assert loop.params["VISO_TYPE"] == 1 and loop.params["EK3_SRC2_POSXY"] == 6 and loop.params["EK3_SRC2_POSZ"] == 1
+    with pytest.raises(OrthonavError, match="not support non-GPS navigation for a conventional plane"):
+        load_scenario("ardupilot_plane_denied", ['autopilot.fix_path="external_nav"'])
 
 
 # --------------------------------------------------------------------------- real ArduPlane / ArduCopter SITL
