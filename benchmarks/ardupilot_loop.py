@@ -74,8 +74,8 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(case(scenario, name, common + extra, Path(tmp) / str(i)))
             r = rows[-1]
             ekf = r.get("autopilot", {}).get("ekf_rmse_h_denied_m")
-            print(f"{scenario} {name}: {r['status']}, RMSE_h {r['rmse_h_m']:.2f} m (ArduPilot's EKF "
-                  f"{ekf if ekf is None else round(ekf, 2)} m), {r['realtime_factor']:.2f}x real time")
+            print(f"{scenario} {name}: {r['status']} {r['reason']}, RMSE_h {r['rmse_h_m']} m (ArduPilot's EKF {ekf} m), "
+                  f"{r['realtime_factor']:.2f}x real time")
     commits = {i.commit for i in installs.values()}
     settings = {"scenarios": list(BUILDS), "duration_s": args.duration_s, "seed": args.seed}
     cmd = ["python -m benchmarks.ardupilot_loop"]

@@ -341,7 +341,7 @@ class FlightPath:
             candidates = [(hint + k) % n_seg for k in range(-window, window + 1)]
         else:
             candidates = range(max(0, hint - window), min(n_seg, hint + window + 1))
-        best_d2, best_i, best_s = math.inf, 0, 0.0
+        best_d2, best_i, best_s, best_u = math.inf, 0, 0.0, 0.0
         rows = self._rows
         for i in candidates:
             an, ae, _, dn, de, _, length, s0 = rows[i]
@@ -349,8 +349,10 @@ class FlightPath:
             u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
             rn, re = north - an - u * dn, east - ae - u * de
             d2 = rn * rn + re * re
-            if d2 < best_d2:
-                best_d2, best_i, best_s = d2, i, s0 + u * length
+            # past a corner, outside it, the corner is the nearest point of both legs: take the
+            # leg that starts there (the one ending there would lead straight on, off the path)
+            if d2 < best_d2 or (d2 == best_d2 and best_u == 1.0 and u == 0.0):
+                best_d2, best_i, best_s, best_u = d2, i, s0 + u * length, u
         return best_i, best_s, math.sqrt(best_d2)
 
     def point_at(self, s: float, hint: int = 0) -> tuple[float, float, float, float, float, int]:
