@@ -150,3 +150,14 @@ def test_open_path_clamps_and_the_window_follows_order():
     seg, s, _ = back.locate(250.0, 6.0, hint=0, window=0)  # nearer the return leg, but we are outbound
     assert seg == 0 and s == pytest.approx(250.0)
     assert back.locate(250.0, 6.0)[0] == 2  # a global search takes the nearest
+
+
+def test_locate_past_a_corner_takes_the_leg_that_starts_there():
+    """Beyond a square's corner, outside it, the corner is the nearest point of both legs: the
+    follower must be handed the next leg (the one ending there leads straight on, off the path)."""
+    sq = FlightPath([[0, 0, -60], [100, 0, -60], [100, 100, -60], [0, 100, -60]], closed=True)
+    seg, s, dist = sq.locate(110.0, -5.0, hint=0)  # 10 m past the north-east corner, outside the square
+    assert seg == 1 and s == pytest.approx(100.0) and dist == pytest.approx(math.hypot(10.0, 5.0))
+    _, _, _, tn, te, _ = sq.point_at(s, seg)
+    assert (tn, te) == pytest.approx((0.0, 1.0))  # heading east along the second leg, not on north
+    assert sq.locate(90.0, -5.0, hint=0)[0] == 0  # before the corner: still the first leg
