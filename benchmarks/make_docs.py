@@ -486,66 +486,90 @@ def autopilot_page(results: Results) -> str:
 
 # -- ArduPilot in the loop -------------------------------------------------------------------------
 def in_loop_figures(results: Results) -> dict:
-    """ardupilot_loop.json: the scenario flown by ArduPilot and by the built-in autopilot."""
+    """ardupilot_loop.json: each scenario flown by ArduPilot (and the copter also through
+    ExternalNav) and by the built-in autopilot; `ok` per scenario against the targets."""
     rec = results.load("ardupilot_loop.json")
-    cases = {c["case"]: c for c in rec.items("cases")}
-    for name in ("ardupilot", "builtin"):
-        if name not in cases:
-            raise rec.fail("cases", f"no {name!r} case")
-    ap = cases["ardupilot"].sub("autopilot")
-    scenario = rec.sub("settings")["scenario"]
-    limit = TARGETS["ardupilot_ekf_rmse_max_m"][scenario]
-    ekf, rtf = ap.num("ekf_rmse_h_denied_m", optional=True), cases["ardupilot"].num("realtime_factor")
-    mission = ap.sub("mission")
-    ok = (ekf is not None and ekf <= limit and bool(mission["denied_completed"]) and rtf >= TARGETS["ardupilot_rtf_min"]
-          and cases["ardupilot"]["status"] == "completed")
-    return {"rec": rec, "cases": cases, "ap": ap, "mission": mission, "scenario": scenario, "limit": limit, "ekf": ekf,
-            "rtf": rtf, "ok": ok}
+    by: dict[str, dict[str, Rec]] = {}
+    for c in rec.items("cases"):
+        by.setdefault(c["scenario"], {})[c["case"]] = c
+    ok = {}
+    for scenario, cases in by.items():
+        for name in ("ardupilot", "builtin"):
+            if name not in cases:
+                raise rec.fail("cases", f"{scenario}: no {name!r} case")
+        c = cases["ardupilot"]
+        ap = c.sub("autopilot")
+        ekf = ap.num("ekf_rmse_h_denied_m", optional=True)
+        ok[scenario] = (c["status"] == "completed" and bool(ap.sub("mission")["denied_completed"]) and ekf is not None
+                        and ekf <= TARGETS["ardupilot_ekf_rmse_max_m"][scenario]
+                        and c.num("realtime_factor") >= TARGETS["ardupilot_rtf_min"])
+    return {"rec": rec, "by": by, "ok": ok}
+
+
+def _in_loop_case(c: Rec) -> str:
+    a = c.get("autopilot")
+    ours = f"ours {num(c.num('rmse_h_m'))} m, {c.num('realtime_factor'):.2f}×"
+    if a is None:
+        return ours
+    done = "completed GPS-denied" if a["mission"]["denied_completed"] else "not completed GPS-denied"
+    return f"{done}, EKF RMSE_h {num(a['ekf_rmse_h_denied_m'])} m (max {num(a['ekf_max_h_denied_m'])}), {ours}"
 
 
 def in_loop_headline(f: dict) -> tuple[str, str, str, str]:
-    m, ap, b = f["mission"], f["ap"], f["cases"]["builtin"]
-    value = (f"{f['scenario']}: mission {'completed GPS-denied' if m['denied_completed'] else 'not completed GPS-denied'}, "
-             f"ArduPilot's EKF RMSE_h {num(f['ekf'])} m (max {num(ap.num('ekf_max_h_denied_m', optional=True))}), "
-             f"our estimate {num(f['cases']['ardupilot'].num('rmse_h_m'))} m, {f['rtf']:.2f}× real time; built-in autopilot "
-             f"{num(b.num('rmse_h_m'))} m, {b.num('realtime_factor'):.2f}×")
-    target = f"completed, EKF ≤ {f['limit']:g} m, ≥ {TARGETS['ardupilot_rtf_min']:g}×"
-    return "ArduPilot SITL in the loop (GPS denied)", value, target, status(f["ok"])
+    parts = []
+    for scenario, cases in f["by"].items():
+        parts.append(f"{scenario}: " + "; ".join(f"{name} {_in_loop_case(c)}" for name, c in cases.items()))
+    limits = ", ".join(f"{sc.removeprefix('ardupilot_').removesuffix('_denied')} ≤ {v:g} m"
+                       for sc, v in TARGETS["ardupilot_ekf_rmse_max_m"].items() if sc in f["by"])
+    target = f"mission completed GPS-denied, ArduPilot's EKF RMSE_h {limits}, ≥ {TARGETS['ardupilot_rtf_min']:g}× real time"
+    return "ArduPilot SITL flying our JSBSim, GPS denied", " — ".join(parts), target, status(all(f["ok"].values()))
 
 
 def in_loop_section(results: Results) -> list[str]:
     f = in_loop_figures(results)
-    rec, cases, ap, m = f["rec"], f["cases"], f["ap"], f["mission"]
+    rec = f["rec"]
     st = rec.sub("settings")
-    out = ["## ArduPlane in the loop", "",
-           f"The shipped `{f['scenario']}` ({st.num('duration_s'):.0f} s, seed {st['seed']}) flown twice: by the real ArduPlane "
-           f"(SITL {code(ap['firmware'])}, commit {code((ap.get('sitl_commit') or DASH)[:8])}; our JSBSim its physics in lockstep, "
-           "the racetrack its AUTO mission, our GPS receiver and then, GPS denied, our LiteSAM-aided estimate its only GPS as "
-           "`GPS_INPUT`) and by orthonav's built-in autopilot on the same seed. How it works and the parameters: "
-           "[ArduPilot in the loop](../autopilots.md#ardupilot-in-the-loop). ArduPilot's error is its own EKF's "
-           "(`GLOBAL_POSITION_INT`) against the JSBSim truth at each message's boot time.", ""]
+    out = ["## ArduPilot in the loop", "",
+           f"The shipped ArduPilot scenarios ({st.num('duration_s'):.0f} s, seed {st['seed']}), each flown by the real ArduPilot "
+           "(SITL; our JSBSim its physics in lockstep, the route its AUTO mission, our GPS receiver and then, GPS denied, our "
+           "LiteSAM-aided estimate its navigation input) and by orthonav's built-in autopilot on the same seed; the copter also "
+           "with the estimate reaching EKF3 as ExternalNav (`ODOMETRY`, `fix_path = \"external_nav\"`) instead of `GPS_INPUT`. "
+           "How it works and the parameters: [ArduPilot in the loop](../autopilots.md#ardupilot-in-the-loop). ArduPilot's "
+           "error is its own EKF's (`GLOBAL_POSITION_INT`) against the JSBSim truth at each message's boot time, over the "
+           "denial.", ""]
     rows = []
-    for name, c in cases.items():
-        a = c.get("autopilot")
-        rows.append([name, c["status"], num(c.num("rmse_h_m")), num(c.num("max_err_h_m")), num(c.num("dead_reckoning_rmse_h_m")),
-                     f"{c['fixes_accepted']}/{c['frames']}", DASH if a is None else num(a["ekf_rmse_h_denied_m"]),
-                     DASH if a is None else num(a["ekf_max_h_denied_m"]), f"{c.num('realtime_factor'):.2f}×"])
-    out += table(["autopilot", "status", "our RMSE_h (m)", "our max (m)", "dead reckoning (m)", "fixes accepted",
-                  "ArduPilot EKF RMSE_h (m)", "ArduPilot EKF max (m)", "× real time"], rows)
-    gi = ap.sub("gps_input")
-    out += [f"ArduPilot took the aircraft at {num(ap.num('handed_over_at_s'), 1)} s (its boot hold {num(ap.num('hold_s'), 1)} s "
-            f"before our t = 0); its mission ({m['items']} items: {m['laps']} laps of {m['waypoints_per_lap']} waypoints, then a "
-            f"loiter) {'was completed at ' + num(m.num('completed_at_s'), 1) + ' s' if m['completed'] else 'was not completed'}"
-            f"{', GPS-denied' if m['denied_completed'] else ''}; {m['reached']} waypoints reached. `GPS_INPUT` sent: "
-            f"{gi['gps']} from the GPS receiver, {gi['estimate']} from our estimate in the denial. Target: "
-            f"{in_loop_headline(f)[2]}: {status(f['ok'])}.", "",
-            "What the pilot did and the EKF flag changes (run time, s):", "",
-            *[f"- {e['t']:g} s: {e['what']}" for e in ap.items("events")],
-            *[f"- {e['t']:g} s: EKF_STATUS_REPORT flags {e['flags']}" for e in ap.items("ekf_flag_changes")], "",
-            "ArduPilot's STATUSTEXTs naming GPS, EKF3, arming, the mission or a failsafe (boot clock):", "",
-            "```", *[str(t) for t in ap["statustexts"]], "```", "",
-            "Parameters orthonav set on top of ArduPilot's JSBSim-plane defaults:", ""]
-    out += table(["parameter", "value"], [[code(k), f"{v:g}"] for k, v in ap["params"].items()])
+    for scenario, cases in f["by"].items():
+        for name, c in cases.items():
+            a = c.get("autopilot")
+            m = a["mission"] if a else None
+            rows.append([scenario, name, c["status"], DASH if m is None else ("yes" if m["denied_completed"] else "no"),
+                         num(c.num("rmse_h_m")), num(c.num("max_err_h_m")), num(c.num("dead_reckoning_rmse_h_m")),
+                         f"{c['fixes_accepted']}/{c['frames']}", DASH if a is None else num(a["ekf_rmse_h_denied_m"]),
+                         DASH if a is None else num(a["ekf_max_h_denied_m"]), f"{c.num('realtime_factor'):.2f}×"])
+    out += table(["scenario", "autopilot", "status", "mission completed GPS-denied", "our RMSE_h (m)", "our max (m)",
+                  "dead reckoning (m)", "fixes accepted", "ArduPilot EKF RMSE_h (m)", "ArduPilot EKF max (m)", "× real time"], rows)
+    out += [f"Targets: {in_loop_headline(f)[2]}: " + ", ".join(f"{sc} {status(v)}" for sc, v in f["ok"].items()) + ".", ""]
+    for scenario, cases in f["by"].items():
+        for name, c in cases.items():
+            if c.get("autopilot") is None:
+                continue
+            ap = c.sub("autopilot")
+            m, gi = ap.sub("mission"), ap["gps_input"]
+            out += [f"### {scenario}, {name}", "",
+                    f"{ap['vehicle']} {code(ap['firmware'])} (commit {code((ap.get('sitl_commit') or DASH)[:8])}) took the "
+                    f"aircraft at {num(ap.num('handed_over_at_s'), 1)} s ({ap['hand_over']}; its boot hold "
+                    f"{num(ap.num('hold_s'), 1)} s before our t = 0). Its mission ({m['items']} items) "
+                    + (f"was completed at {num(m.num('completed_at_s'), 1)} s" if m["completed"] else "was not completed")
+                    + (", GPS-denied" if m["denied_completed"] else "") + f"; {m['reached']} items reached. Sent: "
+                    f"{gi['gps']} `GPS_INPUT` from the GPS receiver, {gi['estimate']} from our estimate in the denial, "
+                    f"{gi.get('odometry', 0)} `ODOMETRY`.", "",
+                    "The pilot's steps and the EKF flag changes (run time):", "",
+                    *[f"- {e['t']:g} s: {e['what']}" for e in sorted(ap.items("events"), key=lambda e: e["t"])],
+                    *[f"- {e['t']:g} s: EKF_STATUS_REPORT flags {e['flags']}" for e in ap.items("ekf_flag_changes")], "",
+                    "STATUSTEXTs naming GPS, EKF3, arming, visual odometry, take-off or a failsafe (boot clock):", "",
+                    "```", *[str(t) for t in ap["statustexts"]], "```", "",
+                    "Parameters orthonav set on top of ArduPilot's defaults for the model:", "",
+                    " ".join(f"{code(k)} {v:g};" for k, v in ap["params"].items()).rstrip(";"), ""]
     args = [] if st.num("duration_s") == 300 else ["--duration-s", f"{st.num('duration_s'):g}"]
     out += ["### Run", "", *file_block(results, rec, "ORTHONAV_SITL_DIR=/path/to/sitl " + command("ardupilot_loop", args, rec.file),
                                          level=4)]
@@ -1554,7 +1578,7 @@ PAGES = (
          log_replay_page),
     Page("autopilot.md", "ArduPilot: GPS_INPUT and in the loop",
          "the real ArduCopter (SITL) on the bridge's GPS_INPUT: fix and EKF3 timings, hover error from the truth; the real "
-         "ArduPlane flying our JSBSim on our fixes, GPS denied, beside the built-in autopilot", autopilot_page),
+         "ArduPlane and ArduCopter flying our JSBSim on our fixes, GPS denied, beside the built-in autopilot", autopilot_page),
 )
 
 
