@@ -549,6 +549,13 @@ def in_loop_section(results: Results) -> list[str]:
     out += table(["scenario", "autopilot", "status", "mission completed GPS-denied", "our RMSE_h (m)", "our max (m)",
                   "dead reckoning (m)", "fixes accepted", "ArduPilot EKF RMSE_h (m)", "ArduPilot EKF max (m)", "× real time"], rows)
     out += [f"Targets: {in_loop_headline(f)[2]}: " + ", ".join(f"{sc} {status(v)}" for sc, v in f["ok"].items()) + ".", ""]
+    for scenario, cases in f["by"].items():  # the two ways into EKF3, where a scenario flew both
+        paths = {c.sub("autopilot")["fix_path"]: c.sub("autopilot").num("ekf_rmse_h_denied_m", optional=True)
+                 for c in cases.values() if c.get("autopilot") is not None}
+        if len(paths) > 1 and None not in paths.values():
+            best = min(paths, key=paths.get)
+            out += [f"On {scenario}, `{best}` held ArduPilot's EKF closest to the truth over the denial ("
+                    + ", ".join(f"`{p}` {num(v)} m" for p, v in paths.items()) + ").", ""]
     for scenario, cases in f["by"].items():
         for name, c in cases.items():
             if c.get("autopilot") is None:
