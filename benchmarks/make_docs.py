@@ -719,10 +719,19 @@ def closed_loop_page(results: Results) -> str:
         if rec.get("litesam_weights_sha256"):
             out += [f"LiteSAM weights: {weights_text(None, rec['litesam_weights_sha256'], shipped_sha256())}.", ""]
     for f in c["flights"]:
-        out += file_block(results, f, f["command"])
+        out += file_block(results, f, flight_command(f))
         if f.get("matcher") == "litesam":
             out += [f"LiteSAM weights: {weights_text(None, f.get('litesam_weights_sha256'), shipped_sha256())}.", ""]
     return "\n".join(out)
+
+
+def flight_command(f: Rec) -> str:
+    """The `benchmarks/fly_scenario.py` command that re-flies a flight's recorded `orthonav run`
+    and writes its results file (a file without the record keeps its own command)."""
+    words = shlex.split(f["command"])
+    if words[:2] != ["orthonav", "run"]:
+        return f["command"]
+    return command("fly_scenario", [shlex.quote(w) for w in words[2:] if w != "--overwrite"], f.file)
 
 
 def heading_flights(flights: list[Rec]) -> list[Rec]:

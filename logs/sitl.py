@@ -41,6 +41,7 @@ import statistics
 import struct
 import subprocess
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
@@ -114,6 +115,10 @@ _POSITION_ONLY = (M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEM
 
 class SitlError(SimError):
     """ArduPilot SITL did not start, did not answer, or refused or failed a step of the flight."""
+
+
+class SitlCancelled(SitlError):
+    """A wait ended by `SitlSession.cancel()` (the run is ending): not a failure of the autopilot."""
 
 
 @dataclass(frozen=True)
@@ -297,10 +302,14 @@ class _Link:
         self.firmware = ""
         self._heard = time.monotonic()
         self._beat = 0.0
+        self.cancelled = threading.Event()
 
     def pump(self, wall_timeout: float = 0.05):
         """Receive at most one message and return it if the autopilot sent it (None if none came
-        within `wall_timeout`, or it came from another client: the listeners get those too)."""
+        within `wall_timeout`, or it came from another client: the listeners get those too).
+        SitlCancelled once `cancelled` is set (from another thread)."""
+        if self.cancelled.is_set():
+            raise SitlCancelled("ArduPilot SITL: the wait was cancelled (the session is ending)")
         now = time.monotonic()
         if now - self._beat >= 1.0:  # we are a GCS: send its heartbeat like any ground station
             self._beat = now
@@ -562,6 +571,12 @@ class SitlSession:
         """Receive at most one message; the autopilot's, or None (none came within `wall_timeout_s`,
         or it was another client's: `on_message` listeners get every message)."""
         return self._link.pump(wall_timeout_s)
+
+    def cancel(self) -> None:
+        """End the waits of another thread at once (SitlCancelled from its next pump): with an
+        external physics in lockstep, a held aircraft stops the autopilot's clock and its
+        messages, and a wait would otherwise run on to its wall-clock cap."""
+        self._link.cancelled.set()
 
     def wait(self, what: str, sim_timeout_s: float, done: Callable[[object], object], required: bool = True):
         """Pump until `done(msg)` (msg may be None) returns something truthy and return that;

@@ -334,7 +334,7 @@ class ArduPilotLoop:
             else:
                 self._start_plane()
             s.wait("the run", math.inf, lambda m: self._switch_sources())
-        except _Stopped:
+        except (_Stopped, sitl.SitlCancelled):
             pass
         except BaseException as exc:  # handed to the runner's thread by after_step
             self.error = exc
@@ -472,6 +472,8 @@ class ArduPilotLoop:
     def close(self) -> None:
         """Stop the pilot and SITL (however the run ended)."""
         self._stop.set()
+        if self.session is not None:
+            self.session.cancel()  # the held physics stops SITL's clock: no message would wake the pilot
         if self._pilot is not None:
             self._pilot.join(timeout=5.0)
         self._stack.close()

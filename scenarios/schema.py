@@ -397,8 +397,9 @@ class MatcherSection(Section):
     """The matcher (`matcher.available()`), LiteSAM's own settings (mode "full"/"opt",
     precision "fp32"/"bf16", `weights`: a safetensors path relative to the scenario file,
     "random" for a seeded random init (plumbing only) or unset for the shipped weights;
-    `input_size`: the long side each image is shrunk to, each on its own, so a crop 1.2x the
-    frame's size meets it at 1/1.2 the scale: inside the 0.7-1.4 range LiteSAM is trained on),
+    `input_size`: the long side the frame is shrunk to; the map crop is shrunk by the same
+    factor, so both show the ground at one scale, and a crop grown by a wide prior costs its
+    pixels rather than meeting the frame at another scale),
     extra `options` passed to `matcher.load`, and the
     localizer's settings."""
 

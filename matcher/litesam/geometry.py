@@ -69,9 +69,17 @@ def padded_size(h: int, w: int, multiple: int = 32) -> tuple[int, int]:
     return -(-h // multiple) * multiple, -(-w // multiple) * multiple
 
 
-def resized_size(h: int, w: int, max_size: int | None) -> tuple[int, int]:
-    """(h, w) scaled so the long side is at most `max_size` (unchanged when it already is)."""
+def shrink_factor(h: int, w: int, max_size: int | None) -> float:
+    """The factor that brings the long side of (h, w) to `max_size` (1 when it is no larger, or
+    no `max_size`)."""
     if max_size is None or max(h, w) <= max_size:
+        return 1.0
+    return max_size / max(h, w)
+
+
+def scaled_size(h: int, w: int, factor: float) -> tuple[int, int]:
+    """(h, w) scaled by `factor`, rounded (at least 1 px; unchanged at factor 1)."""
+    if factor == 1.0:
         return h, w
-    s = max_size / max(h, w)
-    return max(1, round(h * s)), max(1, round(w * s))
+    return max(1, round(h * factor)), max(1, round(w * factor))
+

@@ -1,6 +1,7 @@
 """LiteSAM behind the `Matcher` interface: numpy uint8 images in, `Matches` in their pixels out.
 
-Images of any size are optionally shrunk (long side <= max_size), zero-padded at the bottom/
+Images of any size are optionally shrunk (image 0's long side <= max_size, image 1 by the same
+factor, so the pair keeps its relative scale), zero-padded at the bottom/
 right to multiples of 32 and matched with the padding masked out (attention, border removal and
 matching use only the valid region), then points are scaled back (see geometry.py).
 """
@@ -15,7 +16,7 @@ import numpy as np
 import torch
 
 from orthonav.matcher.base import Matcher, Matches, check_image
-from orthonav.matcher.litesam.geometry import STRIDE, padded_size, resized_size
+from orthonav.matcher.litesam.geometry import STRIDE, padded_size, scaled_size, shrink_factor
 from orthonav.matcher.litesam.model import DEFAULT_CONFIG, MODES, LiteSAM, LiteSAMConfig
 from orthonav.matcher.litesam.weights import load_weights, read_config
 from orthonav.nav.errors import ConfigError, MatcherError, WeightsError
@@ -128,13 +129,23 @@ class LiteSAMMatcher(Matcher):
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def prepare(self, img: np.ndarray, name: str, resize: bool = True) -> tuple[torch.Tensor, tuple[int, int], np.ndarray]:
+    def shrink_factor(self, img: np.ndarray) -> float:
+        """The factor that brings `img`'s long side to `max_size` (1 when it is no larger, or no
+        `max_size`): the pair is shrunk by image 0's, so both keep the ground's relative scale."""
+        return shrink_factor(*img.shape, self.max_size)
+
+    def prepare(self, img: np.ndarray, name: str, factor: float | None = None
+                ) -> tuple[torch.Tensor, tuple[int, int], np.ndarray]:
         """(padded (1, 1, H, W) tensor in [0, 1], valid (h, w), point scale (sx, sy) back to `img`);
-        shrunk to `max_size` unless `resize` is False."""
+        resized by `factor` (None: its own `shrink_factor`; 1: not resized)."""
         h, w = img.shape
         if min(h, w) < MIN_SIDE:
             raise MatcherError(f"{name}: LiteSAM needs at least {MIN_SIDE}x{MIN_SIDE} pixels, got {w}x{h}")
-        hr, wr = resized_size(h, w, self.max_size if resize else None)
+        f = self.shrink_factor(img) if factor is None else factor
+        hr, wr = scaled_size(h, w, f)
+        if min(hr, wr) < MIN_SIDE:
+            raise MatcherError(f"{name}: {w}x{h} pixels shrunk by {f:.3g} (the pair's factor, max_size {self.max_size}) "
+                               f"leave {wr}x{hr}; LiteSAM needs at least {MIN_SIDE}x{MIN_SIDE}")
         if (hr, wr) != (h, w):
             img = cv2.resize(img, (wr, hr), interpolation=cv2.INTER_AREA)
         hp, wp = padded_size(hr, wr)
@@ -145,9 +156,13 @@ class LiteSAMMatcher(Matcher):
 
     def _match(self, img0: np.ndarray, img1: np.ndarray, coarse_only: bool = False) -> Matches:
         """Full matching, or (`coarse_only`) the search pass: coarse level, no resize, SEARCH_BORDER."""
-        # The search sizes its own windows and frame (and needs their relative scale): no resize.
-        x0, v0, s0 = self.prepare(img0, f"{self.name}.match img0", resize=not coarse_only)
-        x1, v1, s1 = self.prepare(img1, f"{self.name}.match img1", resize=not coarse_only)
+        # Both images shrink by one factor, image 0's (the frame's): shrinking each to max_size
+        # on its own would meet a crop larger than the frame at another scale, and a prior that
+        # grows its crop would push the pair outside the scales LiteSAM matches. The search sizes
+        # its own windows and frame (and needs their relative scale): no resize there.
+        f = 1.0 if coarse_only else self.shrink_factor(img0)
+        x0, v0, s0 = self.prepare(img0, f"{self.name}.match img0", f)
+        x1, v1, s1 = self.prepare(img1, f"{self.name}.match img1", f)
         batch = {"image0": x0, "image1": x1, "valid0": v0, "valid1": v1}
         with torch.inference_mode(), self._autocast():
             out = self.model(batch, mode=self.mode, thr=self.threshold, coarse_only=coarse_only,

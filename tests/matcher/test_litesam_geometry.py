@@ -12,7 +12,8 @@ from orthonav.matcher.litesam.geometry import (
     padded_size,
     point_to_cell,
     point_to_window_pixel,
-    resized_size,
+    scaled_size,
+    shrink_factor,
     valid_cells,
     window_offsets,
 )
@@ -61,11 +62,17 @@ def test_valid_cells_and_padded_size_for_odd_images():
     assert valid_cells(480, 640) == (60, 80)
 
 
-def test_resized_size_keeps_the_long_side_bound():
+def resized_size(h: int, w: int, max_size: int | None) -> tuple[int, int]:
+    return scaled_size(h, w, shrink_factor(h, w, max_size))
+
+
+def test_the_shrink_factor_keeps_the_long_side_bound():
+    assert shrink_factor(480, 640, None) == shrink_factor(480, 640, 640) == 1.0
     assert resized_size(480, 640, None) == (480, 640)
     assert resized_size(480, 640, 640) == (480, 640)
     assert resized_size(480, 640, 320) == (240, 320)
     assert resized_size(250, 333, 200) == (150, 200)
+    assert scaled_size(960, 1280, 0.4) == (384, 512)
 
 
 def _centroid(img: np.ndarray) -> np.ndarray:

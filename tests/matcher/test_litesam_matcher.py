@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
 
+from orthonav.matcher import Localizer, NavPrior
 from orthonav.matcher.base import Matches
 from orthonav.matcher.litesam import LiteSAMMatcher
+from orthonav.nav.camera import PinholeCamera
 from orthonav.nav.errors import ConfigError, MatcherError, WeightsError
+from orthonav.nav.messages import AbsoluteFix
+from orthonav.nav.rotation import quat_from_euler
+from orthonav.sim.camera import CameraRenderer
 
 torch.set_num_threads(1)
 
@@ -158,3 +165,36 @@ def test_bad_border_names_the_field(shipped):
     x = torch.zeros(1, 1, 64, 64)
     with pytest.raises(ConfigError, match="border"):
         shipped.model({"image0": x, "image1": x}, border=-1)
+
+
+def test_the_pair_shrinks_by_the_frames_factor_so_both_keep_one_scale():
+    """max_size brings image 0 (the frame) to its long side and image 1 (the map crop, larger
+    than the frame) by the same factor: shrunk each on its own, a crop twice the frame's size
+    would meet it at half the scale."""
+    m = LiteSAMMatcher(weights="random", device="cpu", max_size=256)
+    frame, crop = _img(480, 640, 4), _img(960, 1280, 5)
+    f = m.shrink_factor(frame)
+    assert f == 0.4 and m.shrink_factor(_img(100, 200, 6)) == 1.0
+    _, v0, s0 = m.prepare(frame, "frame", f)
+    _, v1, s1 = m.prepare(crop, "crop", f)
+    assert v0 == (192, 256) and v1 == (384, 512) and s0.tolist() == s1.tolist() == [2.5, 2.5]
+    with pytest.raises(MatcherError, match=r"crop: 200x150 pixels shrunk by 0\.2.*LiteSAM needs at least 64x64"):
+        m.prepare(_img(150, 200, 7), "crop", 0.2)
+
+
+def test_a_wide_prior_grows_the_crop_and_litesam_at_256_px_still_fixes(autzen):
+    """A prior 20 m (1σ) off, as after a spell of failed fixes: the crop covers ±3σ, ~1.7x the
+    frame's ground. At input_size 256 the crop is shrunk by the frame's factor, so LiteSAM sees
+    one scale and the fix lands on the truth (shrunk to 256 px on its own, the crop met the
+    frame at 0.6x and the fix failed or went wrong)."""
+    camera = PinholeCamera(640, 480, 60.0)
+    small = LiteSAMMatcher(device="cpu", max_size=256)
+    for truth, yaw, offset in (((-150.0, 90.0, -150.0), 0.6, (25.0, -30.0)), ((200.0, -60.0, -150.0), -2.1, (-35.0, 10.0))):
+        truth = np.array(truth)
+        attitude = quat_from_euler(0.0, 0.0, yaw)
+        frame = CameraRenderer(autzen, camera).render(truth, attitude).frame
+        prior = NavPrior(truth + [*offset, 0.0], attitude, np.diag([20.0, 20.0, 5.0]) ** 2, math.radians(3.0))
+        loc = Localizer(small).localize_detailed(frame, camera, prior, autzen)
+        assert max(loc.crop.image.shape) > 1.5 * 640 * loc.frame_scale  # the crop did grow
+        assert isinstance(loc.result, AbsoluteFix), loc.result
+        assert np.linalg.norm(loc.result.position_ned[:2] - truth[:2]) < 2.0

@@ -177,8 +177,7 @@ def test_litesam_localizes_a_frame_from_far_below_the_prior_height(autzen):
     """The prior says 250 m above the ground, the aircraft is at 125 m (a baro gone wrong, the
     map's height datum off): the frame shows the ground at twice the scale the crop expects.
     Without zoom hypotheses LiteSAM cannot match it; with three (1/1.6, 1, 1.6) the fix lands on
-    the truth, its height included. (Images at their own size: `max_size` shrinks each image on
-    its own and would add a zoom of its own to the grown crop.)"""
+    the truth, its height included."""
     litesam_full = matcher.load("litesam", num_threads=2)
     truth = np.array([120.0, -80.0, -125.0])
     frame = CameraRenderer(autzen, CAMERA).render(truth, quat_from_euler(0.0, 0.0, PRIOR_YAW)).frame

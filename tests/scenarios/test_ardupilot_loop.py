@@ -371,7 +371,7 @@ def test_arduplane_flies_on_our_gps_then_on_our_estimate(tmp_path):
 def test_ctrl_c_stops_sitl_with_the_run(tmp_path):
     _arduplane()
     out = tmp_path / "run"
-    cmd = [sys.executable, "-c", "from orthonav.scenarios.cli import app; app()", "run", "ardupilot_plane_denied", "--out", str(out),
+    cmd = [sys.executable, "-X", "faulthandler", "-c", "from orthonav.scenarios.cli import app; app()", "run", "ardupilot_plane_denied", "--out", str(out),
            "--set", 'fix_source.kind="oracle"', "--set", "record.camera_every_n=0"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "COLUMNS": "120"})
     deadline = time.monotonic() + 120
@@ -380,7 +380,11 @@ def test_ctrl_c_stops_sitl_with_the_run(tmp_path):
         time.sleep(0.2)
     time.sleep(8.0)  # into the flight
     proc.send_signal(signal.SIGINT)
-    text = proc.communicate(timeout=120)[0].decode()
+    try:
+        text = proc.communicate(timeout=120)[0].decode()
+    except subprocess.TimeoutExpired:  # say where it hangs: faulthandler prints every thread on SIGABRT
+        proc.send_signal(signal.SIGABRT)
+        pytest.fail("the run did not end within 120 s of Ctrl-C:\n" + proc.communicate(timeout=60)[0].decode()[-6000:])
     assert proc.returncode == EXIT_SIGINT, text
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "interrupted" and "Ctrl-C" in m["reason"], m["reason"]
