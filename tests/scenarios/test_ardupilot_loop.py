@@ -373,7 +373,9 @@ def test_ctrl_c_stops_sitl_with_the_run(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-X", "faulthandler", "-c", "from orthonav.scenarios.cli import app; app()", "run", "ardupilot_plane_denied", "--out", str(out),
            "--set", 'fix_source.kind="oracle"', "--set", "record.camera_every_n=0"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "COLUMNS": "120"})
+    # a terminal's process has Ctrl-C at its default; the test runner's worker may hand down an ignored SIGINT
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "COLUMNS": "120"},
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not _sitl_processes_in(out / "ardupilot"):
         assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read().decode() if proc.poll() else "no SITL"
