@@ -260,16 +260,30 @@ def port_in_use(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
+_LOCK_GUARD = threading.RLock()  # one process's holds of the file lock, counted (flock does not nest)
+_lock_holds: list = []
+
+
 @contextlib.contextmanager
-def _instance_lock() -> Iterator[None]:
+def instance_lock() -> Iterator[None]:
     """Held from picking an instance until its SITL serves SERIAL0, so that sessions started at
-    the same moment (pytest-xdist workers, two scripts) do not pick the same instance."""
-    with open(Path(tempfile.gettempdir()) / "orthonav-sitl-instances.lock", "a+") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    the same moment (pytest-xdist workers, two scripts) do not pick the same instance. Nests
+    within a process: a caller that binds an instance's ports itself before `sitl_session`
+    (the JSON physics link) holds it around both."""
+    with _LOCK_GUARD:
+        if not _lock_holds:  # the outermost hold takes the file lock
+            lock = open(Path(tempfile.gettempdir()) / "orthonav-sitl-instances.lock", "a+")
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            _lock_holds.append(lock)
+        else:
+            _lock_holds.append(None)
         try:
             yield
         finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
+            held = _lock_holds.pop()
+            if held is not None:
+                fcntl.flock(held, fcntl.LOCK_UN)
+                held.close()
 
 
 def _pick_instance(instance: int | None) -> int:
@@ -837,7 +851,7 @@ def sitl_session(workdir: str | Path, *, install: SitlInstall | None = None, mod
         out = files.enter_context(open(output, "wb"))
         tlog_file = files.enter_context(open(tlog_path or os.devnull, "wb"))
         picking = files.enter_context(contextlib.ExitStack())
-        picking.enter_context(_instance_lock())
+        picking.enter_context(instance_lock())
         instance = _pick_instance(instance)
         cmd = [str(install.binary), "--model", model, "--speedup", f"{speedup:g}", "--defaults", ",".join(defaults),
                f"-I{instance}", "--sysid", str(sysid), "-w"]

@@ -285,17 +285,20 @@ class ArduPilotLoop:
         the flight for the runner to step from t = 0."""
         a = self.settings
         stack = self._stack
-        instance, link = self._link_on_free_instance(flight)
-        stack.callback(link.close)
-        # a copter waits on the ground with its motors stopped until it is armed and handed over
-        idle = MotorCommand((0.0,) * COPTER_MOTORS) if self.copter else None
-        self.flight = ap = ArduPilotFlight(flight, link, self.firmware.controls, idle)
-        ap.hold()
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        home = (self.ap_frame.lat0_deg, self.ap_frame.lon0_deg, self.ap_frame.h0_m, 0.0)
-        self.session = s = stack.enter_context(sitl.sitl_session(
-            self.workdir, install=self.install, model="JSON:127.0.0.1", speedup=a.speedup, instance=instance,
-            boot_params=self.params, rates_hz=RATES_HZ, home=home, wall_speedup=0.25))
+        # held until our SITL serves SERIAL0: another session picking meanwhile would take this
+        # instance too (its SERIAL0 is not served yet, our JSON port already bound)
+        with sitl.instance_lock():
+            instance, link = self._link_on_free_instance(flight)
+            stack.callback(link.close)
+            # a copter waits on the ground with its motors stopped until it is armed and handed over
+            idle = MotorCommand((0.0,) * COPTER_MOTORS) if self.copter else None
+            self.flight = ap = ArduPilotFlight(flight, link, self.firmware.controls, idle)
+            ap.hold()
+            self.workdir.mkdir(parents=True, exist_ok=True)
+            home = (self.ap_frame.lat0_deg, self.ap_frame.lon0_deg, self.ap_frame.h0_m, 0.0)
+            self.session = s = stack.enter_context(sitl.sitl_session(
+                self.workdir, install=self.install, model="JSON:127.0.0.1", speedup=a.speedup, instance=instance,
+                boot_params=self.params, rates_hz=RATES_HZ, home=home, wall_speedup=0.25))
         s.on_message(self._note)
         s.upload_mission(self.items)
         self.bridge = stack.enter_context(MavlinkBridge(
