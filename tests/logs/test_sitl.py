@@ -157,3 +157,17 @@ def test_sitl_never_outlives_its_session_on_ctrl_c(tmp_path, copter_sitl):
             proc.wait()
         if sitl_pid is not None and _alive(sitl_pid):
             os.kill(sitl_pid, signal.SIGKILL)
+
+
+def test_the_instance_lock_nests_in_a_process_and_holds_off_another():
+    """ArduPilot in the loop holds the lock around sitl_session, which takes it again: that must
+    not deadlock, and another process must wait until the outermost hold ends."""
+    script = ("from orthonav.logs import sitl\nprint('ready', flush=True)\n"
+              "with sitl.instance_lock():\n    print('got it', flush=True)\n")
+    with sitl.instance_lock():
+        with sitl.instance_lock():
+            other = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+            assert other.stdout.readline().strip() == "ready"
+        time.sleep(1.0)  # the inner hold has ended, the outer still holds
+        assert other.poll() is None
+    assert other.communicate(timeout=30)[0].strip() == "got it"
