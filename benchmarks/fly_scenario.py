@@ -13,7 +13,6 @@ docs/benchmarks/closed_loop.md and the README read.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import shlex
 import subprocess
@@ -21,8 +20,6 @@ import sys
 from pathlib import Path
 
 from benchmarks.machine import machine_info, write_json
-
-WEIGHTS = Path(__file__).resolve().parents[1] / "matcher" / "weights" / "litesam_ortho.safetensors"
 
 
 def orthonav_command(scenario: str, out: Path, overrides: list[str]) -> list[str]:
@@ -34,7 +31,9 @@ def flight_record(metrics: dict, command: list[str], load: str) -> dict:
     """metrics.json with what it was measured by and on."""
     rec = {**metrics, "command": shlex.join(command), "machine": {**machine_info(), "load": load}}
     if metrics.get("matcher") == "litesam":
-        rec["litesam_weights_sha256"] = hashlib.sha256(WEIGHTS.read_bytes()).hexdigest()
+        from orthonav.matcher.litesam import DEFAULT_WEIGHTS  # torch: only for a LiteSAM flight
+        from orthonav.matcher.litesam.weights import file_sha256
+        rec["litesam_weights_sha256"] = file_sha256(DEFAULT_WEIGHTS)
     return rec
 
 
